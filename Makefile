@@ -1,0 +1,36 @@
+# Two commands do all the setup on a fresh machine:
+#   make example   # simulate a scenario and run the pipeline on it (installs first)
+#   make test      # run the test suite (installs first)
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: example test lint bench clean system-deps
+
+system-deps:
+	@# open3d imports only with libusb present (Debian package libusb-1.0-0).
+	@if command -v dpkg >/dev/null 2>&1 && ! dpkg -s libusb-1.0-0 >/dev/null 2>&1; then \
+		SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+		$$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0; \
+	fi
+
+$(STAMP): pyproject.toml | system-deps
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e ".[test]"
+	touch $(STAMP)
+
+example: $(STAMP)
+	bash examples/quickstart.sh
+
+test: $(STAMP)
+	@# exit code 5 = "no tests collected": not a failure of the code under test.
+	$(BIN)/python -m pytest -n 2 -q; rc=$$?; if [ $$rc -eq 5 ]; then exit 0; else exit $$rc; fi
+
+lint: $(STAMP)
+	$(BIN)/ruff check src tests bench
+	$(BIN)/ruff format --check src tests bench
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,31 @@
+"""chamelion: long-term LiDAR change detection and map maintenance.
+
+The public Python API is importable from here; heavy modules load on first use so that importing
+the package (and ``chamelion --help``) stays instant.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+# name -> module that defines it; resolved lazily by __getattr__.
+_API = {
+    "Scan": "chamelion_cli.types",
+    "PriorMap": "chamelion_cli.types",
+    "Label": "chamelion_cli.types",
+    "open_session": "chamelion_cli.io.session",
+    "read_pcd": "chamelion_cli.io.pcd",
+    "write_pcd": "chamelion_cli.io.pcd",
+}
+
+__all__ = ["__version__", *_API]
+
+
+def __getattr__(name: str) -> Any:
+    module = _API.get(name)
+    if module is None:
+        raise AttributeError(f"module 'chamelion_cli' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)

@@ -1,0 +1,101 @@
+"""The ``chamelion`` command line: a thin typer layer over the Python API.
+
+Each command lives in ``chamelion_cli/commands/<name>.py`` and imports heavy packages only inside
+its body, so ``chamelion --help`` is instant. Library code raises typed exceptions
+(:mod:`chamelion_cli.errors`); :func:`run` turns them into one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+
+import typer
+
+from chamelion_cli import __version__
+from chamelion_cli.errors import ChamelionError
+
+HELP = """[bold]chamelion[/bold] keeps LiDAR maps true over months: it reads two sessions of the same place,
+builds a clean static prior map from the first, and tells for every scan of the later one which
+points are new (positive change), which map points are gone (negative change), and how far each
+verdict can be trusted under occlusion; then it updates the map with a log-odds filter.
+
+[bold]Examples[/bold]
+
+  chamelion simulate demo --scene site --frames 40
+  chamelion info demo/session_b
+  chamelion build-map demo/session_a -o demo/prior.pcd
+  chamelion detect demo/session_b --map demo/prior.pcd -o demo/run
+  chamelion score demo/run --session demo/session_b --map demo/prior_map.pcd
+"""
+
+app = typer.Typer(
+    name="chamelion",
+    help=HELP,
+    rich_markup_mode="rich",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+_state = {"debug": False}
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"chamelion {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors."),
+) -> None:
+    _state["debug"] = debug
+
+
+def _register_commands() -> None:
+    from chamelion_cli.commands import ALL
+
+    for module in ALL:
+        module.register(app)
+
+
+_register_commands()
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Run the CLI with ``argv`` (default: ``sys.argv[1:]``) and return the exit code."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in args
+    try:
+        app(args=args, prog_name="chamelion", standalone_mode=True)
+    except SystemExit as exc:
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
+    except ChamelionError as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"chamelion: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("chamelion: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a bug, not bad input: still one line unless --debug
+        if debug:
+            traceback.print_exc()
+        print(
+            f"chamelion: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+def main() -> None:
+    """Console-script entry point."""
+    sys.exit(run())

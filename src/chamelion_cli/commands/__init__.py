@@ -1,0 +1,16 @@
+"""One module per CLI command; each exposes ``register(app)`` and keeps heavy imports inside the body."""
+
+from chamelion_cli.commands import (
+    align,
+    augment,
+    build_map,
+    detect,
+    info,
+    score,
+    score_map,
+    simulate,
+    train,
+)
+
+# Order here is the order in `chamelion --help` within each panel.
+ALL = [info, simulate, build_map, score_map, augment, train, detect, score, align]

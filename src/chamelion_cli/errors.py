@@ -1,0 +1,48 @@
+"""Typed exceptions raised by the library; only the CLI turns them into messages and exit codes."""
+
+from __future__ import annotations
+
+__all__ = [
+    "AlignmentError",
+    "ChamelionError",
+    "CheckpointError",
+    "InputError",
+    "NoOverlapError",
+    "OutputExistsError",
+    "PoseError",
+    "TopicError",
+]
+
+
+class ChamelionError(Exception):
+    """Base of every error the CLI reports as one line with exit code 2."""
+
+    exit_code = 2
+
+
+class InputError(ChamelionError):
+    """An input file or directory is missing, unreadable, truncated or malformed."""
+
+
+class TopicError(InputError):
+    """The requested topic does not exist, has the wrong type, or no unique topic can be chosen."""
+
+
+class PoseError(InputError):
+    """Poses are missing, malformed, ambiguous, or do not cover the scans."""
+
+
+class NoOverlapError(InputError):
+    """The scans and the prior map do not overlap (for example, different frames)."""
+
+
+class OutputExistsError(ChamelionError):
+    """The output exists and ``--force`` was not given."""
+
+
+class CheckpointError(ChamelionError):
+    """A model checkpoint is unreadable or its metadata/hash does not match."""
+
+
+class AlignmentError(ChamelionError):
+    """Registration of a session against the prior map failed."""

@@ -1,0 +1,1 @@
+"""Geometry on point arrays: rigid transforms, voxels, neighbours, ground, clusters, tracks."""

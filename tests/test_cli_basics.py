@@ -1,0 +1,31 @@
+"""The CLI shell: help, version, panels, and the one-line error contract."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from chamelion_cli import __version__
+from chamelion_cli.cli import run
+
+
+def test_version(capsys):
+    assert run(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"chamelion {__version__}"
+
+
+def test_help_lists_every_command(capsys):
+    assert run(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in ["info", "simulate", "build-map", "augment", "train", "detect", "score", "align"]:
+        assert name in out
+    assert "Examples" in out
+
+
+def test_help_does_not_import_heavy_packages():
+    code = (
+        "import sys; from chamelion_cli.cli import run; run(['--help']); "
+        "print([m for m in ('torch', 'open3d', 'matplotlib', 'scipy') if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
