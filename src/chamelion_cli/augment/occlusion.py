@@ -41,16 +41,18 @@ class OcclusionConfig:
 def beam_spacing_deg(points_sensor: np.ndarray) -> float:
     """Typical vertical gap between scan rows in degrees (0.25..3), from the scan's own elevations.
 
-    For a ringed sensor the occupied 0.05-degree elevation bins form clusters one ring apart; the
-    median gap between consecutive occupied bins that is larger than a cluster's width is the
-    ring spacing. Dense patterns (solid state) give no such gaps and fall back to the minimum.
+    For a ringed sensor the well-filled 0.05-degree elevation bins form clusters one ring apart;
+    the median gap between consecutive such bins that is larger than a cluster's width is the
+    ring spacing. Bins holding only a few points (pasted objects, stray returns) are not counted.
+    Dense patterns (solid state) give no such gaps and fall back to the minimum.
     """
     p = np.asarray(points_sensor, dtype=np.float64)
     if len(p) < 10:
         return 2.0
     rxy = np.hypot(p[:, 0], p[:, 1])
     el = np.degrees(np.arctan2(p[:, 2], rxy))
-    occ = np.unique(np.round(el / 0.05).astype(np.int64))
+    occ, counts = np.unique(np.round(el / 0.05).astype(np.int64), return_counts=True)
+    occ = occ[counts >= max(2.0, 0.05 * counts.max())]
     gaps = np.diff(occ) * 0.05
     gaps = gaps[gaps > 0.15]
     if len(gaps) < 3:

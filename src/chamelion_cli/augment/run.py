@@ -1,0 +1,139 @@
+"""Augment a whole session: pick scans, segment their ground, compose samples, write the set.
+
+This is what ``chamelion augment`` runs. Inputs are one session's scans (with poses), its static
+prior map and its object database (``chamelion build-map --objects``); nothing here reads ground
+truth or a second session.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chamelion_cli.augment.compose import ComposeConfig, Sample, compose_sample
+from chamelion_cli.augment.dataset import write_training_set
+from chamelion_cli.augment.objects import ObjectTemplate
+from chamelion_cli.errors import InputError, PoseError
+from chamelion_cli.geometry.neighbors import NearestNeighbors
+from chamelion_cli.types import Scan
+
+__all__ = ["AugmentResult", "augment_session", "choose_scans", "templates_from_db"]
+
+
+@dataclass
+class AugmentResult:
+    """What a run produced (for the summary table)."""
+
+    manifest: dict[str, Any]
+    seconds: float
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Totals from the manifest."""
+        return self.manifest["counts"]
+
+
+def templates_from_db(
+    db: Any,
+    max_side: float = 5.0,
+    max_height: float = 3.5,
+    min_points: int = 50,
+) -> list[ObjectTemplate]:
+    """Object templates from an :class:`~chamelion_cli.mapping.objects.ObjectDatabase`.
+
+    Objects larger than ``max_side`` (horizontal) or ``max_height``, or with fewer than
+    ``min_points`` accumulated points, are left out: a wall fragment or a few stray returns make
+    implausible pasted objects.
+    """
+    out = []
+    for rec in db:
+        acc = np.asarray(rec.accumulated, np.float32).reshape(-1, 3)
+        if len(acc) < min_points:
+            continue
+        size = acc.max(axis=0) - acc.min(axis=0)
+        if max(size[0], size[1]) > max_side or size[2] > max_height:
+            continue
+        snaps = [np.asarray(s.points, np.float32).reshape(-1, 3) for s in rec.snapshots]
+        views = [np.asarray(s.sensor_position, np.float64) for s in rec.snapshots]
+        out.append(ObjectTemplate(int(rec.object_id), acc, snaps, views, source=str(getattr(db, "path", ""))))
+    return out
+
+
+def choose_scans(num_scans: int, samples: int, rng: np.random.Generator) -> np.ndarray:
+    """Scan index per sample: every scan used about equally often, in a seeded random order."""
+    if num_scans <= 0:
+        raise InputError("the session has no scans")
+    reps = int(np.ceil(samples / num_scans))
+    picks = np.concatenate([rng.permutation(num_scans) for _ in range(reps)])[:samples]
+    return picks
+
+
+def augment_session(
+    scans: Sequence[Scan],
+    map_points: np.ndarray,
+    objects: list[ObjectTemplate],
+    out_dir: Path,
+    samples: int = 200,
+    seed: int = 0,
+    config: ComposeConfig | None = None,
+    ground: Callable[[np.ndarray], np.ndarray] | None = None,
+    max_range: float = 50.0,
+    source: dict[str, Any] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> AugmentResult:
+    """Compose ``samples`` training samples from ``scans`` and write them to ``out_dir``.
+
+    ``ground`` maps a sensor-frame scan to a ground mask (default: TRAVEL from
+    :mod:`chamelion_cli.geometry.ground`). Scan points beyond ``max_range`` or not finite are
+    dropped before composing. The same inputs and seed give the same samples.
+    """
+    cfg = config or ComposeConfig()
+    if not objects:
+        raise InputError("the object database has no usable objects (need static objects with snapshots)")
+    if not any(o.snapshots for o in objects):
+        raise InputError("no object in the database has snapshots to paste into scans")
+    if len(map_points) == 0:
+        raise InputError("the prior map is empty")
+    if samples <= 0:
+        raise InputError("--samples must be positive")
+    if ground is None:
+        from chamelion_cli.geometry.ground import make_ground_segmenter
+
+        ground = make_ground_segmenter("travel")
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    picks = choose_scans(len(scans), samples, rng)
+    map_index = NearestNeighbors(map_points)
+    ground_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    out: list[Sample] = []
+    for n, k in enumerate(picks):
+        k = int(k)
+        if k not in ground_cache:
+            scan = scans[k]
+            if scan.pose is None:
+                raise PoseError(f"scan {scan.index} has no pose; augmentation needs posed scans")
+            pts = np.asarray(scan.points, np.float32)
+            ok = np.asarray(scan.valid, bool) & (np.linalg.norm(pts, axis=1) <= max_range)
+            pts = pts[ok]
+            ground_cache[k] = (pts, np.asarray(scan.pose, np.float64), np.asarray(ground(pts), bool))
+        pts, pose, gmask = ground_cache[k]
+        # One child generator per sample: a sample does not depend on how many draws earlier ones took.
+        child = np.random.default_rng([seed, n])
+        out.append(compose_sample(pts, pose, gmask, map_index, objects, child, cfg, scan_index=k))
+        if progress is not None:
+            progress(n + 1, len(picks))
+    meta = {
+        "seed": int(seed),
+        "source": source or {},
+        "config": {**asdict(cfg), "max_range": max_range},
+        "objects_available": len(objects),
+        "created_with": {"python": platform.python_version()},
+    }
+    manifest = write_training_set(Path(out_dir), map_points, out, meta)
+    return AugmentResult(manifest, time.perf_counter() - t0)
