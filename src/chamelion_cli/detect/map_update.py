@@ -1,0 +1,120 @@
+"""The confidence-gated log-odds map update (the paper's Eq. 10, implemented for real).
+
+Every prior-map point ``j`` keeps the log-odds ``l_j`` of the hypothesis "this point is gone".
+It starts at the prior ``l_0 = logit(prior)``. A frame that observes the point with probability
+``p_t`` of "gone" and cross-visibility confidence ``c_t`` updates it as
+
+    l_j <- clamp(l_j + logit(p_t) - l_0, l_min, l_max)     only where c_t > tau_map,
+
+and leaves it untouched otherwise. The paper writes the "otherwise" branch as ``l_0``; read
+literally that would forget all earlier evidence every time a point is occluded, which is not a
+recursive filter, so here an unconfident observation is simply no observation. Points that no
+scan ever covered keep ``l_0``; at the end a point is removed when its posterior passes 0.5
+(``l_j > 0``), so with ``prior <= 0.5`` a never-observed point is always kept.
+
+Clamping (``l_min``/``l_max``) bounds how sure the filter can get, so that a point that looked gone
+for a while can come back after contrary evidence (the standard OctoMap trick).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["LogOddsMap", "MapUpdateConfig", "logit", "sigmoid"]
+
+# Observations are clipped to [EPS, 1-EPS] before the logit so a detector that says exactly 0 or 1
+# cannot produce an infinite step.
+_EPS = 1e-4
+
+
+def logit(p: np.ndarray | float) -> np.ndarray:
+    """log(p / (1 - p)) with p clipped away from 0 and 1."""
+    q = np.clip(np.asarray(p, dtype=np.float64), _EPS, 1.0 - _EPS)
+    return np.log(q / (1.0 - q))
+
+
+def sigmoid(x: np.ndarray | float) -> np.ndarray:
+    """The inverse of :func:`logit`."""
+    return 1.0 / (1.0 + np.exp(-np.asarray(x, dtype=np.float64)))
+
+
+@dataclass(frozen=True)
+class MapUpdateConfig:
+    """Options of the log-odds filter.
+
+    ``prior``: prior probability that a map point is gone (``l_0 = logit(prior)``), must be in
+    (0, 0.5] so an unobserved point is kept. ``tau_map``: an observation counts only where its
+    confidence exceeds this. ``clamp_min``/``clamp_max``: bounds on the log-odds (None: unbounded).
+    """
+
+    prior: float = 0.4
+    tau_map: float = 0.5
+    clamp_min: float | None = -2.0
+    clamp_max: float | None = 3.5
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.prior <= 0.5:
+            raise ValueError(f"map prior must be in (0, 0.5], got {self.prior}")
+        if not 0.0 <= self.tau_map <= 1.0:
+            raise ValueError(f"tau_map must be in [0, 1], got {self.tau_map}")
+        if self.clamp_min is not None and self.clamp_max is not None and self.clamp_min >= self.clamp_max:
+            raise ValueError("clamp_min must be below clamp_max")
+        l0 = float(logit(self.prior))
+        if self.clamp_min is not None and self.clamp_min > l0:
+            raise ValueError(f"clamp_min {self.clamp_min} lies above the prior log-odds {l0:.3f}")
+        if self.clamp_max is not None and self.clamp_max < l0:
+            raise ValueError(f"clamp_max {self.clamp_max} lies below the prior log-odds {l0:.3f}")
+
+
+class LogOddsMap:
+    """Per-point log-odds of "gone" over a prior map of ``num_points`` points."""
+
+    def __init__(self, num_points: int, config: MapUpdateConfig | None = None) -> None:
+        self.config = config or MapUpdateConfig()
+        self.l0 = float(logit(self.config.prior))
+        # float32 halves the memory of a multi-million-point map; the steps are far above its precision.
+        self.log_odds = np.full(int(num_points), self.l0, dtype=np.float32)
+        self.num_updates = np.zeros(int(num_points), dtype=np.uint16)
+
+    def __len__(self) -> int:
+        return int(self.log_odds.shape[0])
+
+    def update(self, indices: np.ndarray, p_removed: np.ndarray, confidence: np.ndarray) -> int:
+        """Fold one frame's observations of the map points ``indices`` in; returns how many counted.
+
+        ``indices`` must be unique within one call (one observation per point per frame).
+        """
+        idx = np.asarray(indices, dtype=np.int64)
+        if idx.size == 0:
+            return 0
+        p = np.asarray(p_removed, dtype=np.float64)
+        c = np.asarray(confidence, dtype=np.float64)
+        if p.shape != idx.shape or c.shape != idx.shape:
+            raise ValueError("indices, p_removed and confidence must have the same shape")
+        gate = c > self.config.tau_map
+        if not gate.any():
+            return 0
+        idx = idx[gate]
+        step = logit(p[gate]) - self.l0
+        new = self.log_odds[idx].astype(np.float64) + step
+        if self.config.clamp_min is not None or self.config.clamp_max is not None:
+            new = np.clip(new, self.config.clamp_min, self.config.clamp_max)
+        self.log_odds[idx] = new
+        # saturating counter: uint16 is enough to say "observed" and roughly how often.
+        cnt = self.num_updates[idx]
+        self.num_updates[idx] = np.where(cnt < np.iinfo(np.uint16).max, cnt + 1, cnt)
+        return int(idx.size)
+
+    def posterior(self) -> np.ndarray:
+        """P(gone) per map point, float32."""
+        return sigmoid(self.log_odds).astype(np.float32)
+
+    def removed(self) -> np.ndarray:
+        """Boolean mask of the points whose posterior passes 0.5."""
+        return self.log_odds > 0.0
+
+    def observed(self) -> np.ndarray:
+        """Boolean mask of the points that received at least one gated observation."""
+        return self.num_updates > 0

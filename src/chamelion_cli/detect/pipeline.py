@@ -1,0 +1,441 @@
+"""The streaming detect loop: read -> crop -> detect -> decide -> update -> write.
+
+:func:`detect` is the Python API behind ``chamelion detect``. It streams the session (one scan in
+memory at a time), crops the prior map around each sensor pose (:class:`LocalMapIndex`), runs a
+detector (:mod:`chamelion_cli.detect.detectors.base` has the protocol), applies the paper's scan
+decision (:func:`decide_scan`), folds the map-side output into the log-odds filter
+(:class:`LogOddsMap`) and writes the run directory of the data contract (see
+:mod:`chamelion_cli.io.runbag`). Everything is written into a temp directory beside ``out_dir`` and
+renamed into place at the end, so a run that fails midway leaves nothing under the final name.
+
+:class:`FrameProcessor` is the same loop body without any I/O, for callers that bring their own
+scans (tests, notebooks, a ROS node).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chamelion_cli.detect.config import DetectConfig
+from chamelion_cli.detect.detectors.base import (
+    DEFAULT_METHOD,
+    DetectionOutput,
+    Detector,
+    FrameInput,
+    get_detector,
+)
+from chamelion_cli.detect.local_map import LocalMapIndex
+from chamelion_cli.detect.map_update import LogOddsMap
+from chamelion_cli.errors import InputError, NoOverlapError, OutputExistsError, PoseError
+from chamelion_cli.types import Label, PriorMap, Scan
+
+__all__ = [
+    "STAGES",
+    "FrameProcessor",
+    "FrameResult",
+    "RunSummary",
+    "decide_scan",
+    "detect",
+]
+
+STAGES = ("read", "crop", "detect", "decide", "update", "write")
+# Frames at the start of a session that may miss the map before we call it "no overlap".
+_OVERLAP_PATIENCE = 10
+
+
+def decide_scan(
+    p_change: np.ndarray, confidence: np.ndarray, valid: np.ndarray, tau_scan: float
+) -> np.ndarray:
+    """The paper's scan rule: 1 where p_change > 0.5 and confidence < tau_scan, else 0; 255 where invalid."""
+    change = np.where((p_change > 0.5) & (confidence < tau_scan), Label.POSITIVE, Label.STATIC).astype(
+        np.uint8
+    )
+    change[~np.asarray(valid, dtype=bool)] = Label.UNKNOWN
+    return change
+
+
+@dataclass
+class FrameResult:
+    """What one frame produced: the scan's labels and outputs, and the map indices it touched."""
+
+    change: np.ndarray
+    p_change: np.ndarray
+    confidence: np.ndarray
+    map_indices: np.ndarray
+    output: DetectionOutput
+    num_valid: int
+    num_observed: int
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def num_pc(self) -> int:
+        """Number of scan points called positive change."""
+        return int(np.count_nonzero(self.change == Label.POSITIVE))
+
+
+class FrameProcessor:
+    """The loop body without I/O: crop, detect, decide and update for scans with poses."""
+
+    def __init__(
+        self, prior_map: PriorMap, detector: Detector, config: DetectConfig, cell: float = 5.0
+    ) -> None:
+        self.prior_map = prior_map
+        self.detector = detector
+        self.config = config
+        self.index = LocalMapIndex(prior_map.points, cell=cell)
+        self.map_state = LogOddsMap(prior_map.num_points, config.map_update())
+        detector.prepare(prior_map, config)
+
+    def make_frame(self, scan: Scan) -> FrameInput:
+        """The detector's view of one scan: judged points and the local map crop."""
+        if scan.pose is None:
+            raise PoseError(f"scan {scan.index} has no pose")
+        cfg = self.config
+        pts = np.asarray(scan.points, dtype=np.float32)
+        valid = np.asarray(scan.valid, dtype=bool).copy()
+        with np.errstate(invalid="ignore"):
+            rng = np.linalg.norm(np.nan_to_num(pts.astype(np.float64), nan=np.inf), axis=1)
+            valid &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
+        pose = np.asarray(scan.pose, dtype=np.float64)
+        # (R @ P^T)^T + t: numpy's (N,3) @ (3,3) path measured ~20x slower here.
+        points_map = (pose[:3, :3] @ np.nan_to_num(pts.astype(np.float64)).T).T + pose[:3, 3]
+        idx, map_points = self.index.crop_points(pose[:3, 3], cfg.max_range, cfg.crop_z_min, cfg.crop_z_max)
+        fields = {k: v for k, v in scan.fields.items() if k != "label"}  # inference never sees ground truth
+        return FrameInput(
+            index=scan.index,
+            stamp_ns=scan.stamp_ns,
+            frame_id=scan.frame_id,
+            points=pts,
+            valid=valid,
+            pose=pose,
+            points_map=points_map,
+            map_indices=idx,
+            map_points=map_points,
+            fields=fields,
+        )
+
+    def process(self, scan: Scan) -> FrameResult:
+        """Crop, detect, decide and update for one scan."""
+        t0 = time.perf_counter()
+        frame = self.make_frame(scan)
+        t1 = time.perf_counter()
+        out = self.detector.detect(frame).check(frame)
+        t2 = time.perf_counter()
+        change = decide_scan(out.p_change, out.confidence, frame.valid, self.config.tau_scan)
+        p_change = np.where(frame.valid, out.p_change, 0.0).astype(np.float32)
+        confidence = np.where(frame.valid, out.confidence, 0.0).astype(np.float32)
+        t3 = time.perf_counter()
+        observed = self.map_state.update(frame.map_indices, out.p_removed, out.map_confidence)
+        t4 = time.perf_counter()
+        return FrameResult(
+            change=change,
+            p_change=p_change,
+            confidence=confidence,
+            map_indices=frame.map_indices,
+            output=out,
+            num_valid=int(np.count_nonzero(frame.valid)),
+            num_observed=observed,
+            timings={"crop": t1 - t0, "detect": t2 - t1, "decide": t3 - t2, "update": t4 - t3},
+        )
+
+    def map_change(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per prior point: change code (0 kept, 2 removed) and P(removed)."""
+        removed = self.map_state.removed()
+        change = np.where(removed, Label.NEGATIVE, Label.STATIC).astype(np.uint8)
+        return change, self.map_state.posterior()
+
+
+@dataclass
+class RunSummary:
+    """What a detect run did; ``to_dict`` is what run.json holds under ``summary``."""
+
+    run_dir: Path
+    method: str
+    num_scans: int
+    num_points: int
+    num_valid: int
+    num_pc: int
+    num_map_points: int
+    num_map_observed: int
+    num_removed: int
+    skipped_no_pose: int
+    pose_source: str
+    seconds: float
+    stage_seconds: dict[str, float]
+
+    @property
+    def scans_per_second(self) -> float:
+        """End-to-end throughput."""
+        return self.num_scans / self.seconds if self.seconds > 0 else float("nan")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        d = asdict(self)
+        d["run_dir"] = str(self.run_dir)
+        d["scans_per_second"] = self.scans_per_second
+        return d
+
+
+def _versions() -> dict[str, str]:
+    import numpy
+    import rosbags
+    import scipy
+
+    from chamelion_cli import __version__
+
+    return {
+        "chamelion": __version__,
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "rosbags": getattr(rosbags, "__version__", "?"),
+    }
+
+
+def _load_map(map_path: str | os.PathLike[str], map_frame: str) -> PriorMap:
+    from chamelion_cli.io.pcd import read_pcd
+
+    prior = read_pcd(map_path, frame_id=map_frame)
+    finite = np.isfinite(prior.points).all(axis=1)
+    if not finite.all():
+        # NaN map points can never be observed; keep them (outputs keep prior order) but park them far away.
+        prior.points = np.where(finite[:, None], prior.points, np.float32(1e9))
+    if prior.num_points == 0:
+        raise InputError(f"{map_path}: the prior map has no points")
+    return prior
+
+
+def _progress(enabled: bool, total: int | None) -> Any:
+    if not enabled:
+        return contextlib.nullcontext(None)
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn("[bold]detect[/bold]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]:>6.1f} scans/s"),
+        TimeElapsedColumn(),
+        transient=False,
+    )
+
+
+def detect(
+    session_path: str | os.PathLike[str],
+    map_path: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    method: str = DEFAULT_METHOD,
+    *,
+    topic: str | None = None,
+    poses: str | os.PathLike[str] | None = None,
+    pose_topic: str | None = None,
+    map_frame: str = "map",
+    force: bool = False,
+    progress: bool = False,
+    detector_options: dict[str, Any] | None = None,
+    **config: Any,
+) -> RunSummary:
+    """Run change detection over a session against a prior map and write the run directory.
+
+    ``config`` takes the :class:`DetectConfig` fields (max_range, tau_scan, tau_map, prior,
+    clamp_min, clamp_max, publish_every, ...); any other keyword is a detector option (as are the
+    entries of ``detector_options``). Raises typed errors (:mod:`chamelion_cli.errors`) for bad input.
+    """
+    from chamelion_cli.io.runbag import BAG_DIRNAME, RunBagWriter
+    from chamelion_cli.io.session import open_session
+
+    out = Path(out_dir)
+    pipeline_kwargs, extra = DetectConfig.split_kwargs(config)
+    options = {**(detector_options or {}), **extra}
+    cfg = DetectConfig(method=method, options=options, **pipeline_kwargs)
+    detector = get_detector(method, **options)  # unknown method / options fail before any work
+    if out.exists() and not force:
+        raise OutputExistsError(f"{out} exists; pass --force to overwrite it")
+    prior = _load_map(map_path, map_frame)
+    session = open_session(session_path, topic=topic, poses=poses, pose_topic=pose_topic, map_frame=map_frame)
+    pose_source = str(getattr(session, "pose_source", "") or "")
+    if not pose_source:
+        raise PoseError(f"{session_path}: no poses for the scans (give --poses or --pose-topic)")
+
+    t_start = time.perf_counter()
+    processor = FrameProcessor(prior, detector, cfg)
+    t_prepare = time.perf_counter() - t_start
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    stage_total = dict.fromkeys(STAGES, 0.0)
+    totals = {"scans": 0, "points": 0, "valid": 0, "pc": 0, "overlap": 0}
+    try:
+        with (
+            RunBagWriter(tmp / BAG_DIRNAME, map_frame=map_frame) as bag,
+            (tmp / "frames.csv").open("w", newline="") as fcsv,
+            _progress(progress, getattr(session, "num_scans", None)) as bar,
+        ):
+            writer = csv.writer(fcsv)
+            writer.writerow(
+                [
+                    "index",
+                    "stamp_ns",
+                    "num_points",
+                    "num_valid",
+                    "num_pc",
+                    "num_map_local",
+                    "num_map_observed",
+                ]
+                + [f"t_{s}" for s in STAGES]
+            )
+            task = (
+                bar.add_task("detect", total=getattr(session, "num_scans", None), rate=0.0) if bar else None
+            )
+            last_stamp = 0
+            it = iter(session)
+            while True:
+                t0 = time.perf_counter()
+                scan = next(it, None)
+                t_read = time.perf_counter() - t0
+                if scan is None:
+                    break
+                res = processor.process(scan)
+                n_done = totals["scans"]
+                if res.map_indices.size:
+                    totals["overlap"] += 1
+                elif totals["overlap"] == 0 and n_done + 1 >= _OVERLAP_PATIENCE:
+                    raise NoOverlapError(_no_overlap_message(processor, scan, n_done + 1, map_frame))
+                t1 = time.perf_counter()
+                intensity = scan.fields.get("intensity")
+                bag.write_scan(
+                    scan.stamp_ns,
+                    scan.frame_id,
+                    scan.points,
+                    res.change,
+                    res.confidence,
+                    res.p_change,
+                    intensity,
+                )
+                bag.write_pose(scan.stamp_ns, scan.frame_id, scan.pose)
+                last_stamp = scan.stamp_ns
+                if cfg.publish_every and (n_done + 1) % cfg.publish_every == 0:
+                    ch, pr = processor.map_change()
+                    bag.write_map(scan.stamp_ns, prior.points, ch, pr)
+                t_write = time.perf_counter() - t1
+                timings = {"read": t_read, **res.timings, "write": t_write}
+                for s in STAGES:
+                    stage_total[s] += timings[s]
+                writer.writerow(
+                    [
+                        scan.index,
+                        scan.stamp_ns,
+                        scan.num_points,
+                        res.num_valid,
+                        res.num_pc,
+                        int(res.map_indices.size),
+                        res.num_observed,
+                    ]
+                    + [f"{timings[s]:.6f}" for s in STAGES]
+                )
+                totals["scans"] += 1
+                totals["points"] += scan.num_points
+                totals["valid"] += res.num_valid
+                totals["pc"] += res.num_pc
+                if bar is not None:
+                    elapsed = time.perf_counter() - t_start
+                    bar.update(task, advance=1, rate=totals["scans"] / max(elapsed, 1e-9))
+            if totals["scans"] == 0:
+                raise InputError(f"{session_path}: no scans with poses to process")
+            if totals["overlap"] == 0:
+                raise NoOverlapError(_no_overlap_message(processor, None, totals["scans"], map_frame))
+            t1 = time.perf_counter()
+            change, p_removed = processor.map_change()
+            bag.write_map(last_stamp, prior.points, change, p_removed)
+            seconds = time.perf_counter() - t_start
+            skipped = int(getattr(session, "skipped_no_pose", 0) or 0)
+            summary = RunSummary(
+                run_dir=out,
+                method=method,
+                num_scans=totals["scans"],
+                num_points=totals["points"],
+                num_valid=totals["valid"],
+                num_pc=totals["pc"],
+                num_map_points=prior.num_points,
+                num_map_observed=int(np.count_nonzero(processor.map_state.observed())),
+                num_removed=int(np.count_nonzero(change == Label.NEGATIVE)),
+                skipped_no_pose=skipped,
+                pose_source=pose_source,
+                seconds=seconds,
+                stage_seconds={"prepare": t_prepare, **stage_total},
+            )
+            run_info = {
+                "method": method,
+                "config": cfg.to_dict(),
+                "inputs": {
+                    "session": str(Path(session_path).resolve()),
+                    "map": str(Path(map_path).resolve()),
+                    "topic": topic,
+                    "poses": str(poses) if poses else None,
+                    "pose_topic": pose_topic,
+                    "map_frame": map_frame,
+                },
+                "pose_source": pose_source,
+                "skipped_no_pose": skipped,
+                "versions": _versions(),
+                "summary": summary.to_dict(),
+            }
+            bag.set_config(run_info["config"] | {"inputs": run_info["inputs"], "pose_source": pose_source})
+            _write_map_files(tmp, prior, change, p_removed)
+            stage_total["write"] += time.perf_counter() - t1
+            summary.stage_seconds["write"] = stage_total["write"]
+            summary.seconds = time.perf_counter() - t_start
+            run_info["summary"] = summary.to_dict()
+            (tmp / "run.json").write_text(json.dumps(run_info, indent=2, default=str) + "\n")
+        _publish(tmp, out, force)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return summary
+
+
+def _no_overlap_message(processor: FrameProcessor, scan: Scan | None, frames: int, map_frame: str) -> str:
+    idx = processor.index
+    where = ""
+    if scan is not None and scan.pose is not None:
+        p = scan.pose[:3, 3]
+        where = f" (sensor at {p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f})"
+    lo, hi = idx.bounds_min, idx.bounds_max
+    return (
+        f"no overlap: the first {frames} scans{where} see no prior-map point within max_range; the map "
+        f"spans x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} in frame '{map_frame}' — is it the "
+        "right map, in the same frame as the poses?"
+    )
+
+
+def _write_map_files(run: Path, prior: PriorMap, change: np.ndarray, p_removed: np.ndarray) -> None:
+    from chamelion_cli.io.pcd import write_pcd
+
+    keep = change != Label.NEGATIVE
+    kept_fields = {k: v[keep] for k, v in prior.fields.items() if k != "label"}
+    write_pcd(run / "map_updated.pcd", prior.points[keep], kept_fields)
+    write_pcd(run / "map_labels.pcd", prior.points, {"change": change, "p_removed": p_removed})
+
+
+def _publish(tmp: Path, out: Path, force: bool) -> None:
+    """Move the finished run into place; with ``force`` an existing run is replaced."""
+    if out.exists():
+        if not force:
+            raise OutputExistsError(f"{out} exists; pass --force to overwrite it")
+        trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        os.replace(out, trash / out.name)
+        os.replace(tmp, out)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, out)

@@ -1,0 +1,128 @@
+"""Each classical detector on a tiny ray-cast world with a known answer.
+
+The world (see conftest): ground, a back wall, a shield wall hiding an OCCLUDED box, a REMOVED box
+(in the map only) and an ADDED box (in the scans only). The sensor drives past for three scans.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from chamelion_cli.detect.config import DetectConfig
+from chamelion_cli.detect.detectors.base import (
+    DEFAULT_METHOD,
+    DetectionOutput,
+    UnknownMethodError,
+    available_methods,
+    get_detector,
+    register_detector,
+)
+from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan
+from chamelion_cli.errors import InputError
+from chamelion_cli.types import Label, Scan
+
+METHODS = ["occupancy", "visibility"]
+
+
+@pytest.fixture(scope="module", params=METHODS)
+def processed(request, scene):
+    method = request.param
+    proc = FrameProcessor(scene.prior, get_detector(method), DetectConfig(method=method))
+    results = [proc.process(s) for s in scene.scans]
+    return method, proc, results
+
+
+def test_added_box_is_positive_change(processed, scene):
+    method, _, results = processed
+    for res, role in zip(results, scene.scan_role, strict=True):
+        added = role == "added"
+        assert added.sum() > 100  # the box is in view
+        recall = np.mean(res.change[added] == Label.POSITIVE)
+        # the lowest part of the box sits within a voxel / static distance of the map's ground
+        assert recall > (0.4 if method == "occupancy" else 0.6), recall
+
+
+def test_static_scene_is_not_change(processed, scene):
+    _, _, results = processed
+    for res, role in zip(results, scene.scan_role, strict=True):
+        static = (role == "ground") | (role == "wall")
+        assert np.mean(res.change[static] == Label.POSITIVE) < 0.005
+
+
+def test_removed_box_is_removed_and_static_map_kept(processed, scene):
+    _, proc, _ = processed
+    removed = proc.map_state.removed()
+    assert removed[scene.role == "removed"].mean() > 0.5
+    for role in ("ground", "wall"):
+        assert removed[scene.role == role].mean() < 0.001, role
+
+
+def test_occluded_box_is_not_called_removed(processed, scene):
+    _, proc, results = processed
+    occ = scene.role == "occluded"
+    assert not proc.map_state.removed()[occ].any()
+    # and it was never "seen through": no frame gave it confident gone-evidence
+    for res in results:
+        local = np.isin(res.map_indices, np.flatnonzero(occ))
+        out = res.output
+        assert not np.any((out.p_removed[local] > 0.5) & (out.map_confidence[local] > 0.5))
+
+
+def test_never_observed_points_keep_the_prior(processed, scene):
+    _, proc, _ = processed
+    unobserved = ~proc.map_state.observed()
+    assert unobserved.sum() > 1000  # ground far away / behind walls
+    assert np.allclose(proc.map_state.posterior()[unobserved], proc.map_state.config.prior, atol=1e-6)
+    assert not proc.map_state.removed()[unobserved].any()
+
+
+def test_invalid_and_out_of_range_points_are_unknown(scene):
+    scan = scene.scans[0]
+    pts = scan.points.copy()
+    pts[:5] = np.nan
+    far = np.array([[80.0, 0.0, 0.0]], dtype=np.float32)
+    pts = np.concatenate([pts, far])
+    s = Scan(0, scan.stamp_ns, scan.frame_id, pts, pose=scan.pose)
+    for method in METHODS:
+        proc = FrameProcessor(scene.prior, get_detector(method), DetectConfig(method=method, max_range=40.0))
+        res = proc.process(s)
+        assert (res.change[:5] == Label.UNKNOWN).all()
+        assert res.change[-1] == Label.UNKNOWN
+        assert res.change.shape == (len(pts),)
+        assert set(np.unique(res.change[5:-1]).tolist()) <= {0, 1}
+
+
+def test_decide_scan_rule():
+    p = np.array([0.9, 0.9, 0.4, 0.51, 0.5, 0.9])
+    c = np.array([0.1, 0.6, 0.0, 0.49, 0.0, 0.0])
+    valid = np.array([True, True, True, True, True, False])
+    assert decide_scan(p, c, valid, tau_scan=0.5).tolist() == [1, 0, 0, 1, 0, 255]
+
+
+def test_registry_and_protocol():
+    assert set(METHODS) <= set(available_methods())
+    assert DEFAULT_METHOD in available_methods()
+    with pytest.raises(UnknownMethodError, match="unknown detection method 'nope'"):
+        get_detector("nope")
+    with pytest.raises(InputError, match="unknown option"):
+        get_detector("visibility", not_an_option=1)
+    assert get_detector("occupancy", voxel="0.2").options.voxel == pytest.approx(0.2)
+
+    @register_detector
+    class Constant:
+        name = "test-constant"
+
+        def prepare(self, prior_map, config):
+            self.n_map = prior_map.num_points
+
+        def detect(self, frame):
+            return DetectionOutput(
+                np.ones(frame.num_points),
+                np.zeros(frame.num_points),
+                np.ones(frame.num_map_points),
+                np.ones(frame.num_map_points),
+            )
+
+    assert "test-constant" in available_methods()
+    assert isinstance(get_detector("test-constant"), Constant)
