@@ -2,14 +2,180 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
-from chamelion_cli.commands._common import PANEL_DETECT, not_implemented
+from chamelion_cli.commands._common import PANEL_DETECT
+
+HELP = """Localize a session in the prior map and write its poses (TUM).
+
+Odometry comes from the session's own poses (their increments; their frame may differ from the
+map's) or, when it has none or with [bold]--ignore-poses[/bold], from KISS-ICP. The first scans are placed in
+the map from [bold]--initial-pose[/bold], else from the session's first pose, else by global registration
+(FPFH + RANSAC); then every scan is refined against the map by robust point-to-plane ICP, falling
+back to odometry when the fit is poor. A per-scan report (fitness, RMSE, correction, fallback)
+is written beside the poses.
+
+[bold]Examples[/bold]
+
+  chamelion align demo/session_b --map demo/prior_map.pcd -o demo/poses_b_aligned.tum
+  chamelion align my.bag --map prior.pcd -o aligned.tum --initial-pose 12.5,-3,0.2,90
+"""
 
 
 def register(app: typer.Typer) -> None:
     """Add the command to the app."""
 
-    @app.command("align", rich_help_panel=PANEL_DETECT, help="Localize a session in the prior map and write its poses (TUM).")
-    def _cmd() -> None:
-        not_implemented("align", 8)
+    @app.command("align", rich_help_panel=PANEL_DETECT, help=HELP)
+    def _cmd(
+        session: Path = typer.Argument(..., help="Session: bag, bag directory, MCAP or scan folder."),
+        map_path: Path = typer.Option(..., "--map", "-m", help="Prior map (PCD) in the map frame."),
+        output: Path = typer.Option(..., "--output", "-o", help="Aligned poses, TUM file."),
+        topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic (auto when only one)."),
+        poses: Path | None = typer.Option(None, "--poses", help="Pose file (TUM/KITTI) of the session."),
+        pose_topic: str | None = typer.Option(None, "--pose-topic", help="Odometry / pose topic."),
+        ignore_poses: bool = typer.Option(
+            False, "--ignore-poses", help="Ignore the session's poses: odometry + global alignment."
+        ),
+        initial_pose: str | None = typer.Option(
+            None,
+            "--initial-pose",
+            help="First scan's pose in the map: x,y,z,yaw (degrees) or x,y,z,roll,pitch,yaw.",
+        ),
+        odometry: str = typer.Option("auto", "--odometry", help="auto, session, kiss-icp or open3d-gicp."),
+        report: Path | None = typer.Option(
+            None, "--report", help="Per-scan CSV report (default: OUTPUT with .csv suffix)."
+        ),
+        max_scans: int | None = typer.Option(None, "--max-scans", help="Align only the first N scans."),
+        force: bool = typer.Option(False, "--force", "-f", help="Overwrite existing outputs."),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary."),
+    ) -> None:
+        run_align(
+            session=session,
+            map_path=map_path,
+            output=output,
+            topic=topic,
+            poses=poses,
+            pose_topic=pose_topic,
+            ignore_poses=ignore_poses,
+            initial_pose=initial_pose,
+            odometry=odometry,
+            report=report,
+            max_scans=max_scans,
+            force=force,
+            quiet=quiet,
+        )
+
+
+def run_align(
+    session: Path,
+    map_path: Path,
+    output: Path,
+    topic: str | None = None,
+    poses: Path | None = None,
+    pose_topic: str | None = None,
+    ignore_poses: bool = False,
+    initial_pose: str | None = None,
+    odometry: str = "auto",
+    report: Path | None = None,
+    max_scans: int | None = None,
+    force: bool = False,
+    quiet: bool = False,
+) -> None:
+    """Body of ``chamelion align`` (heavy imports stay here so ``--help`` is instant)."""
+    import itertools
+
+    import numpy as np
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from chamelion_cli.align import AlignConfig, MapIndex, align_session, parse_initial_pose
+    from chamelion_cli.align.output import write_report, write_tum
+    from chamelion_cli.errors import InputError, OutputExistsError
+    from chamelion_cli.io.pcd import read_pcd
+    from chamelion_cli.io.session import open_session
+
+    console = Console(stderr=True, quiet=quiet)
+    report = report if report is not None else output.with_suffix(".csv")
+    for path in (output, report):
+        if path.exists() and not force:
+            raise OutputExistsError(f"{path} exists; pass --force to overwrite it")
+    if odometry not in ("auto", "session", "kiss-icp", "open3d-gicp"):
+        raise InputError(f"unknown --odometry {odometry!r}: use auto, session, kiss-icp or open3d-gicp")
+    if ignore_poses and odometry == "session":
+        raise InputError("--odometry session needs the session's poses; drop --ignore-poses")
+    seed = parse_initial_pose(initial_pose) if initial_pose is not None else None
+    if not map_path.exists():
+        raise InputError(f"prior map not found: {map_path}")
+    prior = read_pcd(map_path)
+    config = AlignConfig(odometry=odometry)
+    with console.status("indexing the prior map"):
+        index = MapIndex(prior.points, voxel=config.map_voxel)
+    sess = open_session(session, topic=topic, poses=poses, pose_topic=pose_topic)
+    if ignore_poses:
+        scans = (_without_pose(s) for s in sess)
+    else:
+        scans = iter(sess)
+    if max_scans is not None:
+        scans = itertools.islice(scans, max_scans)
+    total = getattr(sess, "num_messages", None)
+    if max_scans is not None and total:
+        total = min(total, max_scans)
+
+    progress = Progress(
+        TextColumn("aligning"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} scans"),
+        TextColumn("{task.fields[rate]}"),
+        TextColumn("fallbacks {task.fields[fallbacks]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+    )
+    state = {"n": 0, "fallbacks": 0, "t": 0.0}
+
+    with progress:
+        task = progress.add_task("align", total=total, rate="", fallbacks=0)
+
+        def on_scan(row) -> None:
+            state["n"] += 1
+            state["fallbacks"] += int(row.fallback)
+            state["t"] += row.seconds
+            rate = f"{state['n'] / state['t']:.1f} scans/s" if state["t"] > 0 else ""
+            progress.update(task, advance=1, rate=rate, fallbacks=state["fallbacks"])
+
+        result = align_session(scans, index, initial_pose=seed, config=config, on_scan=on_scan)
+
+    write_tum(output, result.stamps_ns, result.poses)
+    write_report(report, result)
+
+    table = Table(title="chamelion align", show_header=False)
+    table.add_row("scans aligned", str(len(result)))
+    table.add_row("odometry", result.odometry)
+    init = result.initial
+    table.add_row(
+        "initial alignment", f"{init.method} (structure fitness {init.fitness:.0%}, {init.seconds:.1f} s)"
+    )
+    table.add_row(
+        "fallbacks to odometry", f"{result.fallbacks} ({result.fallbacks / max(len(result), 1):.0%})"
+    )
+    table.add_row("median fitness", f"{np.median(result.fitness):.3f}")
+    table.add_row(
+        "correction median / max",
+        f"{np.median(result.corrections[:, 0]):.3f} / {result.corrections[:, 0].max():.3f} m, "
+        f"{np.median(result.corrections[:, 1]):.2f} / {result.corrections[:, 1].max():.2f} deg",
+    )
+    table.add_row("speed", f"{len(result) / max(result.seconds, 1e-9):.1f} scans/s")
+    skipped = getattr(sess, "skipped_no_pose", 0)
+    if skipped:
+        table.add_row("skipped (no pose)", str(skipped))
+    table.add_row("poses", str(output))
+    table.add_row("report", str(report))
+    console.print(table)
+
+
+def _without_pose(scan):
+    scan.pose = None
+    return scan
