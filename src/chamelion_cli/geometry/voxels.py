@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["VoxelGrid", "pack_keys", "unpack_keys", "voxel_coords", "voxelize"]
+__all__ = ["VoxelGrid", "VoxelIndex", "pack_keys", "unpack_keys", "voxel_coords", "voxelize"]
 
 # 21 bits per axis: +-1,048,575 voxels, i.e. +-104 km at 0.1 m. Packed keys sort like (x, y, z).
 _BITS = 21
@@ -74,3 +74,72 @@ def voxelize(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """Centroid per occupied voxel and the point count per voxel (one point per voxel)."""
     grid = VoxelGrid(points, voxel)
     return grid.centroids(points), grid.counts
+
+
+class VoxelIndex:
+    """A growable map from packed voxel keys to dense ids ``0..n-1``, assigned in first-seen order.
+
+    For streaming accumulation: per-voxel data lives in append-only arrays indexed by id, and only
+    this index is sorted. New keys go to a small sorted "delta" index that is merged into the main
+    one when it grows past a fraction of it, so a scan costs O(n log V) plus amortised O(n) moves
+    instead of re-sorting the whole map every scan.
+    """
+
+    def __init__(self) -> None:
+        self._keys = np.zeros(0, np.int64)  # main index: sorted keys and their ids
+        self._ids = np.zeros(0, np.int64)
+        self._dkeys = np.zeros(0, np.int64)  # delta index: sorted, disjoint from the main one
+        self._dids = np.zeros(0, np.int64)
+        self.size = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    @staticmethod
+    def _find(keys: np.ndarray, ids: np.ndarray, query: np.ndarray) -> np.ndarray:
+        if len(keys) == 0:
+            return np.full(len(query), -1, np.int64)
+        pos = np.minimum(np.searchsorted(keys, query), len(keys) - 1)
+        return np.where(keys[pos] == query, ids[pos], -1)
+
+    def lookup(self, keys: np.ndarray) -> np.ndarray:
+        """Id of each key, -1 where the key was never inserted."""
+        q = np.asarray(keys, dtype=np.int64)
+        out = self._find(self._keys, self._ids, q)
+        miss = out < 0
+        if miss.any() and len(self._dkeys):
+            out[miss] = self._find(self._dkeys, self._dids, q[miss])
+        return out
+
+    def insert(self, keys: np.ndarray) -> np.ndarray:
+        """Id of each key (duplicates allowed), giving fresh ids to keys not seen before."""
+        q = np.asarray(keys, dtype=np.int64)
+        uniq, inverse = np.unique(q, return_inverse=True)
+        ids = self.lookup(uniq)
+        new = ids < 0
+        n_new = int(new.sum())
+        if n_new:
+            fresh = np.arange(self.size, self.size + n_new, dtype=np.int64)
+            ids[new] = fresh
+            self.size += n_new
+            new_keys = uniq[new]  # sorted, since uniq is
+            pos = np.searchsorted(self._dkeys, new_keys)
+            self._dkeys = np.insert(self._dkeys, pos, new_keys)
+            self._dids = np.insert(self._dids, pos, fresh)
+            if len(self._dkeys) > max(65536, len(self._keys) // 8):
+                self._merge()
+        return ids[inverse.reshape(-1)]
+
+    def _merge(self) -> None:
+        pos = np.searchsorted(self._keys, self._dkeys)
+        self._keys = np.insert(self._keys, pos, self._dkeys)
+        self._ids = np.insert(self._ids, pos, self._dids)
+        self._dkeys = np.zeros(0, np.int64)
+        self._dids = np.zeros(0, np.int64)
+
+    def keys_by_id(self) -> np.ndarray:
+        """The key of every id, (size,) int64."""
+        out = np.empty(self.size, np.int64)
+        out[self._ids] = self._keys
+        out[self._dids] = self._dkeys
+        return out

@@ -1,0 +1,267 @@
+"""``build_map``: a clean static prior map from one session (streaming), with high-dynamic removal.
+
+Each scan is transformed to the map frame with its pose, cropped by range and height around the
+sensor, handed to the chosen high-dynamic removal method, and reduced into a voxel hash (one
+centroid per voxel). Memory holds the voxel hash and the method's small state, never the scans.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chamelion_cli.errors import InputError, OutputExistsError, PoseError
+from chamelion_cli.mapping.accumulator import UNLABELLED, VoxelAccumulator
+from chamelion_cli.mapping.removal import MapFrame, make_removal
+from chamelion_cli.types import Scan
+
+__all__ = ["BuildMapSummary", "CropOptions", "build_map", "frame_from_scan"]
+
+
+@dataclass
+class CropOptions:
+    """Which points of a scan are mapped: range from the sensor and height relative to it (m)."""
+
+    min_range: float = 0.0
+    max_range: float | None = None
+    min_height: float | None = None  # map-frame z minus sensor z
+    max_height: float | None = None
+
+
+@dataclass
+class BuildMapSummary:
+    """What a build did."""
+
+    output: str
+    objects_dir: str | None
+    hd_removal: str
+    voxel: float
+    scans: int = 0
+    points_in: int = 0  # valid points read
+    points_mapped: int = 0  # after cropping, handed to the removal method
+    points_removed: int = 0  # dropped as high-dynamic
+    voxels: int = 0  # points in the output map
+    dynamic_tracks: int = 0
+    static_tracks: int = 0
+    objects: int = 0
+    labels_carried: bool = False
+    seconds: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def scans_per_second(self) -> float:
+        """Throughput over the whole build (reading included)."""
+        return self.scans / self.seconds if self.seconds > 0 else float("nan")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (for JSON)."""
+        d = asdict(self)
+        d["scans_per_second"] = self.scans_per_second
+        return d
+
+    def rows(self) -> list[tuple[str, str]]:
+        """(name, value) rows for a summary table."""
+        rows = [
+            ("output", self.output),
+            (
+                "high-dynamic removal",
+                self.hd_removal + (f" (ground: {self.extra['ground']})" if "ground" in self.extra else ""),
+            ),
+            ("voxel", f"{self.voxel:g} m"),
+            ("scans used", f"{self.scans:,}"),
+            ("points in", f"{self.points_in:,}"),
+            ("points mapped (after crop)", f"{self.points_mapped:,}"),
+            ("points removed (high-dynamic)", f"{self.points_removed:,}"),
+            ("map voxels (points out)", f"{self.voxels:,}"),
+        ]
+        if self.hd_removal == "tracking":
+            rows.append(("tracks dynamic / static", f"{self.dynamic_tracks:,} / {self.static_tracks:,}"))
+        if self.objects_dir is not None:
+            rows.append(("objects in database", f"{self.objects:,} -> {self.objects_dir}"))
+        if self.labels_carried:
+            rows.append(("label field", "carried (majority per voxel)"))
+        rows.append(("time", f"{self.seconds:.2f} s ({self.scans_per_second:.1f} scans/s)"))
+        return rows
+
+
+def frame_from_scan(scan: Scan, crop: CropOptions, carry_labels: bool = False) -> MapFrame:
+    """The valid, cropped points of a posed scan in both frames."""
+    if scan.pose is None:
+        raise PoseError(
+            f"scan {scan.index} (stamp {scan.stamp_ns}) has no pose; build-map needs one per scan"
+        )
+    pose = np.asarray(scan.pose, np.float64)
+    valid = np.asarray(scan.valid, bool) if scan.valid is not None else np.ones(scan.num_points, bool)
+    sensor = np.asarray(scan.points, np.float32)[valid]
+    world = sensor.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    keep = np.ones(len(sensor), bool)
+    if crop.min_range > 0 or crop.max_range is not None:
+        r = np.linalg.norm(sensor.astype(np.float64), axis=1)
+        keep &= r >= crop.min_range
+        if crop.max_range is not None:
+            keep &= r <= crop.max_range
+    if crop.min_height is not None or crop.max_height is not None:
+        h = world[:, 2] - pose[2, 3]
+        if crop.min_height is not None:
+            keep &= h >= crop.min_height
+        if crop.max_height is not None:
+            keep &= h <= crop.max_height
+    labels = None
+    if carry_labels:
+        lab = scan.fields.get("label")
+        if lab is None:
+            raise InputError(f"--carry-labels: scan {scan.index} has no 'label' field")
+        labels = np.asarray(lab).reshape(len(valid), -1)[:, 0][valid][keep].astype(np.int64)
+    intensity = scan.fields.get("intensity")
+    if intensity is not None:
+        intensity = np.asarray(intensity, np.float32).reshape(len(valid), -1)[:, 0][valid][keep]
+    return MapFrame(scan.index, int(scan.stamp_ns), pose, sensor[keep], world[keep], labels, intensity)
+
+
+def _check_outputs(output: Path, objects_dir: Path | None, force: bool) -> None:
+    if output.exists() and not force:
+        raise OutputExistsError(f"{output} exists (use --force to overwrite)")
+    if output.is_dir():
+        raise InputError(f"output {output} is a directory")
+    if not output.parent.exists():
+        raise InputError(f"output folder {output.parent} does not exist")
+    if objects_dir is not None:
+        if objects_dir.exists() and not objects_dir.is_dir():
+            raise InputError(f"objects directory {objects_dir} exists and is not a directory")
+        if objects_dir.is_dir():
+            if not os.access(objects_dir, os.R_OK | os.W_OK | os.X_OK):
+                raise InputError(f"objects directory {objects_dir} is not readable and writable")
+            if any(objects_dir.iterdir()) and not force:
+                raise OutputExistsError(
+                    f"objects directory {objects_dir} exists and is not empty (use --force)"
+                )
+        parent = objects_dir.parent
+        while not parent.exists():
+            parent = parent.parent
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise InputError(f"cannot create objects directory {objects_dir}: {parent} is not writable")
+
+
+def build_map(
+    session: str | os.PathLike | Iterable[Scan],
+    output: str | os.PathLike,
+    voxel: float = 0.1,
+    hd_removal: str = "tracking",
+    objects_dir: str | os.PathLike | None = None,
+    *,
+    crop: CropOptions | None = None,
+    carry_labels: bool = False,
+    topic: str | None = None,
+    poses: str | os.PathLike | None = None,
+    pose_topic: str | None = None,
+    map_frame: str = "map",
+    force: bool = False,
+    removal_options: dict[str, Any] | None = None,
+    object_min_points: int = 1000,
+    object_max_side: float = 2.0,
+    compressed: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> BuildMapSummary:
+    """Build ``output`` (binary PCD: x y z, ``observations``, and ``label`` with ``carry_labels``).
+
+    ``session`` is a session path (read with :func:`chamelion_cli.io.session.open_session`, poses
+    required) or any iterable of posed :class:`Scan`. ``hd_removal`` names a registered method
+    (``tracking``, ``dufomap``, ``none``); ``removal_options`` go to its constructor. With
+    ``objects_dir`` the static tracked objects are written there (``docs/object-db.md``); that needs
+    ``tracking``. ``progress`` is called with the number of scans done.
+    """
+    t0 = time.perf_counter()
+    if not voxel > 0:
+        raise InputError(f"voxel size must be positive, got {voxel}")
+    output = Path(output)
+    objects_path = None if objects_dir is None else Path(objects_dir)
+    _check_outputs(output, objects_path, force)
+    crop = crop or CropOptions()
+
+    if isinstance(session, (str, os.PathLike)):
+        from chamelion_cli.io.session import open_session
+
+        scans: Iterable[Scan] = open_session(
+            session, topic=topic, poses=poses, pose_topic=pose_topic, map_frame=map_frame, require_poses=True
+        )
+        source = str(session)
+    else:
+        scans = session
+        source = "<scans>"
+
+    acc = VoxelAccumulator(voxel)
+    options = dict(removal_options or {})
+    if objects_path is not None:
+        from chamelion_cli.mapping.removal import REMOVAL_METHODS, _load_builtin
+
+        _load_builtin()
+        cls = REMOVAL_METHODS.get(hd_removal)
+        if cls is None or not cls.makes_objects:
+            raise InputError(f"--objects needs a method that tracks objects (tracking), not {hd_removal!r}")
+        options.setdefault("collect_objects", True)
+        options.setdefault("object_min_points", object_min_points)
+        options.setdefault("object_max_side", object_max_side)
+    try:
+        method = make_removal(hd_removal, acc, **options)
+    except (ValueError, TypeError) as exc:
+        raise InputError(str(exc)) from None
+
+    summary = BuildMapSummary(
+        str(output), None if objects_path is None else str(objects_path), hd_removal, voxel
+    )
+    for scan in scans:
+        frame = frame_from_scan(scan, crop, carry_labels)
+        summary.scans += 1
+        summary.points_in += int(np.count_nonzero(scan.valid)) if scan.valid is not None else scan.num_points
+        summary.points_mapped += len(frame.points_map)
+        method.add(frame)
+        if progress is not None:
+            progress(summary.scans)
+    if summary.scans == 0:
+        raise InputError(f"session {source} has no scans")
+    if summary.points_mapped == 0:
+        raise InputError(
+            f"session {source}: no points left to map after cropping ({summary.points_in:,} read)"
+        )
+    method.finish()
+
+    ids = acc.alive_ids()
+    points = acc.centroids_f32(ids)
+    fields: dict[str, np.ndarray] = {"observations": acc.observations(ids).astype(np.uint32)}
+    if carry_labels:
+        lab = acc.majority_labels(ids)
+        lab = np.where(lab == UNLABELLED, 255, lab)
+        fits = lab.size == 0 or (lab.min() >= 0 and lab.max() <= 255)
+        fields["label"] = lab.astype(np.uint8 if fits else np.int32)
+        summary.labels_carried = True
+    from chamelion_cli.io.pcd import write_pcd
+
+    objects = method.objects()
+    if objects_path is not None:
+        from chamelion_cli.mapping.objects import write_object_db
+
+        meta = {
+            "voxel": voxel,
+            "frame_id": map_frame,
+            "session": source,
+            "min_points": object_min_points,
+            "max_side": object_max_side,
+        }
+        write_object_db(objects_path, objects, meta=meta, force=force)
+        summary.objects = len(objects)
+    write_pcd(output, points, fields, compressed=compressed)
+
+    st = method.stats
+    summary.points_removed = st.points_removed
+    summary.dynamic_tracks = st.dynamic_tracks
+    summary.static_tracks = st.static_tracks
+    summary.voxels = len(ids)
+    summary.extra = dict(st.extra)
+    summary.seconds = time.perf_counter() - t0
+    return summary

@@ -1,0 +1,251 @@
+"""``tracking``: the paper's Sec. III-A high-dynamic removal by multi-object tracking.
+
+Per scan: ground segmentation (sensor frame), clustering of the non-ground points (map frame),
+tracking of the clusters. Ground points, unclustered points and clusters too large to be a
+movable object go straight into the map. A tracked cluster's points are held in its track's
+buffer until the track ends: a dynamic track's points are dropped, a static track's are added
+to the map (and, when it fits, the track becomes an object of the object database). This is how a
+voxel stays removable after the fact without keeping every scan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from chamelion_cli.geometry.cluster import Cluster, cluster_points, describe_clusters
+from chamelion_cli.geometry.ground import GroundGrid, make_ground_segmenter
+from chamelion_cli.geometry.tracking import MultiObjectTracker, Track, TrackerConfig
+from chamelion_cli.mapping.accumulator import VoxelAccumulator
+from chamelion_cli.mapping.objects import ObjectRecord, ObjectSnapshot
+from chamelion_cli.mapping.removal import HighDynamicRemoval, MapFrame, register_removal
+
+__all__ = ["TrackingRemoval"]
+
+
+@dataclass
+class _Part:
+    """A track's points from one scan (map frame)."""
+
+    scan: int
+    stamp_ns: int
+    points: np.ndarray  # (n, 3) float64, exactly as they would have been accumulated
+    labels: np.ndarray | None
+    intensity: np.ndarray | None
+    pose: np.ndarray
+
+
+@dataclass
+class _Pending:
+    parts: list[_Part] = field(default_factory=list)  # not yet in the map
+    snapshots: list[_Part] = field(default_factory=list)  # kept for the object database
+    snapshot_stride: int = 1
+    seen_parts: int = 0
+    points_seen: int = 0
+    points_dropped: int = 0
+    lo: np.ndarray | None = None  # box of everything seen
+    hi: np.ndarray | None = None
+    too_big: bool = False
+
+
+@register_removal
+class TrackingRemoval(HighDynamicRemoval):
+    """Ground segmentation + clustering + Kalman/Hungarian tracking; moving tracks leave the map."""
+
+    name = "tracking"
+    makes_objects = True
+
+    def __init__(
+        self,
+        accumulator: VoxelAccumulator,
+        ground: str = "patchwork",
+        cluster_cell: tuple[float, float, float] = (0.3, 0.3, 0.5),
+        min_cluster_points: int = 2,
+        max_track_side: float = 8.0,
+        tracker: TrackerConfig | dict | None = None,
+        max_buffer_scans: int = 300,
+        ground_cell: float = 1.0,
+        refine_height: float = 0.2,
+        ground_tolerance: float = 0.03,
+        attach_margin: float = 0.15,
+        attach_below: float = 0.3,
+        collect_objects: bool = False,
+        object_min_points: int = 1000,
+        object_max_side: float = 2.0,
+        object_min_snapshots: int = 3,
+        max_snapshots: int = 200,
+        **options: Any,
+    ) -> None:
+        super().__init__(accumulator, **options)
+        self.ground_name = ground
+        self.ground = make_ground_segmenter(ground)
+        self.cluster_cell = cluster_cell
+        self.min_cluster_points = int(min_cluster_points)
+        self.max_track_side = float(max_track_side)
+        cfg = TrackerConfig(**tracker) if isinstance(tracker, dict) else tracker
+        self.tracker = MultiObjectTracker(cfg)
+        self.max_buffer_scans = int(max_buffer_scans)
+        self.ground_cell = float(ground_cell)
+        self.refine_height = float(refine_height)
+        self.ground_tolerance = float(ground_tolerance)
+        self.attach_margin = float(attach_margin)
+        self.attach_below = float(attach_below)
+        self.collect_objects = bool(collect_objects)
+        self.object_min_points = int(object_min_points)
+        self.object_max_side = float(object_max_side)
+        self.object_min_snapshots = int(object_min_snapshots)
+        self.max_snapshots = int(max_snapshots)
+        self._pending: dict[int, _Pending] = {}
+        self._objects: list[ObjectRecord] = []
+        self.dynamic_track_ids: list[int] = []
+
+    # -- per scan -------------------------------------------------------------------------------
+    def add(self, frame: MapFrame) -> None:
+        n = len(frame.points_map)
+        if n == 0:
+            self._end(self.tracker.step([], frame.stamp_ns * 1e-9, frame.index)[1])
+            return
+        pts = frame.points_map
+        seg = self.ground(frame.points_sensor)
+        # Segmenters leave some ground out (and take the bottoms of objects in): points close
+        # to the local ground height count as ground for clustering, so that ground left over
+        # cannot join objects into one cluster ...
+        h = GroundGrid(pts[seg], self.ground_cell).height(pts)
+        ground = seg | (h < self.refine_height)
+        ng = np.flatnonzero(~ground)
+        labels = cluster_points(pts[ng], self.cluster_cell, self.min_cluster_points)
+        clusters = describe_clusters(pts[ng], labels)
+        # ... and the low points inside a cluster's box (feet, wheels) go with the cluster, so
+        # they leave the map with it. Points right on the ground always stay.
+        attachable = np.flatnonzero(ground & (h > self.ground_tolerance) & np.isfinite(h))
+        att_order = attachable[np.argsort(pts[attachable, 0])]
+        att_x = pts[att_order, 0]
+        owner = np.full(n, -1, np.int64)
+        owner[ng[labels >= 0]] = -2  # clustered: decided below
+        dets: list[Cluster] = []
+        det_idx: list[np.ndarray] = []
+        for c in clusters:
+            idx = ng[c.indices]
+            if float(c.size[:2].max()) > self.max_track_side:
+                owner[idx] = -1  # a building or a wall: static whatever its centroid does
+                continue
+            m = self.attach_margin
+            lo = c.lo - np.array([m, m, self.attach_below])
+            hi = c.hi + np.array([m, m, 0.0])
+            a, b = np.searchsorted(att_x, [lo[0], hi[0]])
+            cand = att_order[a:b]
+            cand = cand[(owner[cand] == -1) & (pts[cand] >= lo).all(axis=1) & (pts[cand] <= hi).all(axis=1)]
+            if len(cand):
+                idx = np.concatenate([idx, cand])
+            owner[idx] = len(dets)
+            dets.append(c)
+            det_idx.append(idx)
+        d = np.flatnonzero(owner == -1)
+        self.acc.add(pts[d], None if frame.labels is None else frame.labels[d], scan=frame.index)
+        track_ids, ended = self.tracker.step(dets, frame.stamp_ns * 1e-9, frame.index)
+        for tid, idx in zip(track_ids.tolist(), det_idx, strict=True):
+            self._hold(self.tracker.tracks[tid], frame.subset(idx))
+        self._end(ended)
+        self._bound_memory()
+
+    def _hold(self, track: Track, part: MapFrame) -> None:
+        pend = self._pending.setdefault(track.id, _Pending())
+        n = len(part.points_map)
+        pend.points_seen += n
+        if track.dynamic:
+            if pend.parts:  # just judged dynamic: what it held never reaches the map
+                pend.points_dropped += sum(len(p.points) for p in pend.parts)
+                pend.parts.clear()
+                pend.snapshots.clear()
+            pend.points_dropped += n
+            return
+        p = _Part(part.index, part.stamp_ns, part.points_map, part.labels, part.intensity, part.pose)
+        pend.parts.append(p)
+        lo, hi = part.points_map.min(axis=0), part.points_map.max(axis=0)
+        pend.lo = lo if pend.lo is None else np.minimum(pend.lo, lo)
+        pend.hi = hi if pend.hi is None else np.maximum(pend.hi, hi)
+        if not self.collect_objects or pend.too_big:
+            return
+        if float((pend.hi - pend.lo).max()) > self.object_max_side:
+            pend.too_big = True  # never an object of the database: stop keeping snapshots
+            pend.snapshots.clear()
+            return
+        if pend.seen_parts % pend.snapshot_stride == 0:
+            pend.snapshots.append(p)
+            if len(pend.snapshots) > self.max_snapshots:
+                # Thin evenly: keep every other snapshot and take every other one from now on.
+                pend.snapshots = pend.snapshots[::2]
+                pend.snapshot_stride *= 2
+        pend.seen_parts += 1
+
+    def _commit(self, parts: list[_Part]) -> None:
+        for p in parts:
+            self.acc.add(p.points, p.labels, scan=p.scan)
+
+    def _bound_memory(self) -> None:
+        # A track that stays static for very long (a parked car) would hold its points forever;
+        # past max_buffer_scans its oldest scans go into the map. If it later starts to move,
+        # only the scans since then are removed.
+        for tid, pend in self._pending.items():
+            if len(pend.parts) > self.max_buffer_scans:
+                k = len(pend.parts) - self.max_buffer_scans
+                self._commit(pend.parts[:k])
+                del pend.parts[:k]
+                track = self.tracker.tracks.get(tid)
+                if track is not None:
+                    track.first_centre = track.centre.copy()  # judge motion from here on
+
+    def _end(self, tracks: list[Track]) -> None:
+        for t in tracks:
+            pend = self._pending.pop(t.id, None)
+            if pend is None:
+                continue
+            if t.dynamic:
+                self.stats.dynamic_tracks += 1
+                self.stats.points_removed += pend.points_dropped + sum(len(p.points) for p in pend.parts)
+                self.dynamic_track_ids.append(t.id)
+                continue
+            self.stats.static_tracks += 1
+            self._commit(pend.parts)
+            if self.collect_objects and not pend.too_big:
+                rec = self._object(t, pend)
+                if rec is not None:
+                    self._objects.append(rec)
+
+    def _object(self, track: Track, pend: _Pending) -> ObjectRecord | None:
+        if pend.points_seen < self.object_min_points or len(pend.snapshots) < self.object_min_snapshots:
+            return None
+        acc = np.concatenate([p.points for p in pend.snapshots])
+        lo, hi = acc.min(axis=0), acc.max(axis=0)
+        if float((hi - lo).max()) > self.object_max_side:
+            return None
+        base = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+        snaps = [
+            ObjectSnapshot(
+                scan_index=p.scan,
+                stamp_ns=p.stamp_ns,
+                points=(p.points - base).astype(np.float32),
+                sensor_position=p.pose[:3, 3] - base,
+                sensor_rotation=p.pose[:3, :3].copy(),
+                intensity=p.intensity,
+                labels=p.labels,
+            )
+            for p in pend.snapshots
+        ]
+        return ObjectRecord(
+            object_id=len(self._objects),
+            base=base,
+            accumulated=(acc - base).astype(np.float32),
+            snapshots=snaps,
+            points_seen=pend.points_seen,
+            track_id=track.id,
+        )
+
+    def finish(self) -> None:
+        self._end(self.tracker.flush())
+        self.stats.extra["ground"] = self.ground_name
+
+    def objects(self) -> list[ObjectRecord]:
+        return list(self._objects)
