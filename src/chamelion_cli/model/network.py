@@ -1,0 +1,475 @@
+"""The dual-head 4D change network (paper Sec. III-B/C) and its inference API.
+
+Input: the scan and the local prior map voxelized together (0.1 m by default) on a 4D grid
+``(batch, x, y, z, t)`` whose fourth axis marks the domain: scan voxels at ``t = 0``, map voxels at
+``t = -1`` (the authors' convention). The input feature is a one-hot domain flag
+``[is_scan, is_map]`` per voxel (the authors used one constant per domain; with a one-hot flag the
+stem learns separate scan and map filters at no extra cost, since the stem's kernel is 1 along t).
+
+Backbone: a residual sparse UNet. Stem 5x5x5x1; per encoder stage a 2x2x2x1 stride-2 convolution
+(stride in space only) and one BasicBlock of 3x3x3x3 convolutions; per decoder stage a transposed
+2x2x2x1 convolution back onto the finer coordinates, the concatenated skip and one BasicBlock.
+Only the blocks' 3x3x3x3 kernels span t: that is where scan and map features meet. The defaults
+(8-16-32-64 down, 64-32-16-8 up, 1.85 M parameters) are the authors' sizes.
+
+Heads: the class head (1x1, 3 classes: 0 static, 1 positive change, 2 negative change) reads the
+last decoder features; the confidence head (1x1 + sigmoid) reads the stride-2 encoder features
+(the paper's low-level features) and is sliced back to the finest voxels and then to points.
+
+Typical use (inference; issue #7)::
+
+    from chamelion_cli.model import ChangeNet, ChangeNetConfig, MapCache, predict_points
+    net = ChangeNet(ChangeNetConfig()).fused()       # eval mode, batch norm folded
+    cache = MapCache(net, map_points)                 # once per prior-map crop (map frame, float)
+    pred = predict_points(net, scan_points_in_map_frame, cache)
+    pred.scan_p_change, pred.map_p_removed, pred.scan_confidence, pred.map_confidence
+
+Training::
+
+    inp = build_input(scan_points, map_points, voxel=0.1)   # NetInput
+    out = net(inp)                                           # ChangeNetOutput per voxel
+    logits_scan = out.logits[inp.scan_index]                 # per scan point (slice back)
+
+``MapCache`` holds everything that depends only on the prior map: its voxels at every stride, the
+map-to-map kernel maps with their scatter matrices, and the map half of the stem output (the stem
+kernel is 1 along t, so it never sees the scan). Rebuild it when the map crop changes; its origin
+(aligned to the coarsest stride) is shared by every frame that uses it.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from chamelion_cli.errors import InputError
+from chamelion_cli.model.sparse import (
+    BatchNorm,
+    Coords,
+    DownConv,
+    KernelMap,
+    Linear,
+    SparseTensor,
+    SubmConv,
+    UpConv,
+    cat,
+    down_kernel_map,
+    kernel_offsets,
+    quantize_points,
+    submanifold_kernel_map,
+)
+from chamelion_cli.model.sparse.kernel_map import _mirror_index, search_pairs
+
+__all__ = [
+    "ChangeNet",
+    "ChangeNetConfig",
+    "ChangeNetOutput",
+    "MapCache",
+    "NetInput",
+    "PointPredictions",
+    "build_input",
+    "predict_points",
+]
+
+SCAN_T = 0
+MAP_T = -1
+
+
+@dataclass(frozen=True)
+class ChangeNetConfig:
+    """Architecture and input settings (stored in checkpoints)."""
+
+    widths_down: tuple[int, ...] = (8, 16, 32, 64)
+    widths_up: tuple[int, ...] = (64, 32, 16, 8)
+    stem_width: int = 8
+    stem_kernel: tuple[int, int, int, int] = (5, 5, 5, 1)
+    block_kernel: tuple[int, int, int, int] = (3, 3, 3, 3)
+    down_kernel: tuple[int, int, int, int] = (2, 2, 2, 1)
+    in_features: int = 2
+    num_classes: int = 3
+    confidence_level: int = 1
+    voxel_size: float = 0.1
+
+    def __post_init__(self) -> None:
+        if len(self.widths_down) != len(self.widths_up) or not self.widths_down:
+            raise ValueError("widths_down and widths_up need the same, non-zero number of stages")
+        if not 0 <= self.confidence_level <= len(self.widths_down):
+            raise ValueError("confidence_level must be a stage index 0..len(widths_down)")
+        if self.in_features != 2:
+            raise ValueError("in_features must be 2 (one-hot scan/map flag)")
+        if self.voxel_size <= 0:
+            raise ValueError("voxel_size must be positive")
+
+    def to_dict(self) -> dict:
+        """JSON-friendly dict."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ChangeNetConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error."""
+        names = {f for f in cls.__dataclass_fields__}
+        extra = set(d) - names
+        if extra:
+            raise ValueError(f"unknown config keys: {sorted(extra)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+    @property
+    def levels(self) -> int:
+        """Number of down-sampling stages."""
+        return len(self.widths_down)
+
+
+class _ConvBN(nn.Module):
+    """conv -> batch norm (-> ReLU); the batch norm folds into the conv for inference."""
+
+    def __init__(self, conv: nn.Module, channels: int, relu: bool = True) -> None:
+        super().__init__()
+        self.conv = conv
+        self.bn: nn.Module = BatchNorm(channels)
+        self.relu = relu
+
+    def forward(self, x: SparseTensor, *args: SparseTensor) -> SparseTensor:
+        y = self.bn(self.conv(x, *args))
+        return y.replace(torch.relu(y.feats)) if self.relu else y
+
+    def fold(self) -> None:
+        if isinstance(self.bn, BatchNorm):
+            self.conv.fold_bn(self.bn)
+            self.bn = nn.Identity()
+
+
+class BasicBlock(nn.Module):
+    """Residual block: two convolutions (kernel ``kernel``), 1x1 projection when widths differ."""
+
+    def __init__(self, cin: int, cout: int, kernel: tuple[int, int, int, int]) -> None:
+        super().__init__()
+        self.conv1 = _ConvBN(SubmConv(cin, cout, kernel), cout)
+        self.conv2 = _ConvBN(SubmConv(cout, cout, kernel), cout, relu=False)
+        self.proj = _ConvBN(Linear(cin, cout, bias=False), cout, relu=False) if cin != cout else None
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        y = self.conv2(self.conv1(x))
+        skip = x if self.proj is None else self.proj(x)
+        return y.replace(torch.relu(y.feats + skip.feats))
+
+
+@dataclass
+class NetInput:
+    """One network input: the union of map and scan voxels and the point -> voxel indices.
+
+    Rows ``0 .. n_map-1`` of ``tensor`` are map voxels (t = -1), the rest scan voxels (t = 0).
+    ``scan_index[i]`` / ``map_index[j]`` are the voxel rows of scan point ``i`` / map point ``j``.
+    ``map_stem`` and ``scan_coords`` are set by :class:`MapCache` (cached map half of the stem).
+    """
+
+    tensor: SparseTensor
+    n_map: int
+    scan_index: torch.Tensor
+    map_index: torch.Tensor
+    origin: np.ndarray
+    map_stem: torch.Tensor | None = None
+    scan_coords: Coords | None = None
+
+    @property
+    def num_voxels(self) -> int:
+        """Active voxels (map + scan) at the finest stride."""
+        return len(self.tensor)
+
+
+@dataclass
+class ChangeNetOutput:
+    """Per finest-voxel outputs: class logits (N, num_classes) and confidence (N,) in [0, 1]."""
+
+    logits: torch.Tensor
+    confidence: torch.Tensor
+
+
+def _aligned_origin(points: np.ndarray, voxel: float, stride: int) -> np.ndarray:
+    """A centre of the points rounded to the coarsest voxel grid, so every stride tiles alike."""
+    if len(points) == 0:
+        return np.zeros(3)
+    cell = voxel * stride
+    lo, hi = np.nanmin(points, 0), np.nanmax(points, 0)
+    return np.floor((lo + hi) / 2.0 / cell) * cell
+
+
+def _domain_feats(n_map: int, n_scan: int, device: torch.device) -> torch.Tensor:
+    f = torch.zeros((n_map + n_scan, 2), device=device)
+    f[:n_map, 1] = 1.0
+    f[n_map:, 0] = 1.0
+    return f
+
+
+def _as_points(points: np.ndarray | torch.Tensor, what: str) -> np.ndarray:
+    p = points.detach().cpu().numpy() if torch.is_tensor(points) else np.asarray(points)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"{what} must be an (N, 3) array, got shape {p.shape}")
+    if len(p) and not np.isfinite(p).all():
+        raise InputError(f"{what} contain NaN or Inf; drop invalid points first")
+    return p
+
+
+def _quantize(points: np.ndarray, voxel: float, t: int, origin: np.ndarray, device, what: str):
+    try:
+        return quantize_points(points, voxel, t=t, origin=origin, device=device)
+    except ValueError as exc:
+        raise InputError(f"{what}: {exc}") from exc
+
+
+def build_input(
+    scan_points: np.ndarray | torch.Tensor,
+    map_points: np.ndarray | torch.Tensor,
+    voxel: float = 0.1,
+    origin: np.ndarray | None = None,
+    device: torch.device | str = "cpu",
+) -> NetInput:
+    """Voxelize a scan and a map crop (same frame, metres) into one network input.
+
+    ``origin`` (3,) is subtracted first; by default a centre aligned to the coarsest stride.
+    """
+    scan = _as_points(scan_points, "scan points")
+    mp = _as_points(map_points, "map points")
+    if origin is None:
+        both = np.concatenate([scan, mp]) if len(scan) + len(mp) else np.zeros((0, 3))
+        origin = _aligned_origin(both, voxel, 16)
+    origin = np.asarray(origin, dtype=np.float64)
+    mc, mi = _quantize(mp, voxel, MAP_T, origin, device, "map points")
+    sc, si = _quantize(scan, voxel, SCAN_T, origin, device, "scan points")
+    coords = Coords(torch.cat([mc.coords, sc.coords]), 1, keys=torch.cat([mc.keys, sc.keys]))
+    feats = _domain_feats(len(mc), len(sc), coords.device)
+    return NetInput(SparseTensor(feats, coords), len(mc), si + len(mc), mi, origin)
+
+
+class ChangeNet(nn.Module):
+    """Residual sparse 4D UNet with a class head and a cross-visibility confidence head."""
+
+    def __init__(self, config: ChangeNetConfig | None = None) -> None:
+        super().__init__()
+        cfg = config or ChangeNetConfig()
+        self.config = cfg
+        self.is_fused = False
+        self.stem = _ConvBN(SubmConv(cfg.in_features, cfg.stem_width, cfg.stem_kernel), cfg.stem_width)
+        self.down = nn.ModuleList()
+        self.enc = nn.ModuleList()
+        enc_widths = [cfg.stem_width]
+        prev = cfg.stem_width
+        for w in cfg.widths_down:
+            self.down.append(_ConvBN(DownConv(prev, prev, cfg.down_kernel), prev))
+            self.enc.append(BasicBlock(prev, w, cfg.block_kernel))
+            prev = w
+            enc_widths.append(w)
+        self.up = nn.ModuleList()
+        self.dec = nn.ModuleList()
+        for i, w in enumerate(cfg.widths_up):
+            skip = enc_widths[cfg.levels - 1 - i]
+            self.up.append(_ConvBN(UpConv(prev, w, cfg.down_kernel), w))
+            self.dec.append(BasicBlock(w + skip, w, cfg.block_kernel))
+            prev = w
+        self.class_head = Linear(prev, cfg.num_classes)
+        self.conf_head = Linear(enc_widths[cfg.confidence_level], 1)
+
+    def stem_forward(self, inp: NetInput) -> SparseTensor:
+        """Stem features on all voxels, from the cache for the map rows where there is one."""
+        if inp.map_stem is None:
+            return self.stem(inp.tensor)
+        if inp.scan_coords is None:
+            raise ValueError("NetInput.map_stem needs scan_coords")
+        scan = SparseTensor(inp.tensor.feats[inp.n_map :], inp.scan_coords)
+        return inp.tensor.replace(torch.cat([inp.map_stem, self.stem(scan).feats]))
+
+    def forward(self, inp: NetInput) -> ChangeNetOutput:
+        """Class logits and confidence per finest voxel of ``inp``."""
+        x = self.stem_forward(inp)
+        skips = [x]
+        for down, block in zip(self.down, self.enc, strict=True):
+            x = block(down(x))
+            skips.append(x)
+        conf_t = skips[self.config.confidence_level]
+        for i, (up, block) in enumerate(zip(self.up, self.dec, strict=True)):
+            skip = skips[self.config.levels - 1 - i]
+            x = block(cat(up(x, skip), skip))
+        logits = self.class_head(x).feats
+        conf = torch.sigmoid(self.conf_head(conf_t).feats[:, 0])
+        # Slice the coarse confidence back to the finest voxels.
+        conf = conf[_inverse_to_level(inp.tensor.coords, self.config.confidence_level)]
+        return ChangeNetOutput(logits, conf)
+
+    @torch.no_grad()
+    def fused(self) -> ChangeNet:
+        """An eval-mode copy with every batch norm folded into the preceding convolution."""
+        net = copy.deepcopy(self).eval()
+        for m in net.modules():
+            if isinstance(m, _ConvBN):
+                m.fold()
+        net.is_fused = True
+        return net
+
+    def num_parameters(self) -> int:
+        """Trainable parameter count."""
+        return sum(p.numel() for p in self.parameters())
+
+
+def _inverse_to_level(coords: Coords, level: int) -> torch.Tensor:
+    """Row at stride 2**level of every finest-voxel row."""
+    idx = torch.arange(len(coords), device=coords.device)
+    c = coords
+    for _ in range(level):
+        c, inv = c.downsample(2)
+        idx = inv[idx]
+    return idx
+
+
+class MapCache:
+    """Everything about one prior-map crop that does not depend on the scan, for fast inference.
+
+    Built once per map crop with the (eval, preferably :meth:`ChangeNet.fused`) network that will
+    use it: the map voxels at every stride, the map-to-map kernel maps (with their scatter
+    matrices) of every block, the map down-sampling maps, and the stem output on the map voxels.
+    :meth:`input` then builds a frame's :class:`NetInput` from the scan alone, rebuilding only the
+    scan-side and scan-to-map parts. The cache is tied to the network's current weights.
+    """
+
+    def __init__(
+        self,
+        model: ChangeNet,
+        map_points: np.ndarray | torch.Tensor,
+        origin: np.ndarray | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        cfg = model.config
+        self.config = cfg
+        self.device = torch.device(device) if device is not None else next(model.parameters()).device
+        mp = _as_points(map_points, "map points")
+        self.origin = (
+            _aligned_origin(mp, cfg.voxel_size, 2**cfg.levels)
+            if origin is None
+            else np.asarray(origin, dtype=np.float64)
+        )
+        coords, self.map_index = _quantize(mp, cfg.voxel_size, MAP_T, self.origin, self.device, "map points")
+        self.levels: list[Coords] = [coords]
+        self.down_maps: list[KernelMap] = []
+        for _ in range(cfg.levels):
+            coarse, km = down_kernel_map(self.levels[-1], cfg.down_kernel)
+            self.levels.append(coarse)
+            self.down_maps.append(km)
+        vol = int(np.prod(cfg.block_kernel))
+        self._cross_select = kernel_offsets(cfg.block_kernel)[:, 4] == (MAP_T - SCAN_T)
+        self._mirror = _mirror_index(kernel_offsets(cfg.block_kernel)).to(self.device)
+        self._volume = vol
+        for c in self.levels:
+            km = submanifold_kernel_map(c, cfg.block_kernel)
+            km._matrix("out", torch.float32)
+            if model.training:
+                km._matrix("in", torch.float32)
+        for km in self.down_maps:
+            km._matrix("out", torch.float32)
+            km.transposed()._matrix("out", torch.float32)
+        with torch.no_grad():
+            feats = _domain_feats(len(coords), 0, self.device)
+            self.map_stem = model.stem(SparseTensor(feats, coords)).feats
+
+    @property
+    def num_map_voxels(self) -> int:
+        """Map voxels at the finest stride."""
+        return len(self.levels[0])
+
+    def input(self, scan_points: np.ndarray | torch.Tensor) -> NetInput:
+        """The network input for one scan (map frame, metres) against this map crop."""
+        cfg = self.config
+        scan = _as_points(scan_points, "scan points")
+        sc, si = _quantize(scan, cfg.voxel_size, SCAN_T, self.origin, self.device, "scan points")
+        scan_levels = [sc]
+        scan_down: list[KernelMap] = []
+        for _ in range(cfg.levels):
+            coarse, km = down_kernel_map(scan_levels[-1], cfg.down_kernel)
+            scan_levels.append(coarse)
+            scan_down.append(km)
+        unions: list[Coords] = []
+        for m, s in zip(self.levels, scan_levels, strict=True):
+            u = Coords(torch.cat([m.coords, s.coords]), m.stride, keys=torch.cat([m.keys, s.keys]))
+            nm, ns = len(m), len(s)
+            mm = submanifold_kernel_map(m, cfg.block_kernel)
+            ss = submanifold_kernel_map(s, cfg.block_kernel)
+            offsets = kernel_offsets(cfg.block_kernel, m.stride, device=self.device)
+            i, o, k = search_pairs(s.keys, m, offsets, select=self._cross_select)
+            sm = KernelMap.from_triplets(i, o, k, self._volume, nm, ns)  # map in -> scan out
+            ms = KernelMap.from_triplets(o, i, self._mirror[k], self._volume, ns, nm)  # scan in -> map out
+            u.cache[("sub", tuple(cfg.block_kernel))] = KernelMap.compose(
+                [(mm, 0, 0), (ms, nm, 0), (ss, nm, nm), (sm, 0, nm)], nm + ns, nm + ns
+            )
+            unions.append(u)
+        for lvl in range(cfg.levels):
+            fine, coarse = unions[lvl], unions[lvl + 1]
+            nm_f, nm_c = len(self.levels[lvl]), len(self.levels[lvl + 1])
+            inv = torch.cat([self.levels[lvl].downsample(2)[1], scan_levels[lvl].downsample(2)[1] + nm_c])
+            fine.cache[("down", 2)] = (coarse, inv)
+            km = KernelMap.compose(
+                [(self.down_maps[lvl], 0, 0), (scan_down[lvl], nm_f, nm_c)], len(fine), len(coarse)
+            )
+            fine.cache[("down", tuple(cfg.down_kernel), 2)] = (coarse, km)
+        nm = len(self.levels[0])
+        feats = _domain_feats(nm, len(sc), self.device)
+        return NetInput(
+            SparseTensor(feats, unions[0]),
+            nm,
+            si + nm,
+            self.map_index,
+            self.origin,
+            map_stem=self.map_stem,
+            scan_coords=sc,
+        )
+
+
+@dataclass
+class PointPredictions:
+    """Per-point outputs for one frame (numpy, float32), in input point order.
+
+    ``*_probs`` are softmax class probabilities (N, 3): static, positive change, negative change.
+    """
+
+    scan_probs: np.ndarray
+    scan_confidence: np.ndarray
+    map_probs: np.ndarray
+    map_confidence: np.ndarray
+    num_voxels: int = 0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def scan_p_change(self) -> np.ndarray:
+        """Probability that each scan point is a positive change (new)."""
+        return self.scan_probs[:, 1]
+
+    @property
+    def map_p_removed(self) -> np.ndarray:
+        """Probability that each map point is a negative change (gone)."""
+        return self.map_probs[:, 2]
+
+
+def predict_points(
+    model: ChangeNet,
+    scan_points: np.ndarray | torch.Tensor,
+    map_points: np.ndarray | torch.Tensor | MapCache,
+) -> PointPredictions:
+    """Run the network on one scan and a map crop (or its :class:`MapCache`); per-point outputs.
+
+    Use an eval-mode network (``net.fused()`` is fastest). Points are in the map frame, metres.
+    """
+    with torch.inference_mode():
+        if isinstance(map_points, MapCache):
+            inp = map_points.input(scan_points)
+        else:
+            dev = next(model.parameters()).device
+            inp = build_input(scan_points, map_points, model.config.voxel_size, device=dev)
+        out = model(inp)
+        probs = torch.softmax(out.logits.float(), dim=1)
+        conf = out.confidence.float()
+        return PointPredictions(
+            scan_probs=probs[inp.scan_index].cpu().numpy(),
+            scan_confidence=conf[inp.scan_index].cpu().numpy(),
+            map_probs=probs[inp.map_index].cpu().numpy(),
+            map_confidence=conf[inp.map_index].cpu().numpy(),
+            num_voxels=inp.num_voxels,
+        )
