@@ -2,14 +2,121 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
-from chamelion_cli.commands._common import PANEL_DETECT, not_implemented
+from chamelion_cli.commands._common import PANEL_DETECT
+from chamelion_cli.detect.detectors import DEFAULT_METHOD
+
+HELP = """Detect positive/negative changes in a later session and update the prior map.
+
+Streams the scans of SESSION, compares each with the prior map around the sensor, labels every
+scan point (0 static, 1 positive change, 255 not judged), folds the map-side evidence into a
+confidence-gated log-odds filter and writes RUN_DIR: an MCAP bag (annotated scans, updated map,
+/tf), map_updated.pcd, map_labels.pcd, frames.csv and run.json.
+
+[bold]Example[/bold]
+
+  chamelion detect demo/session_b --map demo/prior_map.pcd -o demo/run --method visibility
+"""
+
+
+def _parse_opts(items: list[str]) -> dict[str, str]:
+    from chamelion_cli.errors import InputError
+
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise InputError(f"--opt expects KEY=VALUE, got {item!r}")
+        out[key.strip().replace("-", "_")] = value.strip()
+    return out
 
 
 def register(app: typer.Typer) -> None:
     """Add the command to the app."""
 
-    @app.command("detect", rich_help_panel=PANEL_DETECT, help="Detect positive/negative changes in a later session and update the prior map.")
-    def _cmd() -> None:
-        not_implemented("detect", 5)
+    @app.command("detect", rich_help_panel=PANEL_DETECT, help=HELP)
+    def _cmd(
+        session: Path = typer.Argument(..., help="The later session: bag, rosbag2 dir, MCAP or scan folder."),
+        map_path: Path = typer.Option(..., "--map", "-m", help="Prior map PCD (map frame)."),
+        output: Path = typer.Option(..., "--output", "-o", help="Run directory to write."),
+        method: str = typer.Option(DEFAULT_METHOD, "--method", help="Detector: occupancy, visibility, ..."),
+        topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic (auto when only one)."),
+        poses: Path | None = typer.Option(None, "--poses", help="Poses file (TUM or KITTI)."),
+        pose_topic: str | None = typer.Option(None, "--pose-topic", help="Odometry / pose topic."),
+        map_frame: str = typer.Option("map", "--map-frame", help="Frame of the prior map and poses."),
+        max_range: float = typer.Option(
+            50.0, "--max-range", help="Judge scan points and crop the map to this range (m)."
+        ),
+        min_range: float = typer.Option(
+            0.5, "--min-range", help="Scan points nearer than this are not judged (m)."
+        ),
+        tau_scan: float = typer.Option(
+            0.5, "--tau-scan", help="Scan point is a change iff p>0.5 and confidence < this."
+        ),
+        tau_map: float = typer.Option(
+            0.5, "--tau-map", help="Map update uses observations with confidence > this."
+        ),
+        prior: float = typer.Option(0.4, "--prior", help="Prior P(gone) of a map point, in (0, 0.5]."),
+        clamp_min: float = typer.Option(-2.0, "--clamp-min", help="Lower log-odds bound."),
+        clamp_max: float = typer.Option(3.5, "--clamp-max", help="Upper log-odds bound."),
+        no_clamp: bool = typer.Option(False, "--no-clamp", help="Do not bound the log-odds."),
+        publish_every: int = typer.Option(
+            0, "--publish-every", help="Also publish the updated map every K scans."
+        ),
+        opt: list[str] = typer.Option([], "--opt", help="Detector option KEY=VALUE (repeatable)."),
+        force: bool = typer.Option(False, "--force", "-f", help="Overwrite an existing run directory."),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary."),
+    ) -> None:
+        from rich.console import Console
+
+        from chamelion_cli.detect.pipeline import detect
+
+        summary = detect(
+            session,
+            map_path,
+            output,
+            method=method,
+            topic=topic,
+            poses=poses,
+            pose_topic=pose_topic,
+            map_frame=map_frame,
+            force=force,
+            progress=not quiet,
+            detector_options=_parse_opts(opt),
+            max_range=max_range,
+            min_range=min_range,
+            tau_scan=tau_scan,
+            tau_map=tau_map,
+            prior=prior,
+            clamp_min=None if no_clamp else clamp_min,
+            clamp_max=None if no_clamp else clamp_max,
+            publish_every=publish_every,
+        )
+        if not quiet:
+            print_summary(Console(), summary)
+
+
+def print_summary(console: object, summary: object) -> None:
+    """The end-of-run table."""
+    from rich.table import Table
+
+    s = summary
+    table = Table(title=f"detect: {s.method} -> {s.run_dir}", show_header=False)
+    table.add_column("what")
+    table.add_column("value", justify="right")
+    table.add_row("pose source", s.pose_source)
+    table.add_row(
+        "scans", f"{s.num_scans}" + (f" ({s.skipped_no_pose} skipped: no pose)" if s.skipped_no_pose else "")
+    )
+    table.add_row("scan points (judged)", f"{s.num_points:,} ({s.num_valid:,})")
+    table.add_row("positive-change points", f"{s.num_pc:,}")
+    table.add_row("map points observed", f"{s.num_map_observed:,} of {s.num_map_points:,}")
+    table.add_row("map points removed", f"{s.num_removed:,}")
+    table.add_row("speed", f"{s.scans_per_second:.1f} scans/s ({s.seconds:.1f} s)")
+    n = max(s.num_scans, 1)
+    stages = ", ".join(f"{k} {1000 * v / n:.1f}" for k, v in s.stage_seconds.items() if k != "prepare")
+    table.add_row("ms per scan", stages)
+    console.print(table)

@@ -253,7 +253,6 @@ def detect(
     clamp_min, clamp_max, publish_every, ...); any other keyword is a detector option (as are the
     entries of ``detector_options``). Raises typed errors (:mod:`chamelion_cli.errors`) for bad input.
     """
-    from chamelion_cli.io.runbag import BAG_DIRNAME, RunBagWriter
     from chamelion_cli.io.session import open_session
 
     out = Path(out_dir)
@@ -265,22 +264,67 @@ def detect(
         raise OutputExistsError(f"{out} exists; pass --force to overwrite it")
     prior = _load_map(map_path, map_frame)
     session = open_session(session_path, topic=topic, poses=poses, pose_topic=pose_topic, map_frame=map_frame)
-    pose_source = str(getattr(session, "pose_source", "") or "")
-    if not pose_source:
-        raise PoseError(f"{session_path}: no poses for the scans (give --poses or --pose-topic)")
+    pose_source = str(getattr(session, "pose_source", "none") or "none")
+    if pose_source == "none":
+        session.close()
+        reason = getattr(session, "no_pose_reason", None) or f"{session_path}: the scans have no poses"
+        raise PoseError(f"{reason} (detect needs the sensor pose in the map frame for every scan)")
+    try:
+        return _run(
+            session,
+            session_path,
+            map_path,
+            out,
+            method,
+            cfg,
+            detector,
+            prior,
+            pose_source,
+            force,
+            progress,
+            topic,
+            poses,
+            pose_topic,
+            map_frame,
+        )
+    finally:
+        session.close()
+
+
+def _run(
+    session: Any,
+    session_path: str | os.PathLike[str],
+    map_path: str | os.PathLike[str],
+    out: Path,
+    method: str,
+    cfg: DetectConfig,
+    detector: Detector,
+    prior: PriorMap,
+    pose_source: str,
+    force: bool,
+    progress: bool,
+    topic: str | None,
+    poses: str | os.PathLike[str] | None,
+    pose_topic: str | None,
+    map_frame: str,
+) -> RunSummary:
+    from chamelion_cli.io.runbag import BAG_DIRNAME, RunBagWriter
 
     t_start = time.perf_counter()
     processor = FrameProcessor(prior, detector, cfg)
     t_prepare = time.perf_counter() - t_start
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the final run dir should not be
     stage_total = dict.fromkeys(STAGES, 0.0)
     totals = {"scans": 0, "points": 0, "valid": 0, "pc": 0, "overlap": 0}
     try:
         with (
             RunBagWriter(tmp / BAG_DIRNAME, map_frame=map_frame) as bag,
             (tmp / "frames.csv").open("w", newline="") as fcsv,
-            _progress(progress, getattr(session, "num_scans", None)) as bar,
+            _progress(progress, getattr(session, "num_messages", None)) as bar,
         ):
             writer = csv.writer(fcsv)
             writer.writerow(
@@ -296,7 +340,9 @@ def detect(
                 + [f"t_{s}" for s in STAGES]
             )
             task = (
-                bar.add_task("detect", total=getattr(session, "num_scans", None), rate=0.0) if bar else None
+                bar.add_task("detect", total=getattr(session, "num_messages", None), rate=0.0)
+                if bar
+                else None
             )
             last_stamp = 0
             it = iter(session)

@@ -170,18 +170,28 @@ def read_run_scans(
 
 
 def _pick_scans_topic(bag: Path, map_frame: str) -> str:
-    from chamelion_cli.io.session import list_pointcloud_topics
+    from chamelion_cli.io.bags import PC2_TYPE, open_bag
+    from chamelion_cli.io.pointcloud2 import decode_pointcloud2
 
-    topics = list_pointcloud_topics(bag)
-    if SCANS_TOPIC in topics:
-        return SCANS_TOPIC
-    cands = [
-        t
-        for t, info in topics.items()
-        if "change" in info.get("fields", ()) and info.get("frame_id") != map_frame
-    ]
+    source = open_bag(bag)
+    try:
+        topics = [t for t, info in source.topics.items() if info.msgtype == PC2_TYPE and info.count > 0]
+        if SCANS_TOPIC in topics:
+            return SCANS_TOPIC
+        cands = []
+        for t in topics:
+            for topic, _log_time, payload in source.read([t]):
+                cloud = source.cloud(topic, payload)
+                _, fields, _ = decode_pointcloud2(cloud)
+                if "change" in fields and cloud.frame_id != map_frame:
+                    cands.append(t)
+                break
+    finally:
+        source.close()
     if len(cands) == 1:
         return cands[0]
     if not cands:
-        raise InputError(f"{bag}: no PointCloud2 topic with a `change` field in a sensor frame")
+        raise InputError(
+            f"{bag}: no PointCloud2 topic with a `change` field in a sensor frame; not a detect run"
+        )
     raise InputError(f"{bag}: several candidate scan topics ({', '.join(cands)}); pass --topic")

@@ -45,8 +45,9 @@ Registry
 --------
 ``get_detector(name, **options)`` builds a detector by name. Built-in methods are modules of this
 package listed in ``_BUILTIN`` and imported on first use; a third party can add one with the
-``@register_detector`` decorator. :data:`DEFAULT_METHOD` is the one constant that says which
-method ``chamelion detect`` runs when none is named.
+``@register_detector`` decorator. :data:`DEFAULT_METHOD` (defined in the light package
+``__init__`` so ``--help`` can show it) is the one constant that says which method
+``chamelion detect`` runs when none is named.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
+from chamelion_cli.detect.detectors import DEFAULT_METHOD
 from chamelion_cli.errors import InputError
 
 if TYPE_CHECKING:
@@ -77,9 +79,6 @@ __all__ = [
     "register_detector",
 ]
 
-# The method `chamelion detect` runs by default. Issue #7 flips this to "chamelion" when the learned
-# detector (detectors/learned.py) lands.
-DEFAULT_METHOD = "visibility"
 
 # name -> module defining it; imported lazily so `chamelion --help` stays light.
 _BUILTIN: dict[str, str] = {

@@ -1,0 +1,286 @@
+"""Score detect runs against ground truth, one run or several side by side (``chamelion score``).
+
+Predictions come only from what the data contract defines — the run bag's annotated-scan
+PointCloud2 ``change`` field and ``map_labels.pcd`` — so runs of other tools score too. Ground truth
+comes from the inputs: the session's per-point ``label`` field and the prior map's ``label`` field.
+Scans are matched by stamp, in order; a session scan the run has no prediction for (e.g. skipped
+for lack of a pose) counts as predicted all static and is reported as missing.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chamelion_cli.errors import InputError
+from chamelion_cli.score.metrics import MapCounts, ScanCounts, map_counts, scan_counts
+from chamelion_cli.types import Label
+
+__all__ = ["RunScore", "score_run", "score_runs"]
+
+# Points kept per frame for the bird's-eye scan picture: enough to see the pattern, bounded memory.
+_BEV_CHANGE_PER_FRAME = 4000
+_BEV_STATIC_PER_FRAME = 600
+
+
+@dataclass
+class RunScore:
+    """The scores of one run; :meth:`to_dict` is score.json."""
+
+    run_dir: Path
+    method: str
+    scan: ScanCounts
+    map: MapCounts
+    frames: list[dict[str, Any]]
+    missing_frames: int
+    extra_frames: int
+    timings: dict[str, Any]
+    # bird's-eye material (map frame): not serialized
+    map_xy: np.ndarray | None = field(default=None, repr=False)
+    map_outcome: np.ndarray | None = field(default=None, repr=False)
+    scan_xy: np.ndarray | None = field(default=None, repr=False)
+    scan_outcome: np.ndarray | None = field(default=None, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (NaN written as null)."""
+        return _nan_to_none(
+            {
+                "run": str(self.run_dir),
+                "method": self.method,
+                "scan": self.scan.to_dict(),
+                "map": self.map.to_dict(),
+                "missing_frames": self.missing_frames,
+                "extra_frames": self.extra_frames,
+                "timings": self.timings,
+                "frames": self.frames,
+            }
+        )
+
+    def headline(self) -> dict[str, float]:
+        """The comparison-table numbers."""
+        return {
+            "iou_pc": self.scan.iou,
+            "precision_pc": self.scan.precision,
+            "recall_pc": self.scan.recall,
+            "pr": self.map.pr,
+            "rr": self.map.rr,
+            "f1": self.map.f1,
+            "scans_per_second": float(self.timings.get("scans_per_second", float("nan"))),
+        }
+
+
+def _nan_to_none(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return None if math.isnan(obj) else obj
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_nan_to_none(v) for v in obj]
+    return obj
+
+
+def _run_info(run: Path) -> dict[str, Any]:
+    info_path = run / "run.json"
+    if info_path.is_file():
+        try:
+            return json.loads(info_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return {}
+    return {}
+
+
+def _timings(run: Path, info: dict[str, Any]) -> dict[str, Any]:
+    """scans/s and mean ms per stage, from run.json or frames.csv when present (optional for other tools)."""
+    out: dict[str, Any] = {}
+    summary = info.get("summary") or {}
+    if "scans_per_second" in summary:
+        out["scans_per_second"] = summary["scans_per_second"]
+    frames = run / "frames.csv"
+    if frames.is_file():
+        with frames.open() as fh:
+            rows = list(csv.DictReader(fh))
+        if rows:
+            for key in rows[0]:
+                if key.startswith("t_"):
+                    vals = [float(r[key]) for r in rows if r.get(key)]
+                    out[f"ms_{key[2:]}"] = 1000.0 * float(np.mean(vals)) if vals else float("nan")
+    return out
+
+
+def _sample(rng: np.random.Generator, idx: np.ndarray, n: int) -> np.ndarray:
+    return idx if idx.size <= n else rng.choice(idx, n, replace=False)
+
+
+def score_run(
+    run_dir: str | os.PathLike[str],
+    session: str | os.PathLike[str],
+    prior_map: str | os.PathLike[str],
+    *,
+    topic: str | None = None,
+    poses: str | os.PathLike[str] | None = None,
+    pose_topic: str | None = None,
+    map_frame: str = "map",
+    run_topic: str | None = None,
+    keep_bev: bool = True,
+) -> RunScore:
+    """Score one run directory against the ground truth of ``session`` and ``prior_map``."""
+    from chamelion_cli.io.pcd import read_pcd
+    from chamelion_cli.io.runbag import read_run_scans
+    from chamelion_cli.io.session import open_session
+
+    run = Path(run_dir)
+    info = _run_info(run)
+    method = str(info.get("method") or run.name)
+
+    # --- map side
+    labels_path = run / "map_labels.pcd"
+    if not labels_path.is_file():
+        raise InputError(f"{run}: no map_labels.pcd (the data contract's per-prior-point prediction)")
+    prior = read_pcd(prior_map, frame_id=map_frame)
+    if "label" not in prior.fields:
+        raise InputError(f"{prior_map}: the prior map has no `label` field (ground truth) to score against")
+    pred_map = read_pcd(labels_path, frame_id=map_frame)
+    if "change" not in pred_map.fields:
+        raise InputError(f"{labels_path}: no `change` field")
+    if pred_map.num_points != prior.num_points:
+        raise InputError(
+            f"{labels_path} has {pred_map.num_points} points but the prior map {prior_map} has "
+            f"{prior.num_points}: was the run made with this map?"
+        )
+    gt_map = np.asarray(prior.fields["label"]).reshape(-1)
+    pm = np.asarray(pred_map.fields["change"]).reshape(-1)
+    mcounts = map_counts(gt_map, pm)
+    map_xy = map_outcome = None
+    if keep_bev:
+        map_xy = prior.points[:, :2].copy()
+        map_outcome = _map_outcome(gt_map, pm)
+
+    # --- scan side: stream both, match by stamp
+    gt_session = open_session(session, topic=topic, poses=poses, pose_topic=pose_topic, map_frame=map_frame)
+    preds = read_run_scans(run, map_frame=map_frame, topic=run_topic)
+    pending = next(preds, None)
+    total = ScanCounts()
+    frames: list[dict[str, Any]] = []
+    missing = 0
+    rng = np.random.default_rng(0)
+    bev_xy: list[np.ndarray] = []
+    bev_out: list[np.ndarray] = []
+    try:
+        for gt_scan in gt_session:
+            label = gt_scan.fields.get("label")
+            if label is None:
+                raise InputError(
+                    f"{session}: scan {gt_scan.index} has no `label` field (ground truth) to score"
+                )
+            label = np.asarray(label).reshape(-1)
+            # predictions for scans the session no longer has (other stamps) are skipped over
+            while pending is not None and pending[1] < gt_scan.stamp_ns:
+                pending = next(preds, None)
+            if pending is not None and pending[1] == gt_scan.stamp_ns:
+                pred = pending[2]
+                if pred.size != label.size:
+                    raise InputError(
+                        f"{run}: the prediction for scan {gt_scan.index} has {pred.size} points, the input "
+                        f"{label.size}: annotated scans must hold exactly the input points in input order"
+                    )
+                pending = next(preds, None)
+                is_missing = False
+            else:
+                pred = np.zeros(label.size, dtype=np.uint8)
+                missing += 1
+                is_missing = True
+            c = scan_counts(label, pred)
+            total = total + c
+            frames.append(
+                {
+                    "index": gt_scan.index,
+                    "stamp_ns": gt_scan.stamp_ns,
+                    "iou": c.iou,
+                    "tc": c.tc,
+                    "fc": c.fc,
+                    "fs": c.fs,
+                    "missing": is_missing,
+                }
+            )
+            if keep_bev and gt_scan.pose is not None:
+                xy, out = _scan_bev(gt_scan, label, pred, rng)
+                bev_xy.append(xy)
+                bev_out.append(out)
+        extra = 0
+        while pending is not None:
+            extra += 1
+            pending = next(preds, None)
+    finally:
+        gt_session.close()
+    if not frames:
+        raise InputError(f"{session}: no scans to score")
+    return RunScore(
+        run_dir=run,
+        method=method,
+        scan=total,
+        map=mcounts,
+        frames=frames,
+        missing_frames=missing,
+        extra_frames=extra,
+        timings=_timings(run, info),
+        map_xy=map_xy,
+        map_outcome=map_outcome,
+        scan_xy=np.concatenate(bev_xy) if bev_xy else None,
+        scan_outcome=np.concatenate(bev_out) if bev_out else None,
+    )
+
+
+# outcome codes for the pictures
+MAP_OUTCOMES = {0: "kept static", 1: "true removal", 2: "false removal", 3: "missed removal", 4: "unlabelled"}
+SCAN_OUTCOMES = {0: "static", 1: "true change", 2: "false change", 3: "missed change"}
+
+
+def _map_outcome(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    g = gt.astype(np.int64)
+    removed = pred.astype(np.int64) == Label.NEGATIVE
+    out = np.full(g.shape, 4, dtype=np.uint8)
+    out[(g == 0) & ~removed] = 0
+    out[(g == 2) & removed] = 1
+    out[(g == 0) & removed] = 2
+    out[(g == 2) & ~removed] = 3
+    return out
+
+
+def _scan_bev(
+    scan: Any, label: np.ndarray, pred: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    g = label.astype(np.int64)
+    is_pc = pred.astype(np.int64) == Label.POSITIVE
+    valid = np.asarray(scan.valid, dtype=bool)
+    codes = np.full(g.shape, -1, dtype=np.int8)
+    codes[(g == 0) & ~is_pc] = 0
+    codes[(g == 1) & is_pc] = 1
+    codes[(g == 0) & is_pc] = 2
+    codes[(g == 1) & ~is_pc] = 3
+    codes[~valid] = -1
+    keep = [_sample(rng, np.flatnonzero(codes == 0), _BEV_STATIC_PER_FRAME)]
+    keep.append(_sample(rng, np.flatnonzero(codes > 0), _BEV_CHANGE_PER_FRAME))
+    idx = np.concatenate(keep)
+    pts = scan.points[idx].astype(np.float64)
+    pose = scan.pose
+    xy = ((pose[:3, :3] @ pts.T).T + pose[:3, 3])[:, :2].astype(np.float32)
+    return xy, codes[idx].astype(np.uint8)
+
+
+def score_runs(
+    run_dirs: list[str | os.PathLike[str]],
+    session: str | os.PathLike[str],
+    prior_map: str | os.PathLike[str],
+    **kwargs: Any,
+) -> list[RunScore]:
+    """Score several runs of the same inputs (see :func:`score_run` for the keywords)."""
+    if not run_dirs:
+        raise InputError("no run directories given")
+    return [score_run(r, session, prior_map, **kwargs) for r in run_dirs]
