@@ -1,0 +1,28 @@
+"""`chamelion simulate`: synthetic multi-session LiDAR scenarios with ground truth.
+
+Public API: :func:`simulate_scenario` (write a scenario directory), :func:`build_scenario` and
+:func:`simulate_session` (in memory), the world model (:class:`World`, :class:`RayCaster`) and
+the sensor models (:func:`get_sensor`). Importing this package does not import numba; the ray
+caster compiles (and caches) its kernels on first use.
+"""
+
+from __future__ import annotations
+
+from chamelion_cli.sim.scenario import Frame, Scenario, build_scenario, simulate_scenario, simulate_session
+from chamelion_cli.sim.sensors import SENSORS, SensorModel, get_sensor, sensor_names
+from chamelion_cli.sim.world import Instance, RayCaster, World
+
+__all__ = [
+    "SENSORS",
+    "Frame",
+    "Instance",
+    "RayCaster",
+    "Scenario",
+    "SensorModel",
+    "World",
+    "build_scenario",
+    "get_sensor",
+    "sensor_names",
+    "simulate_scenario",
+    "simulate_session",
+]
