@@ -14,10 +14,14 @@ so a session streams: only one message is held at a time.
 
 from __future__ import annotations
 
+import bisect
+import contextlib
 import heapq
+import mmap
 import os
 import re
-from collections.abc import Iterable, Iterator
+import struct
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -78,6 +82,10 @@ class BagSource:
     start_ns: int | None = None
     end_ns: int | None = None
     metadata: dict[str, str] = field(default_factory=dict)
+
+    def custom_metadata(self) -> dict[str, str]:
+        """The bag's custom metadata (rosbag2 ``custom_data``, MCAP metadata records)."""
+        return self.metadata
 
     def read(self, topics: Iterable[str]) -> Iterator[tuple[str, int, Any]]:
         """Yield ``(topic, log_time_ns, payload)`` for the given topics in log-time order."""
@@ -144,14 +152,25 @@ def _check_mcap_file(path: Path) -> None:
 class McapSource(BagSource):
     """The fast path: ``mcap`` reader + hand-written PointCloud2 CDR parsing."""
 
-    def __init__(self, path: Path, files: list[Path], kind: str, metadata: dict[str, str] | None = None):
-        super().__init__(path=path, kind=kind, metadata=dict(metadata or {}))
+    def __init__(
+        self,
+        path: Path,
+        files: list[Path],
+        kind: str,
+        metadata_loader: Callable[[], dict[str, str]] | None = None,
+    ):
+        super().__init__(path=path, kind=kind)
         from mcap.exceptions import McapError
+
+        self._metadata_loader = metadata_loader
         from mcap.reader import make_reader
 
         self.files = files
         self._handles: list[Any] = []
         self._readers: list[Any] = []
+        self._summaries: list[Any] = []
+        self._maps: list[Any] = []
+        self._meta_records: list[tuple[str, dict[str, str]]] = []
         self._schemas: dict[str, str] = {}
         self._ts: Any = None
         counts: dict[str, int] = {}
@@ -169,8 +188,8 @@ class McapSource(BagSource):
                     raise InputError(
                         f"{f}: MCAP file has no summary section (unindexed); re-index it with `mcap recover`"
                     )
-                for md in reader.iter_metadata():
-                    self._take_metadata(md.name, md.metadata)
+                if metadata_loader is None:  # else a rosbag2 directory's metadata.yaml gives custom_data
+                    self._meta_records.extend((md.name, md.metadata) for md in reader.iter_metadata())
             except McapError as exc:
                 raise InputError(f"{f}: MCAP file is corrupt ({exc})") from None
             except (ValueError, KeyError, OSError, EOFError) as exc:
@@ -178,6 +197,7 @@ class McapSource(BagSource):
                     f"{f}: MCAP file is corrupt or truncated ({type(exc).__name__}: {exc})"
                 ) from None
             self._readers.append(reader)
+            self._summaries.append(summary)
             per_channel = summary.statistics.channel_message_counts if summary.statistics else {}
             for cid, ch in summary.channels.items():
                 schema = summary.schemas.get(ch.schema_id)
@@ -191,6 +211,16 @@ class McapSource(BagSource):
         self.topics = {t: TopicInfo(t, types[t], counts[t], encodings[t]) for t in types}
         self.start_ns = min(starts) if starts else None
         self.end_ns = max(ends) if ends else None
+
+    def custom_metadata(self) -> dict[str, str]:
+        """Custom metadata, parsed on first use (the embedded rosbag2 YAML costs ~20 ms to parse)."""
+        if self._metadata_loader is not None:
+            loader, self._metadata_loader = self._metadata_loader, None
+            self.metadata.update(loader())
+        records, self._meta_records = self._meta_records, []
+        for name, md in records:
+            self._take_metadata(name, md)
+        return self.metadata
 
     def _take_metadata(self, name: str, md: dict[str, str]) -> None:
         if name == "rosbag2" and "serialized_metadata" in md:
@@ -208,9 +238,11 @@ class McapSource(BagSource):
                 self.metadata.setdefault(f"{name}.{k}" if name else k, v)
 
     def read(self, topics: Iterable[str]) -> Iterator[tuple[str, int, Any]]:
-        """Messages of ``topics`` from every file, merged by log time."""
-        from mcap.exceptions import McapError
+        """Messages of ``topics`` from every file, merged by log time.
 
+        Payloads are zero-copy memoryviews into the memory-mapped file where the chunk is
+        uncompressed (bytes of the decompressed chunk otherwise).
+        """
         wanted = [t for t in topics if t in self.topics]
         for t in wanted:
             enc = self.topics[t].encoding
@@ -220,24 +252,95 @@ class McapSource(BagSource):
                 )
         if not wanted:
             return
-
-        def one(reader: Any, f: Path) -> Iterator[tuple[int, int, str, bytes]]:
-            try:
-                for k, (_, channel, message) in enumerate(
-                    reader.iter_messages(topics=wanted, log_time_order=True)
-                ):
-                    yield message.log_time, k, channel.topic, message.data
-            except McapError as exc:
-                raise InputError(f"{f}: MCAP file is corrupt ({exc})") from None
-            except (ValueError, KeyError, OSError, EOFError) as exc:
-                raise InputError(
-                    f"{f}: MCAP file is corrupt or truncated ({type(exc).__name__}: {exc})"
-                ) from None
-
-        streams = [one(r, f) for r, f in zip(self._readers, self.files, strict=True)]
+        streams = [self._read_file(k, set(wanted)) for k in range(len(self.files))]
         merged = streams[0] if len(streams) == 1 else heapq.merge(*streams, key=lambda m: (m[0], m[1]))
         for log_time, _, topic, data in merged:
             yield topic, log_time, data
+
+    def _read_file(self, k: int, wanted: set[str]) -> Iterator[tuple[int, int, str, Any]]:
+        from mcap.exceptions import McapError
+
+        f, summary = self.files[k], self._summaries[k]
+        try:
+            if summary.chunk_indexes:
+                yield from self._chunked(k, wanted)
+                return
+            # Messages outside chunks (an unchunked writer): the mcap library's reader handles it.
+            for n, (_, channel, message) in enumerate(
+                self._readers[k].iter_messages(topics=sorted(wanted), log_time_order=True)
+            ):
+                yield message.log_time, n, channel.topic, message.data
+        except McapError as exc:
+            raise InputError(f"{f}: MCAP file is corrupt ({exc})") from None
+        except (ValueError, KeyError, OSError, EOFError, struct.error, IndexError) as exc:
+            raise InputError(
+                f"{f}: MCAP file is corrupt or truncated ({type(exc).__name__}: {exc})"
+            ) from None
+
+    def _mmap(self, k: int) -> memoryview:
+        while len(self._maps) <= k:
+            self._maps.append(None)
+        if self._maps[k] is None:
+            fh = self._handles[k]
+            self._maps[k] = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        return memoryview(self._maps[k])
+
+    def _chunked(self, k: int, wanted: set[str]) -> Iterator[tuple[int, int, str, Any]]:
+        """Walk the chunks of file ``k`` directly (the mcap library copies every record twice).
+
+        Chunk record: opcode u8, length u64, then start u64, end u64, uncompressed size u64,
+        crc u32, compression (u32-prefixed string), records (u64-prefixed). Message record inside:
+        opcode 0x05, length u64, channel u16, sequence u32, log_time u64, publish_time u64, data.
+        """
+        summary = self._summaries[k]
+        ids = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in wanted}
+        chunks = sorted(
+            (c for c in summary.chunk_indexes if ids.keys() & c.message_index_offsets.keys()),
+            key=lambda c: (c.message_start_time, c.chunk_start_offset),
+        )
+        mm = self._mmap(k)
+        u32, u64 = struct.Struct("<I"), struct.Struct("<Q")
+        head = struct.Struct("<BQ")
+        msg_head = struct.Struct("<HIQQ")
+        seq = 0
+        pending: list[tuple[int, int, str, Any]] = []
+        for i, c in enumerate(chunks):
+            pos = c.chunk_start_offset
+            op, _ = head.unpack_from(mm, pos)
+            if op != 0x06:
+                raise InputError(f"{self.files[k]}: MCAP chunk index points at a record of type {op:#x}")
+            pos += 9 + 28
+            (clen,) = u32.unpack_from(mm, pos)
+            compression = bytes(mm[pos + 4 : pos + 4 + clen]).decode()
+            pos += 4 + clen
+            (rlen,) = u64.unpack_from(mm, pos)
+            pos += 8
+            if compression == "":
+                records: Any = mm[pos : pos + rlen]
+            else:
+                records = memoryview(_decompress(compression, mm[pos : pos + rlen], c.uncompressed_size))
+            out: list[tuple[int, int, str, Any]] = []
+            p, end = 0, len(records)
+            while p + 9 <= end:
+                op, length = head.unpack_from(records, p)
+                if op == 0x05:
+                    cid, _, log_time, _ = msg_head.unpack_from(records, p + 9)
+                    topic = ids.get(cid)
+                    if topic is not None:
+                        out.append((log_time, seq, topic, records[p + 9 + 22 : p + 9 + length]))
+                        seq += 1
+                p += 9 + length
+            if p != end:
+                raise InputError(f"{self.files[k]}: MCAP chunk at byte {c.chunk_start_offset} is malformed")
+            out.sort(key=lambda m: (m[0], m[1]))
+            if pending:
+                out = list(heapq.merge(pending, out, key=lambda m: (m[0], m[1])))
+            # Chunks may overlap in time: hold back what is not earlier than the next chunk's start.
+            nxt = chunks[i + 1].message_start_time if i + 1 < len(chunks) else None
+            cut = len(out) if nxt is None else bisect.bisect_left(out, nxt, key=lambda m: m[0])
+            yield from out[:cut]
+            pending = out[cut:]
+        yield from pending
 
     def decode(self, topic: str, payload: Any) -> Any:
         """rosbags' CDR deserializer for everything that is not a point cloud."""
@@ -258,11 +361,28 @@ class McapSource(BagSource):
         return parse_pointcloud2(payload)
 
     def close(self) -> None:
-        """Close every file handle."""
+        """Close every file handle (a memory map still viewed by live arrays is left to the GC)."""
+        for m in self._maps:
+            if m is not None:
+                with contextlib.suppress(BufferError):
+                    m.close()
+        self._maps.clear()
         for fh in self._handles:
             fh.close()
         self._handles.clear()
         self._readers.clear()
+
+
+def _decompress(compression: str, data: memoryview, size: int) -> bytes:
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    raise InputError(f"MCAP chunk compression {compression!r} is not supported (zstd, lz4)")
 
 
 # -- rosbags (ROS1, sqlite3) -----------------------------------------------------------------
@@ -333,14 +453,36 @@ def _one_line(exc: BaseException) -> str:
 # -- dispatch --------------------------------------------------------------------------------
 
 
-def _rosbag2_metadata(path: Path) -> dict[str, Any]:
+def _rosbag2_metadata(path: Path, text: str) -> dict[str, Any]:
     from ruamel.yaml import YAML
 
     try:
-        info = YAML(typ="safe").load((path / "metadata.yaml").read_text())
+        info = YAML(typ="safe").load(text)
         return dict(info["rosbag2_bagfile_information"])
     except Exception as exc:
         raise InputError(f"{path}/metadata.yaml: not a rosbag2 metadata file ({_one_line(exc)})") from None
+
+
+def _unquote(v: str) -> str:
+    v = v.strip()
+    if len(v) >= 2 and v[0] == v[-1] and v[0] in "'\"":
+        return v[1:-1]
+    return v
+
+
+def _quick_rosbag2_layout(text: str) -> tuple[str, str, list[str]] | None:
+    """storage, compression mode and files from block-style metadata.yaml, without a YAML parser.
+
+    Parsing the whole file with ruamel costs ~20 ms; opening a bag needs only these three keys.
+    Anything not in the plain layout that rosbag2 and rosbags write returns None (full parse).
+    """
+    storage = re.search(r"^\s+storage_identifier:[ \t]*(\S+)[ \t]*$", text, re.M)
+    comp = re.search(r"^\s+compression_mode:[ \t]*(.*?)[ \t]*$", text, re.M)
+    files = re.search(r"^\s+relative_file_paths:[ \t]*\n((?:[ \t]*-[ \t]+\S.*\n?)+)", text, re.M)
+    if not (storage and comp and files) or "rosbag2_bagfile_information:" not in text:
+        return None
+    names = [_unquote(line.split("-", 1)[1]) for line in files.group(1).splitlines() if line.strip()]
+    return _unquote(storage.group(1)), _unquote(comp.group(1)), names
 
 
 def classify_path(path: str | os.PathLike[str]) -> str:
@@ -404,15 +546,29 @@ def open_bag(path: str | os.PathLike[str]) -> BagSource:
             p, files, f"directory of {len(files)} ROS1 bags" if len(files) > 1 else "ROS1 bag"
         )
     if kind == "rosbag2":
-        info = _rosbag2_metadata(p)
-        custom = {str(k): str(v) for k, v in (info.get("custom_data") or {}).items()}
-        storage = str(info.get("storage_identifier", ""))
-        compression = str(info.get("compression_mode", "") or "")
-        rel = [p / f for f in info.get("relative_file_paths", [])]
+        try:
+            text = (p / "metadata.yaml").read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"{p}/metadata.yaml: cannot read ({_one_line(exc)})") from None
+
+        def custom() -> dict[str, str]:
+            info = _rosbag2_metadata(p, text)
+            return {str(k): str(v) for k, v in (info.get("custom_data") or {}).items()}
+
+        quick = _quick_rosbag2_layout(text)
+        if quick is None:
+            info = _rosbag2_metadata(p, text)
+            quick = (
+                str(info.get("storage_identifier", "")),
+                str(info.get("compression_mode", "") or ""),
+                [str(f) for f in info.get("relative_file_paths", [])],
+            )
+        storage, compression, names = quick
+        rel = [p / f for f in names]
         if storage == "mcap" and compression in ("", "none") and rel:
             missing = [f for f in rel if not f.is_file()]
             if missing:
                 raise InputError(f"{p}: metadata.yaml lists {missing[0].name}, which is missing")
-            return McapSource(p, rel, "rosbag2 (MCAP)", metadata=custom)
-        return RosbagsSource(p, [p], f"rosbag2 ({storage or 'unknown storage'})", metadata=custom)
+            return McapSource(p, rel, "rosbag2 (MCAP)", metadata_loader=custom)
+        return RosbagsSource(p, [p], f"rosbag2 ({storage or 'unknown storage'})", metadata=custom())
     raise InputError(f"{p}: is a folder of scans, not a bag")

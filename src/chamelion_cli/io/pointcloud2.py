@@ -174,7 +174,9 @@ def decode_pointcloud2_parts(
                     offset=offset,
                     strides=(row_step, point_step, *tail_strides),
                 ).reshape(n, *tail)  # padded rows: this reshape copies
-            if not dt.isnative:
+            if name in ("x", "y", "z") and count == 1:
+                pass  # copied into ``points`` below anyway
+            elif not dt.isnative:
                 arr = arr.astype(base)  # byte swap into native order (a copy)
             elif not arr.flags.aligned:
                 arr = arr.copy()  # e.g. ROS1 payloads: unaligned reads are slow, copy once
@@ -191,7 +193,10 @@ def decode_pointcloud2_parts(
         points[:, 0] = xyz["x"]
         points[:, 1] = xyz["y"]
         points[:, 2] = xyz["z"]
-    valid = np.isfinite(points).all(axis=1)
+    # Column by column: isfinite(...).all(axis=1) is ~15x slower on (N, 3).
+    valid = np.isfinite(points[:, 0])
+    valid &= np.isfinite(points[:, 1])
+    valid &= np.isfinite(points[:, 2])
     return points, out, valid
 
 

@@ -109,7 +109,6 @@ class Session:
         self.map_frame = map_frame
         self.strict_pose_range = strict_pose_range
         self.skipped_no_pose = 0
-        self.metadata: dict[str, str] = {}
         self._source: BagSource | None = None
         self._folder: ScanFolder | None = None
         self._poses: PoseSource | None = None
@@ -167,7 +166,6 @@ class Session:
         source = open_bag(self.path)
         self._source = source
         self.container = source.kind
-        self.metadata = dict(source.metadata)
         self.topic = _pick_topic(source, topic)
         self.num_messages = source.topics[self.topic].count
         self.frame_id, first_stamp = self._first_cloud(source)
@@ -257,6 +255,11 @@ class Session:
                 note = f", {child} taken as the sensor frame {self.frame_id}"
         track.description += f" [{parent or '?'} -> {child or self.frame_id}{note}]"
         return track
+
+    @property
+    def metadata(self) -> dict[str, str]:
+        """Custom metadata stored in the bag (empty for folders and bags without any)."""
+        return {} if self._source is None else dict(self._source.custom_metadata())
 
     # -- streaming ---------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Scan]:
