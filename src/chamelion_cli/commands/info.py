@@ -2,14 +2,165 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import typer
 
-from chamelion_cli.commands._common import PANEL_INSPECT, not_implemented
+from chamelion_cli.commands._common import PANEL_INSPECT
+
+HELP = """Show what a bag, bag directory, MCAP, scan folder or PCD map holds: topics, clouds, fields, pose sources.
+
+Like `ros2 bag info`, for what chamelion needs: duration and messages per topic; for each
+PointCloud2 topic its frame, fields (name, type, count), points per message (min/median/max) and
+whether a ground-truth `label` field exists; the pose sources found (odometry / pose topics, tf
+chains) and which one `detect` / `build-map` would pick by themselves.
+
+[bold]Examples[/bold]
+
+  chamelion info drive.bag
+  chamelion info rosbag2_dir --topic /points --json
+  chamelion info kitti_seq/ --poses poses.txt
+  chamelion info prior.pcd
+"""
+
+
+def _time(ns: int | None) -> str:
+    if ns is None:
+        return "-"
+    import datetime as dt
+
+    t = dt.datetime.fromtimestamp(ns / 1e9, tz=dt.timezone.utc)
+    return f"{t:%Y-%m-%d %H:%M:%S}.{(ns % 10**9) // 10**6:03d} UTC ({ns / 1e9:.3f})"
+
+
+def _fields(fields: list[dict[str, Any]]) -> str:  # one line, for the PCD summary
+    return ", ".join(
+        f"{f['name']}:{f['type']}" + (f"[{f['count']}]" if f["count"] > 1 else "") for f in fields
+    )
+
+
+def render(info: dict[str, Any]) -> None:
+    """Print ``info`` (from :func:`chamelion_cli.io.inspect.inspect_path`) as rich tables."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(soft_wrap=False)
+    console.print(f"[bold]{info['path']}[/bold]  ({info['container']})")
+    if "points" in info:  # a PCD map
+        console.print(f"points: {info['points']:,} ({info['finite_points']:,} finite)")
+        console.print(f"fields: {_fields(info['fields'])}")
+        if info["bounds_min"] is not None:
+            console.print(f"bounds: {info['bounds_min']} .. {info['bounds_max']}")
+        if info["ground_truth_labels"]:
+            console.print(f"ground-truth label counts: {info['label_counts']}")
+        else:
+            console.print("ground-truth labels: no `label` field")
+        return
+    console.print(f"start: {_time(info['start_ns'])}")
+    console.print(f"end:   {_time(info['end_ns'])}")
+    console.print(f"duration: {info['duration_s']:.3f} s   messages: {info['messages']:,}")
+    if info.get("stamps_from"):
+        console.print(f"stamps from: {info['stamps_from']}")
+    if info["topics"]:
+        t = Table(title="Topics", title_justify="left")
+        t.add_column("topic")
+        t.add_column("type")
+        t.add_column("messages", justify="right")
+        for row in info["topics"]:
+            t.add_row(row["topic"], row["type"], f"{row['messages']:,}")
+        console.print(t)
+    for pc in info["point_clouds"]:
+        st = pc["points_per_message"]
+        t = Table(
+            title=f"Point cloud {pc['topic'] or '(scan files)'}", title_justify="left", show_header=False
+        )
+        t.add_column("key", style="bold")
+        t.add_column("value")
+        t.add_row(
+            "frame",
+            pc["frame_id"]
+            + ("" if len(pc.get("frames", {})) <= 1 else f" (also {', '.join(list(pc['frames'])[1:])})"),
+        )
+        t.add_row(
+            "messages",
+            f"{pc['messages']:,}" + ("" if pc.get("rate_hz") is None else f" at {pc['rate_hz']:.2f} Hz"),
+        )
+        t.add_row("points per message", f"min {st['min']:,}  median {st['median']:,}  max {st['max']:,}")
+        t.add_row(
+            "ground-truth labels",
+            f"yes (`label` {pc['label_type']})" if pc["ground_truth_labels"] else "no `label` field",
+        )
+        flags = [
+            n for n, on in (("organized", pc.get("organized")), ("big-endian", pc.get("big_endian"))) if on
+        ]
+        if flags:
+            t.add_row("layout", ", ".join(flags))
+        console.print(t)
+        ft = Table(title_justify="left")
+        ft.add_column("field")
+        ft.add_column("type")
+        ft.add_column("count", justify="right")
+        for f in pc["fields"]:
+            ft.add_row(f["name"], f["type"], str(f["count"]))
+        console.print(ft)
+    if info["pose_topics"]:
+        t = Table(title="Pose topics", title_justify="left")
+        for col in ("topic", "type", "msgs", "frames", "time range (s)"):
+            t.add_column(col)
+        for p in info["pose_topics"]:
+            rng = (
+                "-"
+                if p["first_stamp_ns"] is None
+                else f"{p['first_stamp_ns'] / 1e9:.3f} .. {p['last_stamp_ns'] / 1e9:.3f}"
+            )
+            t.add_row(
+                p["topic"],
+                p["type"].split("/")[-1],
+                f"{p['messages']:,}",
+                f"{p['frame_id']} -> {p['child_frame_id'] or '?'}",
+                rng,
+            )
+        console.print(t)
+    if info["tf"]:
+        console.print(f"[bold]tf[/bold] ({', '.join(info['tf']['topics'])}):")
+        for chain in info["tf"]["chains"]:
+            console.print(f"  {chain}")
+    for pc in info["point_clouds"]:
+        pose = pc["poses"]
+        name = pc["topic"] or "scans"
+        if pose["source"] and pose["source"] != "none":
+            console.print(f"poses for {name}: {pose['source']}")
+        else:
+            console.print(f"poses for {name}: none ({pose['reason']})")
+    if info["metadata"]:
+        console.print("metadata:")
+        for k, v in info["metadata"].items():
+            short = v if len(v) <= 100 else v[:97] + "..."
+            console.print(f"  {k}: {short}", markup=False)
 
 
 def register(app: typer.Typer) -> None:
     """Add the command to the app."""
 
-    @app.command("info", rich_help_panel=PANEL_INSPECT, help="Show what a bag, bag directory, MCAP or scan folder holds: topics, clouds, fields, pose sources.")
-    def _cmd() -> None:
-        not_implemented("info", 2)
+    @app.command("info", rich_help_panel=PANEL_INSPECT, help=HELP)
+    def _cmd(
+        path: Path = typer.Argument(
+            ..., help="A .bag, .mcap, rosbag2 directory, split-bag directory, scan folder or .pcd."
+        ),
+        topic: str | None = typer.Option(None, "--topic", help="Only this PointCloud2 topic."),
+        poses: Path | None = typer.Option(
+            None, "--poses", help="Check a TUM / KITTI poses file against the scans."
+        ),
+        map_frame: str = typer.Option("map", "--map-frame", help="Map frame for /tf chains."),
+        as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON instead of tables."),
+    ) -> None:
+        from chamelion_cli.io.inspect import inspect_path
+
+        info = inspect_path(path, topic=topic, map_frame=map_frame, poses=poses)
+        if as_json:
+            import json
+
+            typer.echo(json.dumps(info, indent=2))
+        else:
+            render(info)

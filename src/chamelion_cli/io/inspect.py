@@ -1,0 +1,282 @@
+"""What a recording or map holds, as a plain dict (``chamelion info`` renders it; ``--json`` dumps it).
+
+:func:`inspect_path` reads headers only where it can (MCAP point clouds are parsed without
+touching their point data; PCD maps are fully read for bounds and label counts).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chamelion_cli.errors import ChamelionError, InputError, TopicError
+from chamelion_cli.io.bags import PC2_TYPE, BagSource, classify_path, open_bag
+from chamelion_cli.io.pointcloud2 import DATATYPE_NAMES
+
+__all__ = ["inspect_path"]
+
+LABEL_FIELD = "label"
+
+
+def _stats(values: list[int]) -> dict[str, int]:
+    if not values:
+        return {"min": 0, "median": 0, "max": 0}
+    a = np.asarray(values)
+    return {"min": int(a.min()), "median": int(np.median(a)), "max": int(a.max())}
+
+
+def _fields_of(cloud: Any) -> list[dict[str, Any]]:
+    out = []
+    for f in cloud.fields:
+        out.append(
+            {
+                "name": f.name,
+                "type": DATATYPE_NAMES.get(int(f.datatype), f"?{f.datatype}"),
+                "count": max(int(f.count), 1),
+            }
+        )
+    return out
+
+
+def _cloud_topic(source: BagSource, topic: str) -> dict[str, Any]:
+    frames: dict[str, int] = {}
+    points: list[int] = []
+    stamps: list[int] = []
+    fields: list[dict[str, Any]] = []
+    organized = bigendian = False
+    for t, log_time, payload in source.read([topic]):
+        cloud = source.cloud(t, payload)
+        if not fields:
+            fields = _fields_of(cloud)
+        frames[cloud.frame_id] = frames.get(cloud.frame_id, 0) + 1
+        points.append(int(cloud.width) * int(cloud.height))
+        stamps.append(int(cloud.stamp_ns) or log_time)
+        organized |= int(cloud.height) > 1
+        bigendian |= bool(cloud.is_bigendian)
+    rate = None
+    if len(stamps) > 1 and stamps[-1] > stamps[0]:
+        rate = round((len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9), 3)
+    label = next((f for f in fields if f["name"] == LABEL_FIELD), None)
+    return {
+        "topic": topic,
+        "messages": len(points),
+        "frame_id": max(frames, key=frames.get) if frames else "",
+        "frames": frames,
+        "fields": fields,
+        "points_per_message": _stats(points),
+        "first_stamp_ns": stamps[0] if stamps else None,
+        "last_stamp_ns": stamps[-1] if stamps else None,
+        "rate_hz": rate,
+        "organized": organized,
+        "big_endian": bigendian,
+        "ground_truth_labels": label is not None,
+        "label_type": label["type"] if label else None,
+    }
+
+
+def _pose_topics(source: BagSource) -> list[dict[str, Any]]:
+    from chamelion_cli.io.poses import pose_from_msg
+    from chamelion_cli.io.session import find_pose_candidates
+
+    out = []
+    for topic in find_pose_candidates(source):
+        info = source.topics[topic]
+        first = last = None
+        parent = child = ""
+        n = 0
+        for t, _, payload in source.read([topic]):
+            s, parent, child, _ = pose_from_msg(info.msgtype, source.decode(t, payload))
+            first = s if first is None else min(first, s)
+            last = s if last is None else max(last, s)
+            n += 1
+        out.append(
+            {
+                "topic": topic,
+                "type": info.msgtype,
+                "messages": n,
+                "frame_id": parent,
+                "child_frame_id": child,
+                "first_stamp_ns": first,
+                "last_stamp_ns": last,
+            }
+        )
+    return out
+
+
+def _tf(source: BagSource) -> dict[str, Any] | None:
+    from chamelion_cli.io.session import read_tf_tree
+
+    tree = read_tf_tree(source)
+    if tree is None:
+        return None
+    return {
+        "topics": tree.description.split(" + "),
+        "chains": tree.describe_chains(),
+        "static_edges": sorted(f"{p} -> {c}" for c, (p, _) in tree.static.items()),
+        "dynamic_edges": sorted(f"{p} -> {c}" for c, (p, _) in tree.dynamic.items()),
+        "_tree": tree,
+    }
+
+
+def _auto_pose(path: Path, topic: str, map_frame: str, poses: Any) -> dict[str, Any]:
+    from chamelion_cli.io.session import open_session
+
+    try:
+        with open_session(path, topic=topic, poses=poses, map_frame=map_frame) as s:
+            return {"source": s.pose_source, "reason": None if s.pose_source != "none" else s.no_pose_reason}
+    except ChamelionError as exc:
+        if poses is not None:
+            raise
+        return {"source": None, "reason": str(exc)}
+
+
+def _inspect_bag(path: Path, topic: str | None, map_frame: str, poses: Any) -> dict[str, Any]:
+    with open_bag(path) as source:
+        clouds = sorted(t for t, i in source.topics.items() if i.msgtype == PC2_TYPE)
+        if topic is not None:
+            if topic not in source.topics:
+                listing = "".join(f"\n  --topic {t}" for t in clouds) or " (it has no PointCloud2 topic)"
+                raise TopicError(f"{path}: no topic {topic}; PointCloud2 topics:{listing}")
+            if source.topics[topic].msgtype != PC2_TYPE:
+                raise TopicError(
+                    f"{path}: topic {topic} is {source.topics[topic].msgtype}, not sensor_msgs/msg/PointCloud2"
+                )
+            clouds = [topic]
+        if not clouds:
+            have = ", ".join(f"{t} ({i.msgtype})" for t, i in sorted(source.topics.items())) or "no topics"
+            raise TopicError(f"{path}: no sensor_msgs/PointCloud2 topic (has {have})")
+        start, end = source.start_ns, source.end_ns
+        info: dict[str, Any] = {
+            "path": str(path),
+            "container": source.kind,
+            "start_ns": start,
+            "end_ns": end,
+            "duration_s": round((end - start) / 1e9, 3) if start is not None and end is not None else 0.0,
+            "messages": sum(i.count for i in source.topics.values()),
+            "topics": [
+                {"topic": t, "type": i.msgtype, "messages": i.count} for t, i in sorted(source.topics.items())
+            ],
+            "point_clouds": [_cloud_topic(source, t) for t in clouds],
+            "pose_topics": _pose_topics(source),
+            "metadata": dict(source.custom_metadata()),
+        }
+        tf = _tf(source)
+    tree = tf.pop("_tree") if tf else None
+    info["tf"] = tf
+    for pc in info["point_clouds"]:
+        frame = pc["frame_id"]
+        pc["tf_resolves"] = bool(tree is not None and tree.resolves(map_frame, frame))
+        pc["poses"] = _auto_pose(path, pc["topic"], map_frame, poses)
+    info["map_frame"] = map_frame
+    return info
+
+
+def _inspect_folder(path: Path, poses: Any) -> dict[str, Any]:
+    from chamelion_cli.io.folders import ScanFolder
+    from chamelion_cli.io.pcd import read_pcd_header
+    from chamelion_cli.io.session import open_session
+
+    folder = ScanFolder(path)
+    counts = []
+    fields: list[dict[str, Any]] = []
+    for f in folder.files:
+        if f.suffix == ".bin":
+            counts.append(f.stat().st_size // 16)
+            fields = fields or [
+                {"name": n, "type": "float32", "count": 1} for n in ("x", "y", "z", "intensity")
+            ]
+        else:
+            h = read_pcd_header(f)
+            counts.append(h.points)
+            fields = fields or [
+                {"name": n, "type": _pcd_type(t, s), "count": c}
+                for n, s, t, c in zip(h.fields, h.sizes, h.types, h.counts, strict=True)
+                if n != "_"
+            ]
+    with open_session(path, poses=poses) as s:
+        pose = {"source": s.pose_source, "reason": None if s.pose_source != "none" else s.no_pose_reason}
+    stamps = folder.stamps_ns
+    return {
+        "path": str(path),
+        "container": f"folder of {len(folder)} {folder.format} scans",
+        "start_ns": int(stamps[0]),
+        "end_ns": int(stamps[-1]),
+        "duration_s": round((int(stamps[-1]) - int(stamps[0])) / 1e9, 3),
+        "stamps_from": folder.stamp_origin,
+        "messages": len(folder),
+        "topics": [],
+        "point_clouds": [
+            {
+                "topic": None,
+                "messages": len(folder),
+                "frame_id": "lidar",
+                "fields": fields,
+                "points_per_message": _stats(counts),
+                "ground_truth_labels": any(f["name"] == LABEL_FIELD for f in fields),
+                "label_type": next((f["type"] for f in fields if f["name"] == LABEL_FIELD), None),
+                "poses": pose,
+            }
+        ],
+        "pose_topics": [],
+        "tf": None,
+        "metadata": {},
+    }
+
+
+def _pcd_type(t: str, size: int) -> str:
+    return {"I": "int", "U": "uint", "F": "float"}[t] + str(8 * size)
+
+
+def _inspect_pcd(path: Path) -> dict[str, Any]:
+    from chamelion_cli.io.pcd import read_pcd, read_pcd_header
+
+    h = read_pcd_header(path)
+    m = read_pcd(path)
+    finite = np.isfinite(m.points).all(axis=1)
+    pts = m.points[finite]
+    info: dict[str, Any] = {
+        "path": str(path),
+        "container": f"PCD map ({h.data})",
+        "points": m.num_points,
+        "finite_points": int(finite.sum()),
+        "fields": [
+            {"name": n, "type": _pcd_type(t, s), "count": c}
+            for n, s, t, c in zip(h.fields, h.sizes, h.types, h.counts, strict=True)
+            if n != "_"
+        ],
+        "bounds_min": [round(float(v), 3) for v in pts.min(axis=0)] if len(pts) else None,
+        "bounds_max": [round(float(v), 3) for v in pts.max(axis=0)] if len(pts) else None,
+        "ground_truth_labels": LABEL_FIELD in m.fields,
+    }
+    if LABEL_FIELD in m.fields:
+        codes, n = np.unique(m.fields[LABEL_FIELD], return_counts=True)
+        info["label_counts"] = {str(int(c)): int(k) for c, k in zip(codes, n, strict=True)}
+    return info
+
+
+def inspect_path(
+    path: str | os.PathLike[str],
+    topic: str | None = None,
+    map_frame: str = "map",
+    poses: str | os.PathLike[str] | None = None,
+) -> dict[str, Any]:
+    """Describe a bag, MCAP, rosbag2 directory, split directory, scan folder or PCD map.
+
+    Raises the same typed errors as :func:`~chamelion_cli.io.session.open_session`.
+    """
+    p = Path(path)
+    if p.is_file() and p.suffix.lower() == ".pcd":
+        if topic is not None:
+            raise TopicError(f"{p}: is a PCD map; --topic applies to bags only")
+        return _inspect_pcd(p)
+    kind = classify_path(p)
+    if kind == "folder":
+        if topic is not None:
+            raise TopicError(f"{p}: is a folder of scans; --topic applies to bags only")
+        return _inspect_folder(p, poses)
+    if kind not in ("ros1", "mcap", "rosbag2", "split-mcap", "split-ros1"):
+        raise InputError(f"{p}: cannot inspect {kind}")
+    return _inspect_bag(p, topic, map_frame, poses)
