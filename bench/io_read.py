@@ -94,9 +94,13 @@ def main() -> None:
         wt = write_bag(bag, args.scans, args.points)
         size = sum(f.stat().st_size for f in bag.iterdir())
         n_pts = args.scans * args.points
-        print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python {platform.python_version()}")
-        print(f"bag: {args.scans} scans x {args.points} points, {size / 1e6:.1f} MB, written in {wt:.2f} s "
-              f"({n_pts / wt / 1e6:.1f} M points/s)")
+        print(
+            f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python {platform.python_version()}"
+        )
+        print(
+            f"bag: {args.scans} scans x {args.points} points, {size / 1e6:.1f} MB, written in {wt:.2f} s "
+            f"({n_pts / wt / 1e6:.1f} M points/s)"
+        )
         # warm the page cache and imports once
         read_ours(bag)
         read_anyreader(bag, decode=False)

@@ -117,9 +117,12 @@ def test_decoder_matches_reference(layout):
     ref = reference_decode(bytes(data), height, width, fields, point_step, row_step, big)
     n = height * width
     assert points.shape == (n, 3) and points.dtype == np.float32 and points.flags.c_contiguous
-    ref_xyz = (
-        np.stack([ref[c].astype(np.float32) for c in "xyz"], axis=1) if n else np.zeros((0, 3), np.float32)
-    )
+    with np.errstate(over="ignore"):  # float64 beyond float32 range becomes inf, as in the decoder
+        ref_xyz = (
+            np.stack([ref[c].astype(np.float32) for c in "xyz"], axis=1)
+            if n
+            else np.zeros((0, 3), np.float32)
+        )
     np.testing.assert_array_equal(points, ref_xyz)  # NaN == NaN for assert_array_equal
     np.testing.assert_array_equal(valid, np.isfinite(ref_xyz).all(axis=1))
     assert set(got) == {f.name for f in fields} - {"x", "y", "z"}

@@ -140,6 +140,12 @@ def decode_pointcloud2_parts(
     order = ">" if is_bigendian else "<"
     # Without row padding the cloud is one run of n points, each point_step apart.
     flat = height <= 1 or row_step == width * point_step
+    if n and flat and not is_bigendian and _realign_pays(buf, fields, point_step):
+        # The layout is aligned but the buffer address is not (ROS1 payloads, MCAP records):
+        # one memcpy of the payload then zero-copy views beats one strided copy per field.
+        aligned = np.empty(n * point_step, dtype=np.uint8)
+        aligned[:] = buf[: n * point_step]
+        buf = aligned
 
     out: dict[str, np.ndarray] = {}
     xyz: dict[str, np.ndarray] = {}
@@ -198,6 +204,22 @@ def decode_pointcloud2_parts(
     valid &= np.isfinite(points[:, 1])
     valid &= np.isfinite(points[:, 2])
     return points, out, valid
+
+
+def _realign_pays(buf: np.ndarray, fields: Sequence[Any], point_step: int) -> bool:
+    """Whether >= 2 extra fields sit at aligned offsets of a buffer whose start is misaligned."""
+    addr = buf.ctypes.data
+    wins = 0
+    for f in fields:
+        name, offset, datatype, _ = _field_attrs(f)
+        size = DATATYPE_TO_DTYPE[datatype].itemsize if datatype in DATATYPE_TO_DTYPE else 1
+        if name in ("x", "y", "z") or size == 1:
+            continue
+        if offset % size or point_step % size:
+            continue  # misaligned by the layout itself: a copy per field is needed anyway
+        if (addr + offset) % size:
+            wins += 1
+    return wins >= 2
 
 
 def _names(fields: Sequence[Any]) -> str:
