@@ -94,7 +94,7 @@ def register(app: typer.Typer) -> None:
         if quiet:
             summary = simulate_scenario(out_dir, **kwargs)
         else:
-            with Progress(
+            bar = Progress(
                 TextColumn("[bold]{task.description}"),
                 BarColumn(),
                 MofNCompleteColumn(),
@@ -102,15 +102,22 @@ def register(app: typer.Typer) -> None:
                 TimeRemainingColumn(),
                 console=console,
                 transient=False,
-            ) as bar:
-                tasks: dict[str, int] = {}
+            )
+            tasks: dict[str, int] = {}
 
-                def on_progress(stage: str, done: int, total: int) -> None:
-                    if stage not in tasks:
-                        tasks[stage] = bar.add_task(stage, total=total)
-                    bar.update(tasks[stage], completed=done)
+            def on_progress(stage: str, done: int, total: int) -> None:
+                # started on the first frame, so option errors print without a stray bar
+                if not tasks:
+                    bar.start()
+                if stage not in tasks:
+                    tasks[stage] = bar.add_task(stage, total=total)
+                bar.update(tasks[stage], completed=done)
 
+            try:
                 summary = simulate_scenario(out_dir, progress=on_progress, **kwargs)
+            finally:
+                if tasks:
+                    bar.stop()
         if quiet:
             return
         table = Table(title=f"chamelion simulate -> {out_dir}", show_header=True, header_style="bold")

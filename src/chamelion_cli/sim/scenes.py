@@ -181,8 +181,8 @@ def _ground(
     if rough > 0:
         slope = rng.normal(0, 0.01, 2)
         hgt += slope[0] * gx + slope[1] * gy
-        for _ in range(6):  # a few smooth undulations, 8-30 m wavelength
-            wl = rng.uniform(8, 30)
+        for _ in range(6):  # a few smooth undulations, 12-40 m wavelength
+            wl = rng.uniform(12, 40)
             ang = rng.uniform(0, 2 * math.pi)
             ph = rng.uniform(0, 2 * math.pi)
             amp = rough * rng.uniform(0.3, 1.0) / 3
@@ -212,7 +212,7 @@ def _fill_block_edges(
 def _site(rng: np.random.Generator, size: str) -> Scene:
     nbx, nby = (3, 2) if size == "large" else (2, 2)
     layout = _grid_layout(nbx, nby, 16.0, 13.0, 7.0)
-    ground = _ground(layout.bounds, 14.0, rng, rough=0.6)
+    ground = _ground(layout.bounds, 14.0, rng, rough=0.35)
     world = World(ground)
     world.add(Instance(0, "ground", "structure", 0, 0, 0, 0, (0, 0, 0)), [])
     bx0, by0, bx1, by1 = layout.bounds
@@ -245,7 +245,9 @@ def _site(rng: np.random.Generator, size: str) -> Scene:
         block = layout.blocks[bi]
         theme = themes[n_block % len(themes)] if n_block < len(themes) else str(rng.choice(themes))
         _site_block(scene, rng, block, theme)
-        _fill_block_edges(scene, rng, block, {"cone": 3, "barrel": 2, "pallet_stack": 1, "ladder": 1}, 5)
+        _fill_block_edges(
+            scene, rng, block, {"cone": 3, "barrel": 2, "pallet_stack": 1, "ladder": 1, "toilet": 0.3}, 9
+        )
     return scene
 
 
