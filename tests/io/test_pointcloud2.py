@@ -261,3 +261,39 @@ def test_encode_rejects_what_pointcloud2_cannot_hold():
         {"x": np.zeros(2), "y": np.zeros(2), "z": np.zeros(2), "id": np.array([1, 2])}
     )
     assert pf[3].datatype == 5 and pf[0].datatype == 8  # int64 narrowed to int32; float64 kept
+
+
+def test_big_endian_cdr_message_and_big_endian_points():
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.LATEST)
+    t = ts.types
+    n = 7
+    rec = np.zeros(n, dtype=[("x", ">f4"), ("y", ">f4"), ("z", ">f4"), ("ring", ">u2")])
+    rec["x"], rec["y"], rec["z"], rec["ring"] = np.arange(n), -np.arange(n), 0.5, np.arange(n) * 3
+    pf = [PointField("x", 0, 7), PointField("y", 4, 7), PointField("z", 8, 7), PointField("ring", 12, 4)]
+    msg = t["sensor_msgs/msg/PointCloud2"](
+        header=t["std_msgs/msg/Header"](
+            stamp=t["builtin_interfaces/msg/Time"](sec=3, nanosec=9), frame_id="be"
+        ),
+        height=1,
+        width=n,
+        fields=[
+            t["sensor_msgs/msg/PointField"](name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
+            for f in pf
+        ],
+        is_bigendian=True,
+        point_step=rec.itemsize,
+        row_step=rec.itemsize * n,
+        data=np.frombuffer(rec.tobytes(), np.uint8),
+        is_dense=True,
+    )
+    raw = bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2", little_endian=False))
+    assert raw[1] == 0  # big-endian CDR encapsulation
+    view = parse_pointcloud2(raw)
+    assert (view.stamp_ns, view.frame_id, view.width, view.is_bigendian) == (3_000_000_009, "be", n, True)
+    points, fields, valid = decode_pointcloud2(view)
+    np.testing.assert_array_equal(points[:, 0], np.arange(n))
+    np.testing.assert_array_equal(points[:, 1], -np.arange(n))
+    assert fields["ring"].dtype == np.uint16 and fields["ring"].tolist() == [0, 3, 6, 9, 12, 15, 18]
+    assert valid.all()
