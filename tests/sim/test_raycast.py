@@ -75,7 +75,7 @@ def test_ray_from_inside_hits_the_wall_on_the_way_out() -> None:
     w = _world()
     _add(w, [box_part((0, 0, 1.5), (4, 4, 3), 0.5)])
     rc = w.caster()
-    t, hit, _ = rc.cast(np.array([0.5, 0, 1.0]), _unit([[1, 0, 0]]), 50.0)
+    t, _hit, _ = rc.cast(np.array([0.5, 0, 1.0]), _unit([[1, 0, 0]]), 50.0)
     assert t[0] == pytest.approx(1.5, abs=1e-9)
 
 
@@ -149,7 +149,7 @@ def test_cast_hits_lie_on_surfaces() -> None:
     rc = w.caster()
     d = _unit(np.c_[rng.normal(size=(3000, 2)), rng.normal(size=3000) * 0.3])
     o = np.array([0.0, 0.0, 1.2])
-    t, hit, _ = rc.cast(o, d, 60.0)
+    t, _hit, _ = rc.cast(o, d, 60.0)
     ok = np.isfinite(t)
     assert ok.sum() > 1000
     p = o + d[ok] * t[ok, None]
