@@ -135,13 +135,18 @@ class PatchworkGround:
 
 
 class GroundGrid:
-    """Local ground height from a scan's ground points: the median z per square cell (map frame).
+    """Local ground height from a scan's ground points: a low quantile of z per square cell.
+
+    A low quantile (not the median) because segmenters take in the bottoms of objects: in a
+    cell half covered by a box, its lowest 20 cm may be "ground" and would lift a median.
 
     ``height(points)`` is each point's height above the ground under it; cells without ground
     points (under a car, say) borrow the lowest median of their 8 neighbours; inf where none.
     """
 
-    def __init__(self, ground_points: np.ndarray, cell: float = 1.0) -> None:
+    def __init__(
+        self, ground_points: np.ndarray, cell: float = 1.0, quantile: float = 0.1, step: float = 0.08
+    ) -> None:
         from chamelion_cli.geometry.voxels import pack_keys
 
         self.cell = float(cell)
@@ -157,7 +162,20 @@ class GroundGrid:
         starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
         counts = np.diff(np.r_[starts, len(ks)])
         self.keys = ks[starts]
-        self.z = g[order[starts + counts // 2], 2]
+        z = g[order[starts + (counts * quantile).astype(np.int64)], 2]
+        # A cell whose only "ground" is the bottom of an object stands above its neighbours:
+        # no cell may be more than `step` above the lowest of its 8 neighbours.
+        self.z = z
+        cells = np.floor(g[order[starts], :2] / self.cell).astype(np.int64)
+        lowest = z.copy()
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                if dx or dy:
+                    nb = self._pack(
+                        np.column_stack([cells[:, 0] + dx, cells[:, 1] + dy, np.zeros(len(cells), np.int64)])
+                    )
+                    lowest = np.minimum(lowest, self._lookup(nb))
+        self.z = np.minimum(z, lowest + step)
 
     def _keys(self, pts: np.ndarray, dx: int = 0, dy: int = 0) -> np.ndarray:
         c = np.floor(pts[:, :2] / self.cell).astype(np.int64)

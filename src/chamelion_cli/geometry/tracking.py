@@ -188,6 +188,10 @@ class MultiObjectTracker:
                 ended.append(self.tracks.pop(tid))
         return assigned, ended
 
+    def drop(self, track_id: int) -> None:
+        """Forget a track (its detection was given to another one)."""
+        self.tracks.pop(track_id, None)
+
     def flush(self) -> list[Track]:
         """End every live track (at the end of a session)."""
         ended = list(self.tracks.values())

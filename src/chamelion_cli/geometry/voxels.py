@@ -77,7 +77,9 @@ def voxelize(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 class VoxelIndex:
-    """A growable map from packed voxel keys to dense ids ``0..n-1``, assigned in first-seen order.
+    """A growable map from packed voxel keys to dense ids ``0..n-1`` that never change.
+
+    Each :meth:`insert` gives its new keys the next ids, in key order.
 
     For streaming accumulation: per-voxel data lives in append-only arrays indexed by id, and only
     this index is sorted. New keys go to a small sorted "delta" index that is merged into the main

@@ -16,6 +16,7 @@ __all__ = ["VoxelAccumulator"]
 # "other" column, which never wins a majority vote and reads back as UNLABELLED.
 _MAX_LABEL_COLUMNS = 16
 UNLABELLED = -1
+_WINDOW = 64  # scans of per-voxel hit history (one uint64 mask)
 
 
 class VoxelAccumulator:
@@ -36,6 +37,7 @@ class VoxelAccumulator:
         self._npts = np.zeros(cap, np.int64)
         self._obs = np.zeros(cap, np.int32)
         self._last = np.full(cap, -1, np.int64)
+        self._recent = np.zeros(cap, np.uint64)
         self._alive = np.zeros(cap, bool)
         self._votes = np.zeros((cap, 0), np.int32)
         self._label_values: list[int] = []
@@ -58,6 +60,7 @@ class VoxelAccumulator:
         self._npts = grow(self._npts)
         self._obs = grow(self._obs)
         self._last = grow(self._last, -1)
+        self._recent = grow(self._recent)
         self._alive = grow(self._alive, False)
         self._votes = grow(self._votes)
 
@@ -107,9 +110,7 @@ class VoxelAccumulator:
         if scan < 0:
             self._obs[hit] += 1
         else:
-            fresh = hit[self._last[hit] != scan]
-            self._obs[fresh] += 1
-            self._last[hit] = scan
+            self._observe(hit, int(scan))
         self._alive[hit] = True
         if labels is not None:
             lab = np.asarray(labels).reshape(-1)
@@ -123,6 +124,27 @@ class VoxelAccumulator:
         self.points_added += len(pts)
         return ids
 
+    def _observe(self, hit: np.ndarray, scan: int) -> None:
+        """Count one observation per voxel per distinct scan, also for scans added out of order.
+
+        Tracked objects' points reach the map when their track ends, after later scans: each
+        voxel keeps a 64-bit mask of which of the 64 scans up to its latest one hit it, so a late
+        batch is not counted twice. Batches more than 64 scans late count as new (rare: voxels
+        shared by an object and its surroundings).
+        """
+        last = self._last[hit]
+        mask = self._recent[hit]
+        newer = scan > last
+        d = np.where(newer, scan - last, last - scan)
+        small = d < _WINDOW
+        shift = np.where(small, d, 0).astype(np.uint64)
+        bit = np.left_shift(np.uint64(1), shift)
+        older_seen = ~newer & small & ((mask & bit) != 0)
+        self._obs[hit] += (~older_seen).astype(np.int32)
+        shifted = np.where(small, np.left_shift(mask, shift), np.uint64(0))
+        self._recent[hit] = np.where(newer, shifted | np.uint64(1), np.where(small, mask | bit, mask))
+        self._last[hit] = np.maximum(last, scan)
+
     def remove_voxels(self, ids: np.ndarray) -> int:
         """Drop voxels by id (their points leave the map); returns how many were alive."""
         ids = np.unique(np.asarray(ids, dtype=np.int64))
@@ -133,6 +155,8 @@ class VoxelAccumulator:
         self._sum[ids] = 0.0
         self._npts[ids] = 0
         self._obs[ids] = 0
+        self._last[ids] = -1
+        self._recent[ids] = 0
         if self._votes.shape[1]:
             self._votes[ids] = 0
         return len(ids)

@@ -7,6 +7,7 @@ centroid per voxel). Memory holds the voxel hash and the method's small state, n
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from collections.abc import Callable, Iterable
@@ -21,7 +22,24 @@ from chamelion_cli.mapping.accumulator import UNLABELLED, VoxelAccumulator
 from chamelion_cli.mapping.removal import MapFrame, make_removal
 from chamelion_cli.types import Scan
 
-__all__ = ["BuildMapSummary", "CropOptions", "build_map", "frame_from_scan"]
+__all__ = ["BuildMapSummary", "CropOptions", "build_map", "frame_from_scan", "write_text_atomic"]
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """Write a text file through a temp file in the same folder and a rename."""
+    import tempfile
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
 
 
 @dataclass
@@ -167,6 +185,7 @@ def build_map(
     object_max_side: float = 2.0,
     compressed: bool = False,
     progress: Callable[[int], None] | None = None,
+    source: str | None = None,
 ) -> BuildMapSummary:
     """Build ``output`` (binary PCD: x y z, ``observations``, and ``label`` with ``carry_labels``).
 
@@ -174,7 +193,8 @@ def build_map(
     required) or any iterable of posed :class:`Scan`. ``hd_removal`` names a registered method
     (``tracking``, ``dufomap``, ``none``); ``removal_options`` go to its constructor. With
     ``objects_dir`` the static tracked objects are written there (``docs/object-db.md``); that needs
-    ``tracking``. ``progress`` is called with the number of scans done.
+    ``tracking``. ``progress`` is called with the number of scans done; ``source`` names the
+    session in the object database's index when ``session`` is not a path.
     """
     t0 = time.perf_counter()
     if not voxel > 0:
@@ -193,7 +213,7 @@ def build_map(
         source = str(session)
     else:
         scans = session
-        source = "<scans>"
+        source = source or "<scans>"
 
     acc = VoxelAccumulator(voxel)
     options = dict(removal_options or {})

@@ -60,7 +60,7 @@ class TrackingRemoval(HighDynamicRemoval):
     def __init__(
         self,
         accumulator: VoxelAccumulator,
-        ground: str = "patchwork",
+        ground: str = "travel",
         cluster_cell: tuple[float, float, float] = (0.3, 0.3, 0.5),
         min_cluster_points: int = 2,
         max_track_side: float = 8.0,
@@ -71,6 +71,7 @@ class TrackingRemoval(HighDynamicRemoval):
         ground_tolerance: float = 0.03,
         attach_margin: float = 0.15,
         attach_below: float = 0.3,
+        fragment_margin: float = 0.3,
         collect_objects: bool = False,
         object_min_points: int = 1000,
         object_max_side: float = 2.0,
@@ -92,6 +93,7 @@ class TrackingRemoval(HighDynamicRemoval):
         self.ground_tolerance = float(ground_tolerance)
         self.attach_margin = float(attach_margin)
         self.attach_below = float(attach_below)
+        self.fragment_margin = float(fragment_margin)
         self.collect_objects = bool(collect_objects)
         self.object_min_points = int(object_min_points)
         self.object_max_side = float(object_max_side)
@@ -145,10 +147,37 @@ class TrackingRemoval(HighDynamicRemoval):
         d = np.flatnonzero(owner == -1)
         self.acc.add(pts[d], None if frame.labels is None else frame.labels[d], scan=frame.index)
         track_ids, ended = self.tracker.step(dets, frame.stamp_ns * 1e-9, frame.index)
+        track_ids = self._absorb_fragments(dets, track_ids)
         for tid, idx in zip(track_ids.tolist(), det_idx, strict=True):
             self._hold(self.tracker.tracks[tid], frame.subset(idx))
         self._end(ended)
         self._bound_memory()
+
+    def _absorb_fragments(self, dets: list[Cluster], track_ids: np.ndarray) -> np.ndarray:
+        """Give clusters that just started a track next to a moving object to that object.
+
+        A moving object is sometimes cut in two (the top of a box seen from above, a limb); the
+        piece starts a track of its own that lives too short to be judged and would stay in the
+        map. A track born this scan whose box touches (within ``fragment_margin``) the box of a
+        dynamic track's detection of this scan is dropped and its points go with the mover.
+        """
+        tracks = self.tracker.tracks
+        movers = [j for j, t in enumerate(track_ids.tolist()) if tracks[t].dynamic]
+        if not movers:
+            return track_ids
+        m = self.fragment_margin
+        out = track_ids.copy()
+        for j, tid in enumerate(track_ids.tolist()):
+            t = tracks.get(tid)
+            if t is None or t.hits > 1 or t.dynamic:
+                continue
+            for k in movers:
+                a, b = dets[j], dets[k]
+                if np.all(a.lo - m <= b.hi) and np.all(b.lo - m <= a.hi):
+                    out[j] = track_ids[k]
+                    self.tracker.drop(tid)
+                    break
+        return out
 
     def _hold(self, track: Track, part: MapFrame) -> None:
         pend = self._pending.setdefault(track.id, _Pending())
