@@ -89,13 +89,15 @@ class LocalMapIndex:
                 slices.append((a, b))
         if not slices:
             return empty
-        pos = np.concatenate([np.arange(a, b, dtype=np.int64) for a, b in slices])
-        p = self._sorted[pos]
+        # contiguous copies of whole column slices (memcpy), then one exact test on the candidates
+        idx = np.concatenate([self._order[a:b] for a, b in slices])
+        p = np.concatenate([self._sorted[a:b] for a, b in slices])
         dx = p[:, 0] - np.float32(c[0])
         dy = p[:, 1] - np.float32(c[1])
         keep = dx * dx + dy * dy <= np.float32(radius * radius)
         if np.isfinite(z_min) or np.isfinite(z_max):
             dz = p[:, 2] - np.float32(c[2])
             keep &= (dz >= z_min) & (dz <= z_max)
-        sel = pos[keep]
-        return self._order[sel], p[keep]
+        if keep.all():
+            return idx, p
+        return idx[keep], p[keep]

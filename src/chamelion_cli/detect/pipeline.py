@@ -109,8 +109,12 @@ class FrameProcessor:
             rng = np.linalg.norm(np.nan_to_num(pts.astype(np.float64), nan=np.inf), axis=1)
             valid &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
         pose = np.asarray(scan.pose, dtype=np.float64)
-        # (R @ P^T)^T + t: numpy's (N,3) @ (3,3) path measured ~20x slower here.
-        points_map = (pose[:3, :3] @ np.nan_to_num(pts.astype(np.float64)).T).T + pose[:3, 3]
+        p64 = np.nan_to_num(pts.astype(np.float64))
+        points_map = np.empty_like(p64)
+        for i in range(3):  # explicit columns: BLAS threads on tiny matmuls thrash a loaded 2-core box
+            points_map[:, i] = (
+                p64[:, 0] * pose[i, 0] + p64[:, 1] * pose[i, 1] + p64[:, 2] * pose[i, 2] + pose[i, 3]
+            )
         idx, map_points = self.index.crop_points(pose[:3, 3], cfg.max_range, cfg.crop_z_min, cfg.crop_z_max)
         fields = {k: v for k, v in scan.fields.items() if k != "label"}  # inference never sees ground truth
         return FrameInput(

@@ -140,6 +140,24 @@ class RangeImage:
         shape = (spec.height, spec.width)
         return cls(spec, ranges.reshape(shape), index.reshape(shape))
 
+    @classmethod
+    def from_flat(cls, spec: RangeImageSpec, flat: np.ndarray, ranges: np.ndarray) -> RangeImage:
+        """Z-buffer from flat pixel indices (``row * width + col``; negative = outside) and ranges.
+
+        ``index`` then holds the position in ``flat`` of the nearest point per pixel.
+        """
+        sel = np.flatnonzero(np.asarray(flat) >= 0)
+        f = np.asarray(flat)[sel]
+        r = np.asarray(ranges, dtype=np.float32)[sel]
+        img = np.full(spec.height * spec.width, np.inf, dtype=np.float32)
+        index = np.full(spec.height * spec.width, -1, dtype=np.int64)
+        if sel.size:
+            np.minimum.at(img, f, r)
+            win = r == img[f]
+            index[f[win]] = sel[win]
+        shape = (spec.height, spec.width)
+        return cls(spec, img.reshape(shape), index.reshape(shape))
+
     @property
     def occupied(self) -> np.ndarray:
         """Boolean (H, W): pixels holding a return."""

@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from chamelion_cli.detect.detectors._kernels import SEEN, map_ray_pass
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
-from chamelion_cli.detect.detectors.visibility import ray_compare_map
-from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec, project
+from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec
 from chamelion_cli.geometry.voxels import pack_keys, unpack_keys, voxel_coords
 
 __all__ = ["OccupancyDetector", "OccupancyOptions"]
@@ -130,14 +130,11 @@ class OccupancyDetector:
                 frame.points[vi], o.h_res_deg, o.v_res_deg, min_range=cfg.min_range, max_range=cfg.max_range
             )
             scan_img = RangeImage.from_points(frame.points, spec, frame.valid)
-            seen, _hit, _occ, _margin = ray_compare_map(
-                scan_img,
-                project(frame.map_points_sensor, spec),
-                o.window_h_deg,
-                o.window_v_deg,
-                o.tol_abs,
-                o.tol_rel,
+            wmin = scan_img.min_filter(o.window_h_deg, o.window_v_deg)
+            _flat, _rng, state, _margin = map_ray_pass(
+                frame.map_points, frame.pose, spec, scan_img.ranges, wmin, o.tol_abs, o.tol_rel
             )
+            seen = state == SEEN
             nvox = self._map_keys.size
             local_vox = self._map_voxel[frame.map_indices]
             # map voxels holding scan points, or face neighbours of scan voxels

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from chamelion_cli.detect.detectors._kernels import HIT, SEEN, map_ray_pass, zbuffer
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
 from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec, project
 
@@ -42,12 +43,12 @@ class VisibilityOptions:
     v_res_deg: float = 0.4
     window_h_deg: float = 0.6
     window_v_deg: float = 2.4
-    map_window_deg: float = 0.4
+    map_window_deg: float = 0.0
     tol_abs: float = 0.3
     tol_rel: float = 0.01
-    static_dist: float = 0.2
-    conf_decay: float = 0.15
-    max_nn_dist: float = 3.0
+    static_dist: float = 0.15
+    conf_decay: float = 0.1
+    max_nn_dist: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("h_res_deg", "v_res_deg", "tol_abs", "static_dist", "conf_decay", "max_nn_dist"):
@@ -138,24 +139,29 @@ class VisibilityDetector:
         )
         scan_proj = project(frame.points, spec)
         scan_img = RangeImage.from_points(frame.points, spec, valid, projection=scan_proj)
-        map_proj = project(frame.map_points_sensor, spec) if k else None
 
         # --- map side: seen through = gone, hit = still there, anything else = no evidence.
-        if map_proj is not None:
-            seen, hit, _occ, margin = ray_compare_map(
-                scan_img, map_proj, o.window_h_deg, o.window_v_deg, o.tol_abs, o.tol_rel
+        map_img = None
+        if k:
+            wmin = scan_img.min_filter(o.window_h_deg, o.window_v_deg)
+            flat, rng_m, state, margin = map_ray_pass(
+                frame.map_points, frame.pose, spec, scan_img.ranges, wmin, o.tol_abs, o.tol_rel
             )
+            seen = state == SEEN
+            hit = state == HIT
             ramp = np.clip(margin - 1.0, 0.0, 1.0)
             p_removed = np.where(seen, 0.6 + 0.3 * ramp, np.where(hit, 0.15, 0.5)).astype(np.float32)
-            map_conf = np.where(seen | hit, 1.0, 0.0).astype(np.float32)
+            map_conf = (seen | hit).astype(np.float32)
+            map_img = RangeImage(
+                spec, zbuffer(flat, rng_m, spec.height, spec.width), np.empty((0, 0), np.int64)
+            )
 
         # --- scan side: in front of the map surface and far from any map point = new.
         vi = np.flatnonzero(valid)
         dist = nearest_map_distance(self._tree, frame.points_map[vi], o.max_nn_dist)
         conf = cross_visibility(dist, o.static_dist, o.conf_decay)
         pc = np.full(vi.size, 0.5, dtype=np.float32)
-        if map_proj is not None:
-            map_img = RangeImage.from_points(frame.map_points_sensor, spec, projection=map_proj)
+        if map_img is not None:
             mmin = map_img.min_filter(o.map_window_deg, o.map_window_deg)
             row, col, rng = scan_proj[0][vi], scan_proj[1][vi], scan_proj[2][vi]
             tol = o.tol_abs + o.tol_rel * rng

@@ -1,0 +1,119 @@
+# ruff: noqa: RUF046  (explicit int() keeps the numba kernels typed the same under any numba version)
+"""Fused numba kernels for the map side of the ray tests (the per-frame hot loop).
+
+The map side touches every point of the local crop (10^5 to 10^6 per frame): transform to the
+sensor frame, spherical projection, lookup in the scan's range images and the comparison. In numpy
+that is ~20 passes over the crop with temporaries; one fused pass is ~5x faster here. Semantics are
+exactly those of :func:`chamelion_cli.geometry.range_image.project` followed by
+:func:`chamelion_cli.detect.detectors.visibility.ray_compare_map` (tested against them).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+__all__ = ["HIT", "NONE", "OCCLUDED", "SEEN", "map_ray_pass"]
+
+NONE, SEEN, HIT, OCCLUDED = 0, 1, 2, 3
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _map_ray_pass(pts, rot_t, origin, h_res, v_res, v_max, height, width, min_range, max_range,
+                  own, wmin, tol_abs, tol_rel, flat, rng, state, margin):  # fmt: skip
+    n = pts.shape[0]
+    for i in prange(n):
+        # float32 math after the float64 subtraction: ranges of a 50 m crop need no more (and it is
+        # ~2x faster); the subtraction itself stays float64 for maps in large (UTM) coordinates.
+        dx = np.float32(np.float64(pts[i, 0]) - origin[0])
+        dy = np.float32(np.float64(pts[i, 1]) - origin[1])
+        dz = np.float32(np.float64(pts[i, 2]) - origin[2])
+        x = rot_t[0, 0] * dx + rot_t[0, 1] * dy + rot_t[0, 2] * dz
+        y = rot_t[1, 0] * dx + rot_t[1, 1] * dy + rot_t[1, 2] * dz
+        z = rot_t[2, 0] * dx + rot_t[2, 1] * dy + rot_t[2, 2] * dz
+        horiz = math.hypot(x, y)
+        r = math.hypot(horiz, z)
+        rng[i] = r
+        flat[i] = -1
+        state[i] = NONE
+        margin[i] = 0.0
+        if not (r >= min_range and r <= max_range):
+            continue
+        rowf = math.floor((v_max - math.degrees(math.atan2(z, horiz))) / v_res)
+        if rowf < 0 or rowf >= height:
+            continue
+        col = int(math.floor((math.degrees(math.atan2(y, x)) + 180.0) / h_res)) % width
+        row = int(rowf)
+        flat[i] = row * width + col
+        tol = tol_abs + tol_rel * r
+        w = wmin[row, col]
+        o = own[row, col]
+        if math.isfinite(w) and w > r + tol:
+            state[i] = SEEN
+            margin[i] = (w - r) / tol
+        elif math.isfinite(o) and abs(o - r) <= tol:
+            state[i] = HIT
+        elif math.isfinite(o) and o < r - tol:
+            state[i] = OCCLUDED
+
+
+@njit(cache=True)
+def _zbuffer(flat, rng, size):
+    img = np.full(size, np.inf, dtype=np.float32)
+    for i in range(flat.shape[0]):
+        f = flat[i]
+        if f >= 0 and rng[i] < img[f]:
+            img[f] = rng[i]
+    return img
+
+
+def zbuffer(flat: np.ndarray, rng: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Min-range image (H, W) float32 from flat pixel indices (negative = outside) and ranges."""
+    return _zbuffer(
+        np.ascontiguousarray(flat), np.ascontiguousarray(rng, dtype=np.float32), height * width
+    ).reshape(height, width)
+
+
+def map_ray_pass(
+    map_points: np.ndarray,
+    pose: np.ndarray,
+    spec: object,
+    own: np.ndarray,
+    wmin: np.ndarray,
+    tol_abs: float,
+    tol_rel: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For map-frame points: (flat pixel or -1, range, state NONE/SEEN/HIT/OCCLUDED, margin).
+
+    ``own`` is the scan's z-buffer, ``wmin`` its window minimum (both (H, W) float32, inf = empty).
+    """
+    n = len(map_points)
+    flat = np.empty(n, dtype=np.int64)
+    rng = np.empty(n, dtype=np.float32)
+    state = np.empty(n, dtype=np.uint8)
+    margin = np.empty(n, dtype=np.float32)
+    if n:
+        pose = np.asarray(pose, dtype=np.float64)
+        _map_ray_pass(
+            np.ascontiguousarray(map_points, dtype=np.float32),
+            np.ascontiguousarray(pose[:3, :3].T, dtype=np.float32),
+            np.ascontiguousarray(pose[:3, 3]),
+            float(spec.h_res_deg),
+            float(spec.v_res_deg),
+            float(spec.v_max_deg),
+            int(spec.height),
+            int(spec.width),
+            float(spec.min_range),
+            float(spec.max_range),
+            np.ascontiguousarray(own, dtype=np.float32),
+            np.ascontiguousarray(wmin, dtype=np.float32),
+            float(tol_abs),
+            float(tol_rel),
+            flat,
+            rng,
+            state,
+            margin,
+        )
+    return flat, rng, state, margin
