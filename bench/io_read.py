@@ -48,6 +48,30 @@ def write_bag(path: Path, scans: int, points: int) -> float:
     return time.perf_counter() - start
 
 
+def write_detect_clouds(path: Path, clouds: int = 20, points: int = 100_000) -> float:
+    """Seconds per 100k-point cloud with the detect output's fields (BagWriter must keep up with 10 Hz)."""
+    rng = np.random.default_rng(1)
+    n = points
+    fields = {
+        "x": rng.normal(size=n).astype(np.float32),
+        "y": rng.normal(size=n).astype(np.float32),
+        "z": rng.normal(size=n).astype(np.float32),
+        "intensity": rng.random(n, dtype=np.float32),
+        "change": rng.integers(0, 3, n).astype(np.uint8),
+        "confidence": rng.random(n, dtype=np.float32),
+        "p_change": rng.random(n, dtype=np.float32),
+        "rgb": rng.random(n, dtype=np.float32),
+    }
+    start = time.perf_counter()
+    with BagWriter(path) as bag:
+        for i in range(clouds):
+            bag.write_pointcloud2(
+                "/chamelion/scan", 1_700_000_000_000_000_000 + i * 100_000_000, "lidar", fields
+            )
+            bag.write_tf(1_700_000_000_000_000_000 + i * 100_000_000, [("map", "lidar", np.eye(4))])
+    return (time.perf_counter() - start) / clouds
+
+
 def read_ours(path: Path) -> int:
     total = 0
     with open_session(path) as session:
@@ -113,6 +137,11 @@ def main() -> None:
         print(f"rosbags AnyReader + deserialize:  {t_any * 1e3:8.1f} ms  {anyr / 1e6:7.1f} M points/s")
         print(f"  ... + decode_pointcloud2:       {t_any_dec * 1e3:8.1f} ms  {anyd / 1e6:7.1f} M points/s")
         print(f"ratio vs AnyReader+deserialize: {ours / anyr:.1f}x;  vs AnyReader+decode: {ours / anyd:.1f}x")
+        per = min(write_detect_clouds(tmp / f"w{k}") for k in range(args.repeat))
+        print(
+            f"BagWriter, 100k-point detect-output cloud + tf: {per * 1e3:.1f} ms per cloud "
+            f"({1 / per:.0f} clouds/s; 10 Hz needs {per * 10 * 100:.0f} % of one core)"
+        )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

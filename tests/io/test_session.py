@@ -318,3 +318,40 @@ def test_container_errors(tmp_path, factory):
         bag.write_pointcloud2("/points", factory.T0, "lidar", factory.make_clouds(1)[0])
     with pytest.raises(PoseError, match="no pose source"):
         open_session(tmp_path / "nopose", require_poses=True)
+
+
+def test_mcap_without_summary_section(tmp_path, factory):
+    from mcap.writer import CompressionType, IndexType, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    clouds = factory.make_clouds(3, seed=8)
+    ts = get_typestore(Stores.LATEST)
+    msgdef, _ = ts.generate_msgdef("sensor_msgs/msg/PointCloud2", ros_version=2)
+    with (tmp_path / "u.mcap").open("wb") as fh:
+        w = Writer(
+            fh,
+            index_types=IndexType.NONE,
+            repeat_channels=False,
+            repeat_schemas=False,
+            use_statistics=False,
+            use_summary_offsets=False,
+            compression=CompressionType.ZSTD,
+        )
+        w.start()
+        cid = w.register_channel(
+            "/points", "cdr", w.register_schema("sensor_msgs/msg/PointCloud2", "ros2msg", msgdef.encode())
+        )
+        for k, c in enumerate(clouds):
+            s = factory.T0 + k * factory.DT
+            w.add_message(
+                cid,
+                log_time=s,
+                publish_time=s,
+                data=bytes(
+                    ts.serialize_cdr(factory._pc2_msg(ts, c, s, "lidar"), "sensor_msgs/msg/PointCloud2")
+                ),
+            )
+        w.finish()
+    with open_session(tmp_path / "u.mcap") as s:
+        assert s.num_messages == 3
+        _assert_same(list(s), clouds, factory)

@@ -185,10 +185,11 @@ class McapSource(BagSource):
                 reader = make_reader(fh)
                 summary = reader.get_summary()
                 if summary is None:
-                    raise InputError(
-                        f"{f}: MCAP file has no summary section (unindexed); re-index it with `mcap recover`"
-                    )
-                if metadata_loader is None:  # else a rosbag2 directory's metadata.yaml gives custom_data
+                    # A valid file written without a summary section: one linear pass for the index.
+                    summary = _scan_summary(fh)
+                    if metadata_loader is None:
+                        self._meta_records.extend(summary.metadata)
+                elif metadata_loader is None:  # else a rosbag2 directory's metadata.yaml gives custom_data
                     self._meta_records.extend((md.name, md.metadata) for md in reader.iter_metadata())
             except McapError as exc:
                 raise InputError(f"{f}: MCAP file is corrupt ({exc})") from None
@@ -371,6 +372,50 @@ class McapSource(BagSource):
             fh.close()
         self._handles.clear()
         self._readers.clear()
+
+
+@dataclass
+class _Stats:
+    message_count: int = 0
+    message_start_time: int = 0
+    message_end_time: int = 0
+    channel_message_counts: dict[int, int] = field(default_factory=dict)
+
+
+@dataclass
+class _LinearSummary:
+    """What a summary section would say, gathered by reading an unindexed MCAP file once."""
+
+    schemas: dict[int, Any] = field(default_factory=dict)
+    channels: dict[int, Any] = field(default_factory=dict)
+    statistics: _Stats = field(default_factory=_Stats)
+    chunk_indexes: list[Any] = field(default_factory=list)  # empty: read with the mcap library
+    metadata: list[tuple[str, dict[str, str]]] = field(default_factory=list)
+
+
+def _scan_summary(fh: Any) -> _LinearSummary:
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    out = _LinearSummary()
+    st = out.statistics
+    fh.seek(0)
+    for rec in StreamReader(fh).records:
+        if isinstance(rec, Schema):
+            out.schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            out.channels[rec.id] = rec
+        elif isinstance(rec, Message):
+            st.channel_message_counts[rec.channel_id] = st.channel_message_counts.get(rec.channel_id, 0) + 1
+            st.message_start_time = (
+                rec.log_time if not st.message_count else min(st.message_start_time, rec.log_time)
+            )
+            st.message_end_time = max(st.message_end_time, rec.log_time)
+            st.message_count += 1
+        elif isinstance(rec, Metadata):
+            out.metadata.append((rec.name, dict(rec.metadata)))
+    fh.seek(0)
+    return out
 
 
 def _decompress(compression: str, data: memoryview, size: int) -> bytes:
