@@ -11,10 +11,7 @@ from chamelion_cli.commands._common import PANEL_INSPECT
 
 HELP = """Show what a bag, bag directory, MCAP, scan folder or PCD map holds: topics, clouds, fields, pose sources.
 
-Like `ros2 bag info`, for what chamelion needs: duration and messages per topic; for each
-PointCloud2 topic its frame, fields (name, type, count), points per message (min/median/max) and
-whether a ground-truth `label` field exists; the pose sources found (odometry / pose topics, tf
-chains) and which one `detect` / `build-map` would pick by themselves.
+Like `ros2 bag info`, for what chamelion needs: duration and messages per topic; for each PointCloud2 topic its frame, fields (name, type, count), points per message (min/median/max) and whether a ground-truth `label` field exists; the pose sources found (odometry / pose topics, tf chains) and which one `detect` / `build-map` would pick by themselves.
 
 [bold]Examples[/bold]
 
