@@ -210,6 +210,35 @@ def _hit_ground_cell(ox, oy, oz, dx, dy, dz, ix, iy, gx0, gy0, cs, gh, tmax):
     return t, c
 
 
+@njit(cache=True, inline="always")
+def _meets_aabb(ox, oy, oz, dx, dy, dz, b, tmax):
+    """Whether the ray meets the box ``b`` = (xmin, ymin, zmin, xmax, ymax, zmax) before ``tmax``."""
+    t0 = 0.0
+    t1 = tmax
+    for a in range(3):
+        if a == 0:
+            o, d = ox, dx
+        elif a == 1:
+            o, d = oy, dy
+        else:
+            o, d = oz, dz
+        lo = b[a]
+        hi = b[a + 3]
+        if abs(d) < 1e-12:
+            if o < lo or o > hi:
+                return False
+            continue
+        ta = (lo - o) / d
+        tb = (hi - o) / d
+        if ta > tb:
+            ta, tb = tb, ta
+        t0 = max(t0, ta)
+        t1 = min(t1, tb)
+        if t0 > t1:
+            return False
+    return True
+
+
 @njit(cache=True, parallel=True)
 def cast_rays(
     origins,
@@ -231,6 +260,8 @@ def cast_rays(
     has_ground,
     dyn_kinds,
     dyn_params,
+    dyn_box,
+    dyn_start,
     out_t,
     out_hit,
     out_cos,
@@ -239,11 +270,12 @@ def cast_rays(
 
     Writes per ray the hit distance (inf on miss), the hit code (static primitive index,
     ``n_static + k`` for dynamic primitive ``k``, ``GROUND``, or ``MISS``) and |cos incidence|.
-    Static primitives are found through the grid; the few dynamic ones are tested by brute force.
+    Static primitives are found through the grid. The few dynamic ones come in groups (one per
+    agent: rows ``dyn_start[g]:dyn_start[g+1]`` inside the axis-aligned box ``dyn_box[g]``); a
+    ray tests a group's rows only when it meets the group's box before its current nearest hit.
     """
     n = origins.shape[0]
     n_static = kinds.shape[0]
-    n_dyn = dyn_kinds.shape[0]
     gx1 = gx0 + nx * cs
     gy1 = gy0 + ny * cs
     for r in prange(n):
@@ -344,12 +376,15 @@ def cast_rays(
                     tny += tdy
                     if iy < 0 or iy >= ny:
                         break
-        for k in range(n_dyn):
-            t, c = _hit_prim(dyn_kinds[k], ox, oy, oz, dx, dy, dz, dyn_params[k], best)
-            if t < best:
-                best = t
-                hit = n_static + k
-                bcos = c
+        for g in range(dyn_box.shape[0]):
+            if not _meets_aabb(ox, oy, oz, dx, dy, dz, dyn_box[g], best):
+                continue
+            for k in range(dyn_start[g], dyn_start[g + 1]):
+                t, c = _hit_prim(dyn_kinds[k], ox, oy, oz, dx, dy, dz, dyn_params[k], best)
+                if t < best:
+                    best = t
+                    hit = n_static + k
+                    bcos = c
         if hit == MISS:
             out_t[r] = math.inf
         else:

@@ -339,7 +339,7 @@ def simulate_session(scenario: Scenario, session: str, caster: RayCaster | None 
         dirs_s = sensor.directions(k)
         dirs_w = dirs_s @ pose[:3, :3].T
         dk, dp, dr, dinst = agent_rows(plan.agents, k / rate, world.ground)
-        dist, hit, cos = caster.cast(pose[:3, 3], dirs_w, sensor.max_range, dk, dp)
+        dist, hit, cos = caster.cast(pose[:3, 3], dirs_w, sensor.max_range, dk, dp, dinst)
         refl = np.full(len(hit), world.ground.refl)
         inst = np.zeros(len(hit), np.int32)
         st = (hit >= 0) & (hit < n_static)

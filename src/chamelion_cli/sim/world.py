@@ -322,17 +322,38 @@ class RayCaster:
         max_range: float,
         dyn_kinds: np.ndarray | None = None,
         dyn_params: np.ndarray | None = None,
+        dyn_groups: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cast unit rays; returns (distance (R,) inf on miss, hit code (R,) int32, |cos| (R,)).
 
-        The hit code is a row of this caster's primitives, ``n_static + k`` for dynamic row ``k``,
-        :data:`GROUND` or :data:`MISS`.
+        ``dyn_kinds`` / ``dyn_params`` are extra (moving) primitives tested against every ray;
+        ``dyn_groups`` (D,) labels which rows belong together (one agent), so that a ray skips a
+        group whose bounding box it misses (default: every row its own group). The hit code is a
+        row of this caster's primitives, ``n_static + k`` for dynamic row ``k``, :data:`GROUND`
+        or :data:`MISS`.
         """
         origins = np.ascontiguousarray(np.broadcast_to(origins, dirs.shape), np.float64)
         dirs = np.ascontiguousarray(dirs, np.float64)
-        if dyn_kinds is None:
+        if dyn_kinds is None or dyn_params is None:
             dyn_kinds = np.zeros(0, np.int32)
             dyn_params = np.zeros((0, PARAM_WIDTH))
+        dyn_kinds = np.ascontiguousarray(dyn_kinds, np.int32)
+        dyn_params = np.ascontiguousarray(dyn_params, np.float64)
+        groups = np.arange(len(dyn_kinds)) if dyn_groups is None else np.asarray(dyn_groups)
+        if len(groups) != len(dyn_kinds):
+            raise ValueError("dyn_groups needs one entry per dynamic row")
+        starts = (
+            np.flatnonzero(np.r_[True, groups[1:] != groups[:-1]]) if len(groups) else np.zeros(0, np.int64)
+        )
+        if len(starts) != len(np.unique(groups)):
+            raise ValueError("dynamic rows of one group must be consecutive")
+        dyn_start = np.r_[starts, len(groups)].astype(np.int64)
+        bounds = _aabb(dyn_kinds, dyn_params)
+        dyn_box = np.empty((len(starts), 6))
+        for g in range(len(starts)):
+            b = bounds[dyn_start[g] : dyn_start[g + 1]]
+            dyn_box[g, :3] = b[:, :3].min(axis=0) - 1e-9
+            dyn_box[g, 3:] = b[:, 3:].max(axis=0) + 1e-9
         n = len(dirs)
         out_t = np.empty(n)
         out_hit = np.empty(n, np.int32)
@@ -355,8 +376,10 @@ class RayCaster:
             self.params,
             self.ground.heights,
             True,
-            np.ascontiguousarray(dyn_kinds, np.int32),
-            np.ascontiguousarray(dyn_params, np.float64),
+            dyn_kinds,
+            dyn_params,
+            dyn_box,
+            dyn_start,
             out_t,
             out_hit,
             out_cos,
