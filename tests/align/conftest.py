@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from chamelion_cli.geometry.transforms import invert, matrix_from_xyz_rpy
+from chamelion_cli.geometry.transforms import matrix_from_xyz_rpy
 from chamelion_cli.types import PriorMap, Scan
 
 
@@ -90,8 +90,11 @@ def toy_world() -> ToyWorld:
 
 
 @pytest.fixture(scope="session")
+def toy_world_class() -> type[ToyWorld]:
+    """The class itself, for tests that need another yard (conftest is not importable)."""
+    return ToyWorld
+
+
+@pytest.fixture(scope="session")
 def toy_map(toy_world: ToyWorld) -> PriorMap:
     return toy_world.prior_map()
-
-
-__all__ = ["ToyWorld", "invert"]

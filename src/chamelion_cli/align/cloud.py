@@ -1,10 +1,4 @@
-"""Point preparation for registration: range filtering, voxel subsampling, and the prior-map index.
-
-The map index keeps one k-d tree over the (downsampled) prior map for the whole session. open3d's
-ICP rebuilds a k-d tree over its target on every call (measured 70-170 ms for 50k-300k target
-points on 2 cores, see ``bench/align.py``), which alone would break the 10 scans/s budget; a tree
-built once and queried per iteration costs a few milliseconds per scan.
-"""
+"""Point preparation for registration: range filtering, voxel subsampling, and the prior-map index."""
 
 from __future__ import annotations
 
@@ -73,7 +67,9 @@ class MapIndex:
     these are what tells one place from another, while ground fits almost anywhere.
     """
 
-    def __init__(self, points: np.ndarray, voxel: float = 0.2, normal_k: int = 12) -> None:
+    def __init__(
+        self, points: np.ndarray, voxel: float = 0.2, normal_k: int = 12, max_target_points: int = 200_000
+    ) -> None:
         pts = np.asarray(points, dtype=np.float64)
         pts = pts[np.isfinite(pts).all(axis=1)]
         if len(pts) < 10:
@@ -87,6 +83,26 @@ class MapIndex:
         self.tree = NearestNeighbors(self.points)
         self.lower = self.points.min(axis=0)
         self.upper = self.points.max(axis=0)
+        self.max_target_points = max_target_points
+        self._cloud = None
+
+    def target(self, center: np.ndarray, radius: float):  # -> open3d.geometry.PointCloud
+        """The map (points + normals) as an open3d cloud; a square crop around ``center`` when large.
+
+        open3d builds a k-d tree over the ICP target on every call, so a large map is cut down to
+        the part the scan can reach.
+        """
+        import open3d as o3d
+
+        if len(self) <= self.max_target_points:
+            if self._cloud is None:
+                self._cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points))
+                self._cloud.normals = o3d.utility.Vector3dVector(self.normals)
+            return self._cloud
+        near = np.all(np.abs(self.points[:, :2] - np.asarray(center)[:2]) <= radius, axis=1)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points[near]))
+        cloud.normals = o3d.utility.Vector3dVector(self.normals[near])
+        return cloud
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
