@@ -156,16 +156,14 @@ def _make_changes(
     removed: list[int] = []
     moved: list[dict] = []
     added: list[int] = []
-    for inst in picked[:n_rem]:
-        inst.in_b = False
-        inst.status = "removed"
-        removed.append(inst.id)
-    for inst in picked[n_rem:]:
+    # moves first (a move can fail for want of a free spot nearby), then removals from the rest
+    used: set[int] = set()
+    for inst in picked:
         if len(moved) >= n_move:
             break
         hx, hy, _h = inst.half_size
-        for _ in range(60):
-            dist = float(rng.uniform(2.0, 8.0))
+        for _ in range(200):
+            dist = float(rng.uniform(1.5, 8.0))
             ang = float(rng.uniform(0, 2 * math.pi))
             x, y = inst.x + dist * math.cos(ang), inst.y + dist * math.sin(ang)
             yaw = inst.yaw + float(rng.normal(0, 0.6))
@@ -179,23 +177,28 @@ def _make_changes(
                 inst.pair = new.id
                 new.pair = inst.id
                 moved.append({"from": inst.id, "to": new.id})
+                used.add(inst.id)
                 break
+    for inst in picked:
+        if len(removed) >= n_rem:
+            break
+        if inst.id in used:
+            continue
+        inst.in_b = False
+        inst.status = "removed"
+        removed.append(inst.id)
     kinds = list(scene.movable)
     weights = np.array([scene.movable[k] for k in kinds], float)
     tries = 0
-    while len(added) < n_add and tries < 40 * max(n_add, 1):
+    while len(added) < n_add and tries < 100 * max(n_add, 1):
         tries += 1
         anchor = xy_b[int(rng.integers(len(xy_b)))]
         kind = str(rng.choice(kinds, p=weights / weights.sum()))
         r = radius * 0.8
         region = (anchor[0] - r, anchor[1] - r, anchor[0] + r, anchor[1] + r)
-        inst = scene.place(kind, "object", rng, region, tries=10, in_a=False, in_b=True, status="added")
-        if inst is None:
-            continue
-        if not _near(xy_a, inst.x, inst.y, radius):
-            # too far from A's route to be a fair change; keep it as part of B's world anyway
-            inst.status = "added"
-        added.append(inst.id)
+        inst = scene.place(kind, "object", rng, region, tries=20, in_a=False, in_b=True, status="added")
+        if inst is not None:
+            added.append(inst.id)
     return {"added": added, "removed": removed, "moved": moved}
 
 
@@ -261,7 +264,7 @@ def build_scenario(
 
     xy_a = poses_a[:, :2, 3]
     xy_b = poses_b[:, :2, 3]
-    radius = 14.0 if scene == "site" else 6.0
+    radius = 14.0 if scene == "site" else 8.0
     change_lists = (
         _make_changes(sc, _rng(seed, _S_CHANGE), xy_a, xy_b, counts, radius)
         if not single_session
@@ -313,7 +316,7 @@ def build_scenario(
         del sessions["b"]
     return Scenario(
         sc, model, int(seed), sessions, change_lists, float(pose_noise), offset, float(voxel),
-        options={"scene": scene, "sensor": model.name, "platform": plat.name, "size": size,
+        options={"requested": list(counts), "scene": scene, "sensor": model.name, "platform": plat.name, "size": size,
                  "changes": changes, "mix": list(mix), "pedestrians": pedestrians, "vehicles": vehicles,
                  "frames": frames, "frames_b": frames_b, "single_session": single_session},
     )  # fmt: skip
@@ -605,6 +608,7 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
             "added": sc.changes["added"],
             "removed": sc.changes["removed"],
             "moved": sc.changes["moved"],
+            "requested": dict(zip(("added", "removed", "moved"), sc.options["requested"], strict=True)),
             "options": {"count": sc.options["changes"], "mix_added_removed_moved": sc.options["mix"]},
         },
         "agents": {

@@ -151,7 +151,8 @@ class Scene:
         inst = Instance(0, kind, category, x, y, z, yaw, (hx, hy, h), in_a=in_a, in_b=in_b, status=status)
         self.world.add(inst, parts)
         if occupy:
-            self.occupancy.mark(x, y, yaw, hx + self.gap, hy + self.gap)
+            # the footprint itself; placement checks add the gap, so neighbours keep ``gap`` apart
+            self.occupancy.mark(x, y, yaw, hx, hy)
         return inst
 
 
@@ -327,7 +328,7 @@ def _office(rng: np.random.Generator, size: str) -> Scene:
     world.add(Instance(0, "ground", "structure", 0, 0, 0, 0, (0, 0, 0)), [])
     bx0, by0, bx1, by1 = layout.bounds
     occ = Occupancy((bx0 - 0.5, by0 - 0.5, bx1 + 0.5, by1 + 0.5))
-    scene = Scene("office", world, layout, occ, lib.MOVABLE_OFFICE, platform="walk", gap=0.15)
+    scene = Scene("office", world, layout, occ, lib.MOVABLE_OFFICE, platform="walk", gap=0.1)
     for x in layout.xs:
         occ.mark(float(x), 0.0, 0.0, layout.aisle / 2, (by1 - by0) / 2 + 1)
     for y in layout.ys:
@@ -454,12 +455,12 @@ def _office_block(scene: Scene, rng: np.random.Generator, block, theme: str, hei
             ((x0 + x1) / 2 - 1.5, (y0 + y1) / 2 - 0.7, (x0 + x1) / 2 + 1.5, (y0 + y1) / 2 + 0.7),
             yaw=0.0,
         )
-        for _ in range(5):
+        for _ in range(4):
             scene.place("chair", "object", rng, inner)
     elif theme == "storage":
-        for _ in range(5):
+        for _ in range(4):
             scene.place("shelf", "object", rng, inner, yaw=float(rng.choice([0.0, math.pi / 2])))
-        for _ in range(5):
+        for _ in range(3):
             scene.place("boxes", "object", rng, inner)
     elif theme == "lab":
         scene.place("bench", "structure", rng, (x0 + 0.3, y1 - 1.2, x1 - 0.3, y1 - 0.3), yaw=0.0)
@@ -467,7 +468,7 @@ def _office_block(scene: Scene, rng: np.random.Generator, block, theme: str, hei
         for kind in ("cabinet", "trolley", "trolley", "chair", "boxes"):
             scene.place(kind, "object", rng, inner)
     else:  # lounge
-        for kind in ("table", "plant", "plant", "chair", "chair", "partition", "cabinet"):
+        for kind in ("table", "plant", "chair", "chair", "partition"):
             scene.place(kind, "object", rng, inner)
 
 
