@@ -140,15 +140,23 @@ def decode_pointcloud2_parts(
     order = ">" if is_bigendian else "<"
     # Without row padding the cloud is one run of n points, each point_step apart.
     flat = height <= 1 or row_step == width * point_step
-    if n and flat and not is_bigendian and _realign_pays(buf, fields, point_step):
-        # The layout is aligned but the buffer address is not (ROS1 payloads, MCAP records):
-        # one memcpy of the payload then zero-copy views beats one strided copy per field.
-        aligned = np.empty(n * point_step, dtype=np.uint8)
-        aligned[:] = buf[: n * point_step]
-        buf = aligned
 
-    out: dict[str, np.ndarray] = {}
-    xyz: dict[str, np.ndarray] = {}
+    def gather(offset: int, nbytes: int) -> np.ndarray:
+        """Copy ``nbytes`` at ``offset`` of every point into a fresh contiguous (n * nbytes,) buffer.
+
+        Via a void dtype, which has no alignment requirement, so misaligned payloads cost the same.
+        """
+        vd = np.dtype(f"V{nbytes}")
+        if flat:
+            v = np.ndarray((n,), dtype=vd, buffer=buf, offset=offset, strides=(point_step,))
+        else:
+            v = np.ndarray(
+                (height, width), dtype=vd, buffer=buf, offset=offset, strides=(row_step, point_step)
+            )
+        return np.array(v).reshape(-1).view(np.uint8)  # np.array copies even when v is contiguous
+
+    specs: list[tuple[str, int, np.dtype, int]] = []
+    seen: set[str] = set()
     for f in fields:
         name, offset, datatype, count = _field_attrs(f)
         base = DATATYPE_TO_DTYPE.get(datatype)
@@ -160,66 +168,62 @@ def decode_pointcloud2_parts(
                 f"PointCloud2 field {name!r} (offset {offset}, {count} x {base.itemsize} bytes) "
                 f"does not fit point_step {point_step}"
             )
-        if not name or name in out or name in xyz:
+        if not name or name in seen:
             continue  # unnamed padding fields, or a duplicate name: the first one wins
-        dt = base.newbyteorder(order) if base.itemsize > 1 else base
-        if n == 0:
-            arr = np.zeros((0, count) if count > 1 else (0,), dtype=base)
-        else:
-            tail = (count,) if count > 1 else ()
-            tail_strides = (dt.itemsize,) if count > 1 else ()
-            if flat:
-                arr = np.ndarray(
-                    (n, *tail), dtype=dt, buffer=buf, offset=offset, strides=(point_step, *tail_strides)
-                )
-            else:
-                arr = np.ndarray(
-                    (height, width, *tail),
-                    dtype=dt,
-                    buffer=buf,
-                    offset=offset,
-                    strides=(row_step, point_step, *tail_strides),
-                ).reshape(n, *tail)  # padded rows: this reshape copies
-            if name in ("x", "y", "z") and count == 1:
-                pass  # copied into ``points`` below anyway
-            elif not dt.isnative:
-                arr = arr.astype(base)  # byte swap into native order (a copy)
-            elif not arr.flags.aligned:
-                arr = arr.copy()  # e.g. ROS1 payloads: unaligned reads are slow, copy once
-        if name in ("x", "y", "z") and count == 1:
-            xyz[name] = arr
-        else:
-            out[name] = arr
-
-    missing = [c for c in ("x", "y", "z") if c not in xyz]
+        seen.add(name)
+        specs.append((name, offset, base, count))
+    by_name = {sp[0]: sp for sp in specs}
+    missing = [c for c in ("x", "y", "z") if c not in by_name or by_name[c][3] != 1]
     if missing:
         raise InputError(f"PointCloud2 has no {', '.join(missing)} field (fields: {_names(fields)})")
-    points = np.empty((n, 3), dtype=np.float32)
-    with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 range -> inf (invalid)
-        points[:, 0] = xyz["x"]
-        points[:, 1] = xyz["y"]
-        points[:, 2] = xyz["z"]
+
+    out: dict[str, np.ndarray] = {}
+    for name, offset, base, count in specs:
+        if name in ("x", "y", "z"):
+            continue
+        dt = base.newbyteorder(order) if base.itemsize > 1 else base
+        tail = (count,) if count > 1 else ()
+        if n == 0:
+            out[name] = np.zeros((0, *tail), dtype=base)
+            continue
+        tail_strides = (dt.itemsize,) if count > 1 else ()
+        if flat:
+            arr = np.ndarray(
+                (n, *tail), dtype=dt, buffer=buf, offset=offset, strides=(point_step, *tail_strides)
+            )
+        else:
+            arr = np.ndarray(
+                (height, width, *tail),
+                dtype=dt,
+                buffer=buf,
+                offset=offset,
+                strides=(row_step, point_step, *tail_strides),
+            ).reshape(n, *tail)  # padded rows: this reshape copies
+        if not dt.isnative:
+            arr = arr.astype(base)  # byte swap into native order (a copy)
+        elif not arr.flags.aligned:
+            arr = arr.copy()  # e.g. ROS1 payloads, MCAP records: copy once into aligned memory
+        out[name] = arr  # otherwise a zero-copy view
+
+    ox, oy, oz = (by_name[c][1] for c in "xyz")
+    bx, by, bz = (by_name[c][2] for c in "xyz")
+    if n and bx == by == bz == np.float32 and oy == ox + 4 and oz == ox + 8:
+        # The usual layout: x, y, z as 12 consecutive bytes; one gather gives the (n, 3) block
+        # (assigning misaligned columns into a strided (n, 3) target is numpy's slowest path).
+        points = gather(ox, 12).view(np.dtype(np.float32).newbyteorder(order)).reshape(n, 3)
+        if is_bigendian:
+            points = points.astype(np.float32)
+    else:
+        points = np.empty((n, 3), dtype=np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 range -> inf
+            for k, (o, b) in enumerate(((ox, bx), (oy, by), (oz, bz)) if n else ()):
+                dt = b.newbyteorder(order) if b.itemsize > 1 else b
+                points[:, k] = gather(o, b.itemsize).view(dt)
     # Column by column: isfinite(...).all(axis=1) is ~15x slower on (N, 3).
     valid = np.isfinite(points[:, 0])
     valid &= np.isfinite(points[:, 1])
     valid &= np.isfinite(points[:, 2])
     return points, out, valid
-
-
-def _realign_pays(buf: np.ndarray, fields: Sequence[Any], point_step: int) -> bool:
-    """Whether >= 2 extra fields sit at aligned offsets of a buffer whose start is misaligned."""
-    addr = buf.ctypes.data
-    wins = 0
-    for f in fields:
-        name, offset, datatype, _ = _field_attrs(f)
-        size = DATATYPE_TO_DTYPE[datatype].itemsize if datatype in DATATYPE_TO_DTYPE else 1
-        if name in ("x", "y", "z") or size == 1:
-            continue
-        if offset % size or point_step % size:
-            continue  # misaligned by the layout itself: a copy per field is needed anyway
-        if (addr + offset) % size:
-            wins += 1
-    return wins >= 2
 
 
 def _names(fields: Sequence[Any]) -> str:
