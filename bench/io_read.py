@@ -97,13 +97,15 @@ def read_anyreader(path: Path, decode: bool) -> int:
     return total
 
 
-def best(fn, repeat: int) -> tuple[float, int]:
-    times, n = [], 0
+def best(fn, repeat: int) -> tuple[float, float, int]:
+    """Best wall time, best CPU time of this process (robust when other jobs share the cores), result."""
+    walls, cpus, n = [], [], 0
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         n = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), n
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return min(walls), min(cpus), n
 
 
 def main() -> None:
@@ -128,15 +130,25 @@ def main() -> None:
         # warm the page cache and imports once
         read_ours(bag)
         read_anyreader(bag, decode=False)
-        t_ours, n1 = best(lambda: read_ours(bag), args.repeat)
-        t_any, n2 = best(lambda: read_anyreader(bag, decode=False), args.repeat)
-        t_any_dec, n3 = best(lambda: read_anyreader(bag, decode=True), args.repeat)
+        t_ours, c_ours, n1 = best(lambda: read_ours(bag), args.repeat)
+        t_any, c_any, n2 = best(lambda: read_anyreader(bag, decode=False), args.repeat)
+        t_dec, c_dec, n3 = best(lambda: read_anyreader(bag, decode=True), args.repeat)
         assert n1 == n2 == n3 == n_pts
-        ours, anyr, anyd = n_pts / t_ours, n_pts / t_any, n_pts / t_any_dec
-        print(f"chamelion open_session:           {t_ours * 1e3:8.1f} ms  {ours / 1e6:7.1f} M points/s")
-        print(f"rosbags AnyReader + deserialize:  {t_any * 1e3:8.1f} ms  {anyr / 1e6:7.1f} M points/s")
-        print(f"  ... + decode_pointcloud2:       {t_any_dec * 1e3:8.1f} ms  {anyd / 1e6:7.1f} M points/s")
-        print(f"ratio vs AnyReader+deserialize: {ours / anyr:.1f}x;  vs AnyReader+decode: {ours / anyd:.1f}x")
+        for label, t, c in (
+            ("chamelion open_session:         ", t_ours, c_ours),
+            ("rosbags AnyReader + deserialize:", t_any, c_any),
+            ("  ... + decode_pointcloud2:     ", t_dec, c_dec),
+        ):
+            print(
+                f"{label} wall {t * 1e3:7.1f} ms {n_pts / t / 1e6:6.1f} M points/s | "
+                f"cpu {c * 1e3:7.1f} ms {n_pts / c / 1e6:6.1f} M points/s"
+            )
+        print(
+            f"ratio (wall) vs AnyReader+deserialize: {t_any / t_ours:.1f}x, vs AnyReader+decode: {t_dec / t_ours:.1f}x"
+        )
+        print(
+            f"ratio (cpu)  vs AnyReader+deserialize: {c_any / c_ours:.1f}x, vs AnyReader+decode: {c_dec / c_ours:.1f}x"
+        )
         per = min(write_detect_clouds(tmp / f"w{k}") for k in range(args.repeat))
         print(
             f"BagWriter, 100k-point detect-output cloud + tf: {per * 1e3:.1f} ms per cloud "
