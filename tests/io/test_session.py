@@ -311,6 +311,11 @@ def test_container_errors(tmp_path, factory):
     (tmp_path / "half.mcap").write_bytes(blob[: len(blob) // 2])
     with pytest.raises(InputError, match="MCAP file is truncated"):
         open_session(tmp_path / "half.mcap")
+    factory.write_ros1(tmp_path / "full.bag", factory.make_clouds(N), factory.scan_poses(N))
+    blob = (tmp_path / "full.bag").read_bytes()
+    (tmp_path / "half.bag").write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(InputError, match=r"half.bag: cannot read bag \(Bag index looks damaged"):
+        open_session(tmp_path / "half.bag")
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="no bag, MCAP or scan files"):
         open_session(tmp_path / "empty")

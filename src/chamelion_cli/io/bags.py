@@ -177,38 +177,42 @@ class McapSource(BagSource):
         types: dict[str, str] = {}
         encodings: dict[str, str] = {}
         starts, ends = [], []
-        for f in files:
-            _check_mcap_file(f)
-            fh = f.open("rb")
-            self._handles.append(fh)
-            try:
-                reader = make_reader(fh)
-                summary = reader.get_summary()
-                if summary is None:
-                    # A valid file written without a summary section: one linear pass for the index.
-                    summary = _scan_summary(fh)
-                    if metadata_loader is None:
-                        self._meta_records.extend(summary.metadata)
-                elif metadata_loader is None:  # else a rosbag2 directory's metadata.yaml gives custom_data
-                    self._meta_records.extend((md.name, md.metadata) for md in reader.iter_metadata())
-            except McapError as exc:
-                raise InputError(f"{f}: MCAP file is corrupt ({exc})") from None
-            except (ValueError, KeyError, OSError, EOFError) as exc:
-                raise InputError(
-                    f"{f}: MCAP file is corrupt or truncated ({type(exc).__name__}: {exc})"
-                ) from None
-            self._readers.append(reader)
-            self._summaries.append(summary)
-            per_channel = summary.statistics.channel_message_counts if summary.statistics else {}
-            for cid, ch in summary.channels.items():
-                schema = summary.schemas.get(ch.schema_id)
-                name = normalize_msgtype(schema.name) if schema else "(no schema)"
-                types.setdefault(ch.topic, name)
-                encodings.setdefault(ch.topic, ch.message_encoding)
-                counts[ch.topic] = counts.get(ch.topic, 0) + int(per_channel.get(cid, 0))
-            if summary.statistics and summary.statistics.message_count:
-                starts.append(summary.statistics.message_start_time)
-                ends.append(summary.statistics.message_end_time)
+        try:
+            for f in files:
+                _check_mcap_file(f)
+                fh = f.open("rb")
+                self._handles.append(fh)
+                try:
+                    reader = make_reader(fh)
+                    summary = reader.get_summary()
+                    if summary is None:
+                        # A valid file written without a summary section: one linear pass for the index.
+                        summary = _scan_summary(fh)
+                        if metadata_loader is None:
+                            self._meta_records.extend(summary.metadata)
+                    elif metadata_loader is None:  # else metadata.yaml gives custom_data
+                        self._meta_records.extend((md.name, md.metadata) for md in reader.iter_metadata())
+                except McapError as exc:
+                    raise InputError(f"{f}: MCAP file is corrupt ({exc})") from None
+                except (ValueError, KeyError, OSError, EOFError) as exc:
+                    raise InputError(
+                        f"{f}: MCAP file is corrupt or truncated ({type(exc).__name__}: {exc})"
+                    ) from None
+                self._readers.append(reader)
+                self._summaries.append(summary)
+                per_channel = summary.statistics.channel_message_counts if summary.statistics else {}
+                for cid, ch in summary.channels.items():
+                    schema = summary.schemas.get(ch.schema_id)
+                    name = normalize_msgtype(schema.name) if schema else "(no schema)"
+                    types.setdefault(ch.topic, name)
+                    encodings.setdefault(ch.topic, ch.message_encoding)
+                    counts[ch.topic] = counts.get(ch.topic, 0) + int(per_channel.get(cid, 0))
+                if summary.statistics and summary.statistics.message_count:
+                    starts.append(summary.statistics.message_start_time)
+                    ends.append(summary.statistics.message_end_time)
+        except BaseException:
+            self.close()  # do not leak the handles of the files opened so far
+            raise
         self.topics = {t: TopicInfo(t, types[t], counts[t], encodings[t]) for t in types}
         self.start_ns = min(starts) if starts else None
         self.end_ns = max(ends) if ends else None
