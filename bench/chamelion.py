@@ -1,0 +1,259 @@
+"""Benchmarks of the learned detector (``detect --method chamelion``): thresholds, accuracy, robustness, speed.
+
+    .venv/bin/python bench/chamelion.py sweep    [--model M] [--seeds 201,202] [--frames 30]
+    .venv/bin/python bench/chamelion.py compare  [--model M] [--seed 301] [--frames 40]
+    .venv/bin/python bench/chamelion.py robust   [--model M] [--seed 311] [--frames 40]
+    .venv/bin/python bench/chamelion.py speed    [--model M] [--frames 40]
+
+``sweep``: runs the network once per frame of held-out scenarios (seeds never used in training),
+keeps its per-frame outputs, and replays the scan decision and the log-odds map update for every
+tau_scan, tau_map in {0.3, ..., 0.9} (the paper's Fig. 9); prints IoU_PC and PR/RR/F1 per value.
+``compare``: chamelion vs occupancy vs visibility end to end (the CLI's code path), scored with
+``chamelion score``'s code, on site and office scenarios with 16/32/64-beam and solid-state sensors.
+``robust``: F1 at ``--pose-noise`` 0 and 1 (same scene and seed), and with the prior map
+re-voxelized at 0.05-0.3 m.
+``speed``: a 32-beam site session, 50 m crop: scans/s and ms per stage for chamelion and occupancy
+in the same process, plus the learned detector's own split (voxelize / network / slice).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from chamelion_cli.detect.config import DetectConfig
+from chamelion_cli.detect.detectors.base import get_detector
+from chamelion_cli.detect.map_update import LogOddsMap, MapUpdateConfig
+from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan, detect
+from chamelion_cli.io.pcd import read_pcd, write_pcd
+from chamelion_cli.io.session import open_session
+from chamelion_cli.score.compare import score_run
+from chamelion_cli.score.metrics import MapCounts, ScanCounts, map_counts, scan_counts
+from chamelion_cli.sim import simulate_scenario
+
+TAUS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+FAMILIES = (("site", "vlp16"), ("site", "os1-32"), ("site", "hdl64"), ("site", "livox"),
+            ("office", "vlp16"), ("office", "os1-32"), ("office", "hdl64"), ("office", "livox"))  # fmt: skip
+
+
+def _machine() -> str:
+    return f"{platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} cores"
+
+
+def _scenario(root: Path, scene: str, sensor: str, frames: int, seed: int, pose_noise: float = 0.0) -> Path:
+    out = root / f"{scene}_{sensor}_s{seed}_f{frames}_n{pose_noise:g}"
+    if not (out / "scenario.json").is_file():
+        shutil.rmtree(out, ignore_errors=True)
+        simulate_scenario(out, scene=scene, sensor=sensor, seed=seed, frames=frames, pose_noise=pose_noise)
+    return out
+
+
+def _opts(args: argparse.Namespace) -> dict:
+    return {"model": args.model} if args.model else {}
+
+
+def record_outputs(sc: Path, method: str, options: dict, max_range: float = 50.0) -> dict:
+    """Run a detector over session B once; keep what the decision and the map update need."""
+    prior = read_pcd(sc / "prior_map.pcd")
+    det = get_detector(method, **options)
+    proc = FrameProcessor(prior, det, DetectConfig(method=method, max_range=max_range))
+    frames = []
+    for scan in open_session(sc / "session_b"):
+        if scan.pose is None:
+            continue
+        f = proc.make_frame(scan)
+        out = det.detect(f).check(f)
+        frames.append({
+            "gt": np.asarray(scan.fields["label"]).astype(np.int64), "valid": f.valid,
+            "p": out.p_change, "c": out.confidence, "idx": f.map_indices,
+            "pr": out.p_removed, "mc": out.map_confidence,
+        })  # fmt: skip
+    return {
+        "frames": frames,
+        "map_gt": np.asarray(prior.fields["label"]).astype(np.int64),
+        "n_map": prior.num_points,
+    }
+
+
+def replay(rec: dict, tau_scan: float, tau_map: float, prior: float = 0.4) -> tuple[ScanCounts, MapCounts]:
+    """The pipeline's decision and map update on recorded outputs, for one threshold pair."""
+    sc = ScanCounts()
+    lo = LogOddsMap(rec["n_map"], MapUpdateConfig(prior=prior, tau_map=tau_map))
+    for f in rec["frames"]:
+        sc = sc + scan_counts(f["gt"], decide_scan(f["p"], f["c"], f["valid"], tau_scan))
+        lo.update(f["idx"], f["pr"], f["mc"])
+    pred = np.where(lo.removed(), 2, 0)
+    return sc, map_counts(rec["map_gt"], pred)
+
+
+def sweep(args: argparse.Namespace) -> None:
+    root = Path(args.out)
+    recs = []
+    for seed in (int(s) for s in args.seeds.split(",")):
+        for scene, sensor in (
+            ("site", "os1-32"),
+            ("office", "vlp16"),
+            ("site", "livox"),
+            ("office", "hdl64"),
+        ):
+            sc = _scenario(root, scene, sensor, args.frames, seed)
+            recs.append((f"{scene}/{sensor}/s{seed}", record_outputs(sc, "chamelion", _opts(args))))
+            print(f"recorded {scene}/{sensor}/s{seed}", flush=True)
+    print(f"\n{_machine()}; {time.strftime('%Y-%m-%d')}; scenarios: {', '.join(n for n, _ in recs)}")
+    print("\n| tau | IoU_PC (tau_scan) | PR (tau_map) | RR (tau_map) | F1 (tau_map) |")
+    print("|---:|---:|---:|---:|---:|")
+    results = {}
+    for tau in TAUS:
+        s_tot, m_tot = ScanCounts(), MapCounts()
+        for _, rec in recs:
+            s, _ = replay(rec, tau, 0.5)
+            _, m = replay(rec, 0.5, tau)
+            s_tot = s_tot + s
+            m_tot = MapCounts(*(a + b for a, b in zip(
+                (m_tot.kept_static, m_tot.removed_static, m_tot.removed_nc, m_tot.kept_nc, m_tot.ignored),
+                (m.kept_static, m.removed_static, m.removed_nc, m.kept_nc, m.ignored), strict=True)))  # fmt: skip
+        results[tau] = (s_tot.iou, m_tot.pr, m_tot.rr, m_tot.f1)
+        print(
+            f"| {tau:.1f} | {s_tot.iou:.3f} | {m_tot.pr:.3f} | {m_tot.rr:.3f} | {m_tot.f1:.3f} |", flush=True
+        )
+    best_s = max(TAUS, key=lambda t: results[t][0])
+    best_m = max(TAUS, key=lambda t: results[t][3])
+    print(
+        f"\nbest tau_scan {best_s} (IoU_PC {results[best_s][0]:.3f}), best tau_map {best_m} (F1 {results[best_m][3]:.3f})"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps({"tau_scan": best_s, "tau_map": best_m,
+                                               "table": {str(k): v for k, v in results.items()}}, indent=1))  # fmt: skip
+
+
+def _run_and_score(sc: Path, method: str, options: dict, tag: str = "", **cfg) -> tuple:
+    run = sc / f"run_{method}{tag}"
+    summ = detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True,
+                  detector_options=options, **cfg)  # fmt: skip
+    s = score_run(run, sc / "session_b", cfg.get("map_path_for_score", sc / "prior_map.pcd"), keep_bev=False)
+    return s, summ
+
+
+def compare(args: argparse.Namespace) -> None:
+    root = Path(args.out)
+    rows = []
+    for scene, sensor in FAMILIES:
+        sc = _scenario(root, scene, sensor, args.frames, args.seed)
+        for method in ("chamelion", "occupancy", "visibility"):
+            opts = _opts(args) if method == "chamelion" else {}
+            s, summ = _run_and_score(sc, method, opts)
+            rows.append(
+                (scene, sensor, method, s.scan.iou, s.map.pr, s.map.rr, s.map.f1, summ.scans_per_second)
+            )
+            print(f"{scene} {sensor} {method}: IoU {s.scan.iou:.3f} PR {s.map.pr:.3f} RR {s.map.rr:.3f} "
+                  f"F1 {s.map.f1:.3f}", flush=True)  # fmt: skip
+    print(f"\n{_machine()}; {time.strftime('%Y-%m-%d')}; seed {args.seed}, {args.frames} frames per session")
+    print("\n| scene | sensor | method | IoU_PC | PR | RR | F1 | scans/s |")
+    print("|---|---|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r[0]} | {r[1]} | {r[2]} | " + " | ".join(f"{v:.3f}" for v in r[3:7]) + f" | {r[7]:.1f} |")
+    wins = []
+    for scene, sensor in FAMILIES:
+        got = {r[2]: r for r in rows if r[0] == scene and r[1] == sensor}
+        c = got["chamelion"]
+        wins.append((scene, sensor, all(c[3] > got[m][3] for m in ("occupancy", "visibility")),
+                     all(c[6] > got[m][6] for m in ("occupancy", "visibility"))))  # fmt: skip
+    print("\nchamelion beats both (IoU_PC, F1): " + ", ".join(f"{a}/{b} {i}/{f}" for a, b, i, f in wins))
+
+
+def robust(args: argparse.Namespace) -> None:
+    root = Path(args.out)
+    print(f"{_machine()}; {time.strftime('%Y-%m-%d')}; seed {args.seed}, {args.frames} frames")
+    print("\n| scene | sensor | setting | IoU_PC | PR | RR | F1 |")
+    print("|---|---|---|---:|---:|---:|---:|")
+    for scene, sensor in (("site", "os1-32"), ("office", "os1-32")):
+        for noise in (0.0, 1.0):
+            sc = _scenario(root, scene, sensor, args.frames, args.seed, pose_noise=noise)
+            s, _ = _run_and_score(sc, "chamelion", _opts(args))
+            print(f"| {scene} | {sensor} | pose noise {noise:g} | {s.scan.iou:.3f} | {s.map.pr:.3f} | "
+                  f"{s.map.rr:.3f} | {s.map.f1:.3f} |", flush=True)  # fmt: skip
+        sc = _scenario(root, scene, sensor, args.frames, args.seed)
+        prior = read_pcd(sc / "prior_map.pcd")
+        for v in (0.05, 0.1, 0.2, 0.3):
+            # Re-voxelize the labelled prior map (one point per voxel, the majority label).
+            vdir = sc / f"vox_{v:g}"
+            vdir.mkdir(exist_ok=True)
+            keys = np.floor(prior.points / v).astype(np.int64)
+            _, first, inv = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+            inv = inv.reshape(-1)
+            pts = np.zeros((len(first), 3))
+            np.add.at(pts, inv, prior.points)
+            pts /= np.bincount(inv)[:, None]
+            lab = prior.fields["label"][first]
+            write_pcd(vdir / "prior_map.pcd", pts.astype(np.float32), {"label": lab.astype(np.int32)})
+            run = vdir / "run_chamelion"
+            detect(sc / "session_b", vdir / "prior_map.pcd", run, method="chamelion", force=True,
+                   detector_options=_opts(args))  # fmt: skip
+            s = score_run(run, sc / "session_b", vdir / "prior_map.pcd", keep_bev=False)
+            print(f"| {scene} | {sensor} | map voxel {v:g} m | {s.scan.iou:.3f} | {s.map.pr:.3f} | "
+                  f"{s.map.rr:.3f} | {s.map.f1:.3f} |", flush=True)  # fmt: skip
+
+
+def speed(args: argparse.Namespace) -> None:
+    from chamelion_cli.detect.detectors import learned
+
+    root = Path(args.out)
+    sc = _scenario(root, "site", "os1-32", args.frames, args.seed)
+    print(f"{_machine()}; {time.strftime('%Y-%m-%d')}; site os1-32, {args.frames} frames, 50 m crop")
+    captured: dict = {}
+    orig = learned.LearnedDetector.prepare
+
+    def keep(self, prior_map, config, _orig=orig):
+        captured["det"] = self
+        return _orig(self, prior_map, config)
+
+    learned.LearnedDetector.prepare = keep
+    for method in ("occupancy", "chamelion"):
+        opts = _opts(args) if method == "chamelion" else {}
+        run = sc / f"speed_{method}"
+        detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True, detector_options=opts)
+        w0 = time.perf_counter()
+        summ = detect(
+            sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True, detector_options=opts
+        )
+        wall = time.perf_counter() - w0
+        with (run / "frames.csv").open() as fh:
+            rows = list(csv.DictReader(fh))
+        stages = {k[2:]: 1000 * np.mean([float(r[k]) for r in rows]) for k in rows[0] if k.startswith("t_")}
+        crop = np.mean([int(r["num_map_local"]) for r in rows])
+        line = (f"{method:10s} {summ.num_scans / wall:5.2f} scans/s end to end; {crop:,.0f} map points/crop; ms/scan "
+                + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))  # fmt: skip
+        if method == "chamelion":
+            t = captured["det"].timings
+            line += (
+                " (of detect: "
+                + ", ".join(f"{k} {1000 * v / summ.num_scans:.1f}" for k, v in t.items())
+                + ")"
+            )
+        print(line, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("what", choices=("sweep", "compare", "robust", "speed"))
+    p.add_argument("--model", default="", help="checkpoint (default: the shipped weights)")
+    p.add_argument("--out", default="/tmp/bench_chamelion")
+    p.add_argument("--frames", type=int, default=40)
+    p.add_argument("--seed", type=int, default=301)
+    p.add_argument("--seeds", default="201")
+    p.add_argument("--json", default="")
+    args = p.parse_args(argv)
+    {"sweep": sweep, "compare": compare, "robust": robust, "speed": speed}[args.what](args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Reproduce the shipped default model (src/chamelion_cli/model/weights/chamelion_default.pt).
+#
+# Only the project's own single-session pipeline is used: simulate --single-session -> build-map
+# --objects -> augment -> train. No second session and no ground truth enter training. The seeds
+# 101-108 are reserved for training; evaluation (bench/chamelion.py) uses seeds 201+.
+#
+# Usage: bench/train_default.sh WORK_DIR [data|train|all]   (default: all)
+set -euo pipefail
+WORK=${1:?usage: bench/train_default.sh WORK_DIR [data|train|all]}
+STAGE=${2:-all}
+CH=${CHAMELION:-chamelion}
+FRAMES=${FRAMES:-60}
+SAMPLES=${SAMPLES:-60}
+MINUTES=${MINUTES:-20}
+mkdir -p "$WORK"
+
+# scene sensor seed
+SESSIONS=(
+  "site os1-32 101"
+  "site vlp16 102"
+  "site hdl64 103"
+  "site livox 104"
+  "office os1-32 105"
+  "office vlp16 106"
+  "office os1-64 107"
+  "office livox 108"
+)
+
+if [[ $STAGE == data || $STAGE == all ]]; then
+  for s in "${SESSIONS[@]}"; do
+    read -r scene sensor seed <<<"$s"
+    d="$WORK/${scene}_${sensor}_${seed}"
+    $CH simulate "$d" --scene "$scene" --sensor "$sensor" --seed "$seed" --frames "$FRAMES" --single-session --force >/dev/null
+    $CH build-map "$d/session_a" -o "$d/prior.pcd" --objects "$d/objects" \
+      --object-min-points 300 --object-max-side 4.0 --force -q
+    $CH augment "$d/session_a" --map "$d/prior.pcd" --objects "$d/objects" -o "$d/train" \
+      --samples "$SAMPLES" --seed "$seed" --force
+  done
+fi
+
+if [[ $STAGE == train || $STAGE == all ]]; then
+  dirs=()
+  for s in "${SESSIONS[@]}"; do
+    read -r scene sensor seed <<<"$s"
+    dirs+=("$WORK/${scene}_${sensor}_${seed}/train")
+  done
+  # One torch thread: on 2 shared cores, two threads were measured ~10x slower under load.
+  $CH train "${dirs[@]}" -o "$WORK/model.pt" --epochs "${EPOCHS:-4}" --max-minutes "$MINUTES" \
+    --voxel 0.2 --crop 12 --seed 0 --threads "${THREADS:-1}" --force
+fi

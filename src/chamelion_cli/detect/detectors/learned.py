@@ -1,0 +1,203 @@
+"""``chamelion``: the learned detector (the paper's dual-head 4D network) in the detect pipeline.
+
+Per frame the valid scan points and the pipeline's local map crop are moved into the local frame
+the network was trained in (map axes, origin at the sensor: :func:`chamelion_cli.model.train.to_local`),
+voxelized together and run through the network; voxel outputs are sliced back to points.
+
+* scan side — ``p_change`` = P(positive change) from the class head, ``confidence`` = the
+  confidence head (trained on the paper's c(d): how far the map explains the point). The
+  pipeline calls a point new iff ``p_change > 0.5`` and ``confidence < tau_scan``.
+* map side — ``p_removed`` = P(negative change), ``map_confidence`` = the confidence head
+  (trained as "this scan observed the map point's place"); the log-odds update folds a frame in
+  only where it exceeds ``tau_map``. Map points outside the scan's reach get confidence 0.
+
+Map-side caching: everything of the network that depends only on the map (voxels at every
+stride, map-to-map kernel maps, the map half of the stem) is built once for a crop of radius
+``max_range + cache_margin`` around the sensor (:class:`chamelion_cli.model.network.MapCache`)
+and reused until the sensor has moved ``cache_margin`` away; the frame's crop always lies inside.
+
+Weights: ``model=PATH`` (``chamelion detect --model``), else the shipped default
+``chamelion_cli/model/weights/chamelion_default.pt`` with its metadata, which also records the
+thresholds chosen by the held-out sweep (``recommended_thresholds``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
+from chamelion_cli.errors import CheckpointError, InputError
+
+__all__ = [
+    "DEFAULT_WEIGHTS",
+    "LearnedDetector",
+    "LearnedOptions",
+    "default_weights_path",
+    "recommended_thresholds",
+]
+
+DEFAULT_WEIGHTS = "chamelion_default.pt"
+
+
+def default_weights_path() -> Path:
+    """The shipped default model inside the installed package."""
+    from importlib.resources import files
+
+    return Path(str(files("chamelion_cli") / "model" / "weights" / DEFAULT_WEIGHTS))
+
+
+def recommended_thresholds(model: str | Path | None = None) -> dict[str, float]:
+    """``tau_scan`` / ``tau_map`` recorded in a checkpoint's metadata (empty when none are)."""
+    from chamelion_cli.model.checkpoint import read_metadata
+
+    path = Path(model) if model else default_weights_path()
+    try:
+        meta = read_metadata(path)
+    except CheckpointError:
+        return {}
+    rec = meta.get("training", {}).get("recommended_thresholds", {})
+    return {k: float(v) for k, v in rec.items() if k in ("tau_scan", "tau_map")}
+
+
+@dataclass(frozen=True)
+class LearnedOptions:
+    """Options of the learned detector (``--opt key=value``; ``--model`` sets ``model``)."""
+
+    model: str = ""  # checkpoint path; empty: the shipped default
+    device: str = "auto"  # auto (CUDA when present), cpu or cuda
+    threads: int = 0  # torch CPU threads (0: torch's default)
+    cache_margin: float = 5.0  # metres the sensor may move before the map-side cache is rebuilt (0: no cache)
+
+    def __post_init__(self) -> None:
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.threads < 0:
+            raise ValueError("threads must be >= 0")
+        if self.cache_margin < 0:
+            raise ValueError("cache_margin must be >= 0")
+
+
+@register_detector
+class LearnedDetector:
+    """The paper's network behind the detector protocol (see the module docstring)."""
+
+    name = "chamelion"
+
+    def __init__(self, **options: Any) -> None:
+        self.options: LearnedOptions = build_options(LearnedOptions, options, self.name)
+        self.net: Any = None
+        self.meta: dict[str, Any] = {}
+        self.voxel = 0.2
+        self.timings: dict[str, float] = {"voxelize": 0.0, "network": 0.0, "slice": 0.0}
+
+    def prepare(self, prior_map: Any, config: Any) -> None:
+        """Load the weights once (fused for inference) and pick the device."""
+        import torch
+
+        from chamelion_cli.model.checkpoint import load_checkpoint
+        from chamelion_cli.model.train import pick_device
+
+        opts = self.options
+        if opts.threads > 0:
+            torch.set_num_threads(opts.threads)
+        path = Path(opts.model) if opts.model else default_weights_path()
+        if not path.is_file():
+            what = "model" if opts.model else "shipped default model"
+            raise CheckpointError(f"{what} not found: {path}")
+        self.device = pick_device(opts.device)
+        net, meta = load_checkpoint(path, map_location=self.device)
+        self.net = net if net.is_fused else net.fused()
+        self.meta = meta
+        self.model_path = str(path)
+        self.voxel = float(net.config.voxel_size)
+        self._prior = np.asarray(prior_map.points, dtype=np.float32)
+        self._range = float(config.max_range)
+        self._z = (float(config.crop_z_min), float(config.crop_z_max))
+        self._cache: Any = None
+        self._centre = np.full(3, np.inf)
+        self._lookup = np.full(len(self._prior), -1, dtype=np.int64)
+        self._cached_idx = np.zeros(0, dtype=np.int64)
+        self.cache_builds = 0
+        if opts.cache_margin > 0 and len(self._prior):
+            from chamelion_cli.detect.local_map import LocalMapIndex
+
+            self._index = LocalMapIndex(self._prior)
+
+    def _ensure_cache(self, origin: np.ndarray) -> None:
+        from chamelion_cli.model.network import MapCache
+
+        m = self.options.cache_margin
+        if np.all(np.abs(origin - self._centre) <= m) and self._cache is not None:
+            return
+        self._lookup[self._cached_idx] = -1
+        idx = self._index.crop(origin, self._range + m * np.sqrt(2.0), self._z[0] - m, self._z[1] + m)
+        idx = np.sort(idx)
+        self._cached_idx = idx
+        self._lookup[idx] = np.arange(len(idx))
+        self._centre = np.asarray(origin, dtype=np.float64).copy()
+        local = (self._prior[idx].astype(np.float64) - self._centre).astype(np.float32)
+        import torch
+
+        # Built in inference mode like every frame's forward: the engine's reusable work buffers
+        # are inference tensors after the first frame, and may not be written outside that mode.
+        with torch.inference_mode():
+            self._cache = MapCache(self.net, local, device=self.device) if len(idx) else None
+        self.cache_builds += 1
+
+    def detect(self, frame: FrameInput) -> DetectionOutput:
+        """Network outputs sliced to every scan point and every local-map point."""
+        import torch
+
+        from chamelion_cli.model.network import build_input
+
+        if self.net is None:
+            raise InputError("the chamelion detector was not prepared (call prepare first)")
+        n, k = frame.num_points, frame.num_map_points
+        p_change = np.zeros(n, np.float32)
+        conf = np.zeros(n, np.float32)
+        p_removed = np.zeros(k, np.float32)
+        map_conf = np.zeros(k, np.float32)
+        valid = np.flatnonzero(frame.valid)
+        if len(valid) == 0 or k == 0:
+            # Nothing to compare with: no change called, no map evidence.
+            return DetectionOutput(p_change, np.ones(n, np.float32) if k == 0 else conf, p_removed, map_conf)
+        t0 = time.perf_counter()
+        rot = frame.pose[:3, :3]
+        origin = frame.pose[:3, 3]
+        if self.options.cache_margin > 0:
+            self._ensure_cache(origin)
+        if self._cache is not None:
+            # The cache's frame: map axes, origin at the cache centre (a sensor position).
+            scan_local = (frame.points[valid].astype(np.float64) @ rot.T + (origin - self._centre)).astype(
+                np.float32
+            )
+            inp = self._cache.input(scan_local)
+            pos = self._lookup[frame.map_indices]
+            if (pos < 0).any():
+                raise RuntimeError("map crop outside the cached region")  # a bug, not bad input
+            map_rows = inp.map_index[torch.as_tensor(pos, device=inp.map_index.device)]
+        else:
+            scan_local = (frame.points[valid].astype(np.float64) @ rot.T).astype(np.float32)
+            map_local = (frame.map_points.astype(np.float64) - origin).astype(np.float32)
+            inp = build_input(scan_local, map_local, self.voxel, device=self.device)
+            map_rows = inp.map_index
+        t1 = time.perf_counter()
+        with torch.inference_mode():
+            out = self.net(inp)
+            probs = torch.softmax(out.logits.float(), dim=1)
+            c = out.confidence.float()
+            t2 = time.perf_counter()
+            p_change[valid] = probs[inp.scan_index, 1].cpu().numpy()
+            conf[valid] = c[inp.scan_index].cpu().numpy()
+            p_removed[:] = probs[map_rows, 2].cpu().numpy()
+            map_conf[:] = c[map_rows].cpu().numpy()
+        t3 = time.perf_counter()
+        self.timings["voxelize"] += t1 - t0
+        self.timings["network"] += t2 - t1
+        self.timings["slice"] += t3 - t2
+        return DetectionOutput(p_change, conf, p_removed, map_conf)
