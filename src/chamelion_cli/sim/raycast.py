@@ -32,7 +32,7 @@ MISS = -1
 _EPS = 1e-9
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _hit_box(ox, oy, oz, dx, dy, dz, p, tmax):
     """Nearest hit in (eps, tmax) of a ray with an oriented box: (t, |cos incidence|); t=inf on miss."""
     rx = ox - p[0]
@@ -83,7 +83,7 @@ def _hit_box(ox, oy, oz, dx, dy, dz, p, tmax):
     return math.inf, 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _hit_rev(ox, oy, oz, dx, dy, dz, p, tmax):
     """Nearest hit in (eps, tmax) of a ray with a capped vertical cone frustum / cylinder."""
     px = ox - p[0]
@@ -146,14 +146,14 @@ def _hit_rev(ox, oy, oz, dx, dy, dz, p, tmax):
     return math.inf, 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _hit_prim(kind, ox, oy, oz, dx, dy, dz, p, tmax):
     if kind == BOX:
         return _hit_box(ox, oy, oz, dx, dy, dz, p, tmax)
     return _hit_rev(ox, oy, oz, dx, dy, dz, p, tmax)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _hit_tri(ox, oy, oz, dx, dy, dz, ax, ay, az, bx, by, bz, cx, cy, cz, tmax):
     """Moeller-Trumbore ray/triangle: (t, |cos incidence|), t=inf on miss."""
     e1x = bx - ax
@@ -191,7 +191,7 @@ def _hit_tri(ox, oy, oz, dx, dy, dz, ax, ay, az, bx, by, bz, cx, cy, cz, tmax):
     return t, abs(nx * dx + ny * dy + nz * dz) / nn
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _hit_ground_cell(ox, oy, oz, dx, dy, dz, ix, iy, gx0, gy0, cs, gh, tmax):
     x0 = gx0 + ix * cs
     y0 = gy0 + iy * cs
@@ -210,7 +210,7 @@ def _hit_ground_cell(ox, oy, oz, dx, dy, dz, ix, iy, gx0, gy0, cs, gh, tmax):
     return t, c
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _meets_aabb(ox, oy, oz, dx, dy, dz, b, tmax):
     """Whether the ray meets the box ``b`` = (xmin, ymin, zmin, xmax, ymax, zmax) before ``tmax``."""
     t0 = 0.0
@@ -393,7 +393,7 @@ def cast_rays(
         out_cos[r] = bcos
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _seg_dist(px, pz, ax, az, bx, bz):
     """Distance in 2D from (px, pz) to the segment (a, b)."""
     ux = bx - ax
@@ -408,7 +408,7 @@ def _seg_dist(px, pz, ax, az, bx, bz):
     return math.sqrt(ex * ex + ez * ez)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _dist_prim(kind, x, y, z, p):
     """Unsigned distance from a point to the surface of one primitive."""
     if kind == BOX:

@@ -535,22 +535,29 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
     per_obj_b = np.zeros(len(world.instances), np.int64)
     counts_b: dict[str, int] = {}
     unseen = 0
+    n_static_b = 0
     n_b = 0
     # -- session B, labelled against the prior map ---------------------------------------------
     if "b" in sc.sessions:
         plan_b = sc.sessions["b"]
-        nn = NearestNeighbors(prior_pts.astype(np.float64)) if len(prior_pts) else None
+        nn = NearestNeighbors(prior_pts.astype(np.float64))
         tally = np.zeros(256, np.int64)
 
         def labelled() -> Iterator[Frame]:
-            nonlocal unseen, n_b
+            nonlocal unseen, n_b, n_static_b
             for fr in simulate_session(sc, "b"):
-                if nn is not None and len(fr.points):
+                if len(fr.points):
                     pm = fr.points_in_map()
-                    dist = np.asarray(nn.query(pm, k=1)[0]).reshape(-1)
-                    cand = fr.label == Label.POSITIVE
-                    fr.label[cand & (dist <= voxel)] = Label.STATIC
-                    unseen += int(((fr.label == Label.STATIC) & (dist > 3 * voxel)).sum())
+                    cand = np.flatnonzero(fr.label == Label.POSITIVE)
+                    # searches stop at 3 voxels (all we need to know), which keeps them fast
+                    dist, _ = nn.query(pm[cand], k=1, max_distance=3 * voxel)
+                    # the tree works in float32: a 0.1 mm margin keeps a float64 check in agreement
+                    fr.label[cand[np.asarray(dist).reshape(-1) <= voxel + 1e-4]] = Label.STATIC
+                    # static points that A never saw, estimated on every 8th static point
+                    stat = np.flatnonzero(fr.label == Label.STATIC)[::8]
+                    ds, _ = nn.query(pm[stat], k=1, max_distance=3 * voxel)
+                    unseen += int((np.asarray(ds).reshape(-1) > 3 * voxel).sum())
+                    n_static_b += len(stat)
                 np.add.at(per_obj_b, fr.instance, 1)
                 tally[:] += np.bincount(fr.label, minlength=256)
                 n_b += len(fr.label)
@@ -628,7 +635,7 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
             "prior_map": len(prior_pts),
             "prior_map_raw": len(mpts),
         },
-        "b_static_unseen_in_a": int(unseen),
+        "b_static_unseen_in_a_fraction": round(unseen / n_static_b, 5) if n_static_b else 0.0,
         "materials": lib.MATERIALS,
         "files": files,
         "timing": {k: round(v, 3) for k, v in timing.items()},
