@@ -14,9 +14,9 @@ from chamelion_cli.types import PriorMap, Scan
 
 
 class ToyWorld:
-    """Surfaces of a 80 m x 80 m yard; ``sample`` draws points at a given density."""
+    """Surfaces of a square yard (default 60 m x 60 m); ``sample`` draws points at a given density."""
 
-    def __init__(self, seed: int = 0, extent: float = 40.0, boxes: int = 40) -> None:
+    def __init__(self, seed: int = 0, extent: float = 30.0, boxes: int = 30) -> None:
         rng = np.random.default_rng(seed)
         self.extent = extent
         self.boxes = []
@@ -76,7 +76,7 @@ class ToyWorld:
         rng = np.random.default_rng(seed)
         out = []
         for k, pose in enumerate(poses):
-            pts = self.sample(rng, 0.25, center=pose[:3, 3], radius=radius)
+            pts = self.sample(rng, 0.35, center=pose[:3, 3], radius=radius)
             pts = pts + rng.normal(0, noise, pts.shape)
             local = (pts - pose[:3, 3]) @ pose[:3, :3]
             pub = None if published is None else published[k]

@@ -33,7 +33,7 @@ def fpfh_ransac(
     map_points: np.ndarray,
     voxel: float = 0.5,
     tries: int = 3,
-    max_iterations: int = 200_000,
+    max_iterations: int = 100_000,
     seed: int = 0,
 ) -> list[GlobalCandidate]:
     """Candidate transforms (best first) that place ``submap`` in the map.

@@ -52,7 +52,7 @@ class AlignConfig:
     map_voxel: float = 0.2  # the map index resolution
     submap_scans: int = 10  # scans merged for the initial alignment
     submap_voxel: float = 0.2
-    max_submap_points: int = 30000
+    max_submap_points: int = 10000
     global_voxel: float = 0.5  # FPFH / RANSAC resolution
     global_tries: int = 3
     use_global: bool = True  # allow global registration when no seed fits
@@ -157,10 +157,11 @@ def poses_fit_map(
     config: AlignConfig | None = None,
     max_scans: int = 5,
 ) -> float:
-    """Fraction of the first scans' points that land on the map at their own poses (0 when none).
+    """Structure fitness of the first scans placed at their own poses (0 when a pose is missing).
 
-    Used to tell whether a session's poses are in the map frame at all; a value far below the
-    initial-alignment threshold means they are not (or the session does not overlap the map).
+    The fraction of wall / object points (or of all points, when there are few) that land
+    within ``fitness_distance`` of the map. Tells whether a session's poses are in the map frame:
+    below ``AlignConfig.min_initial_fitness`` they are not (or the session misses the map).
     """
     cfg = config or AlignConfig()
     index = _as_index(prior_map, cfg)
@@ -170,11 +171,15 @@ def poses_fit_map(
             break
         if scan.pose is None:
             return 0.0
-        pts = subsample(range_filter(scan.points, scan.valid, cfg.min_range, cfg.max_range), cfg.scan_voxel)
+        pts = subsample(range_filter(scan.points, scan.valid, cfg.min_range, cfg.max_range), cfg.submap_voxel)
         parts.append(pts @ scan.pose[:3, :3].T + scan.pose[:3, 3])
     if not parts:
         return 0.0
-    return index.overlap(np.concatenate(parts), cfg.fitness_distance)
+    merged = cap_points(subsample(np.concatenate(parts), cfg.submap_voxel), cfg.max_submap_points)
+    if len(merged) < 20:
+        return 0.0
+    structure = np.abs(estimate_normals(merged, k=12)[:, 2]) < 0.7
+    return _structure_fitness(merged, structure, index, np.eye(4), cfg.fitness_distance)
 
 
 class SessionAligner:

@@ -133,6 +133,7 @@ def run_align(
         TimeElapsedColumn(),
         console=console,
         transient=True,
+        disable=quiet or not console.is_terminal,  # no stray lines on stderr when piped
     )
     state = {"n": 0, "fallbacks": 0, "t": 0.0}
 
