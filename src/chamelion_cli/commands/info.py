@@ -54,10 +54,13 @@ def render(info: dict[str, Any]) -> None:
         else:
             console.print("ground-truth labels: no `label` field")
         return
-    console.print(f"start: {_time(info['start_ns'])}")
-    console.print(f"end:   {_time(info['end_ns'])}")
+    if info.get("stamps_from") == "synthetic":
+        console.print("stamps: none in the folder (synthetic, 10 Hz from 0; add times.txt for real ones)")
+    else:
+        console.print(f"start: {_time(info['start_ns'])}")
+        console.print(f"end:   {_time(info['end_ns'])}")
     console.print(f"duration: {info['duration_s']:.3f} s   messages: {info['messages']:,}")
-    if info.get("stamps_from"):
+    if info.get("stamps_from") not in (None, "synthetic"):
         console.print(f"stamps from: {info['stamps_from']}")
     if info["topics"]:
         t = Table(title="Topics", title_justify="left")

@@ -290,7 +290,8 @@ class Session:
             if not keep:
                 continue
             points, fields = self._folder.read(index)
-            yield Scan(index, stamp, self.frame_id, points, fields, None, pose)
+            valid = np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(points[:, 2])
+            yield Scan(index, stamp, self.frame_id, points, fields, valid, pose)
 
     def _iter_bag(self) -> Iterator[Scan]:
         assert self._source is not None and self.topic is not None
