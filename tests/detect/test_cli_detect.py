@@ -170,16 +170,33 @@ def test_bad_inputs_fail_with_one_line(inputs, tmp_path, scene, capsys):
         ["detect", str(inputs / "session"), "--map", str(tmp_path / "missing.pcd"), "-o", str(tmp_path / "b")]
     )
     assert "missing.pcd" in err(code)
-    # poses in some other frame 5 km away: no overlap
+    # poses in some other frame 5 km away: no overlap (--no-align: by default detect would align
+    # such a session to the map, see tests/align/test_detect_align.py)
     _write_session(tmp_path / "far", scene, shift=(5000.0, 0.0, 0.0))
     code = run(
-        ["detect", str(tmp_path / "far"), "--map", str(inputs / "prior.pcd"), "-o", str(tmp_path / "c")]
+        [
+            "detect",
+            str(tmp_path / "far"),
+            "--map",
+            str(inputs / "prior.pcd"),
+            "-o",
+            str(tmp_path / "c"),
+            "--no-align",
+        ]
     )
     assert "no overlap" in err(code)
     # no poses at all
     _write_session(tmp_path / "nopose", scene, with_poses=False)
     code = run(
-        ["detect", str(tmp_path / "nopose"), "--map", str(inputs / "prior.pcd"), "-o", str(tmp_path / "d")]
+        [
+            "detect",
+            str(tmp_path / "nopose"),
+            "--map",
+            str(inputs / "prior.pcd"),
+            "-o",
+            str(tmp_path / "d"),
+            "--no-align",
+        ]
     )
     assert "pose" in err(code)
     assert not any(tmp_path.glob("[abcd]")) and not any(tmp_path.glob(".*tmp*"))

@@ -318,6 +318,11 @@ class SessionAligner:
 
     def align(self, scans: Iterable[Scan]) -> Iterator[ScanAlignment]:
         """Yield one :class:`ScanAlignment` per scan, in order (streaming)."""
+        for _scan, row in self.align_scans(scans):
+            yield row
+
+    def align_scans(self, scans: Iterable[Scan]) -> Iterator[tuple[Scan, ScanAlignment]]:
+        """Yield ``(scan, alignment)`` per scan, in order; the first ``submap_scans`` come in a burst."""
         cfg = self.config
         buffered: list[tuple[Scan, np.ndarray, np.ndarray]] = []
         times: list[float] = []
@@ -338,19 +343,19 @@ class SessionAligner:
                 continue
             out = self._refine(scan, points, odom, None)
             out.seconds = time.perf_counter() - t0
-            yield out
+            yield scan, out
         if not started and buffered:
             yield from self._flush(buffered, times)
         if not started and not buffered:
             raise AlignmentError("the session has no scans to align")
 
-    def _flush(self, buffered, times) -> Iterator[ScanAlignment]:
+    def _flush(self, buffered, times) -> Iterator[tuple[Scan, ScanAlignment]]:
         first_pose = self._initialize(buffered)
         init_share = self.initial.seconds / len(buffered) if self.initial else 0.0
         for k, (scan, points, odom) in enumerate(buffered):
             out = self._refine(scan, points, odom, first_pose if k == 0 else None)
             out.seconds += times[k] + init_share
-            yield out
+            yield scan, out
 
 
 def align_session(

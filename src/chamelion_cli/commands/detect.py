@@ -67,12 +67,25 @@ def register(app: typer.Typer) -> None:
             0, "--publish-every", help="Also publish the updated map every K scans."
         ),
         opt: list[str] = typer.Option([], "--opt", help="Detector option KEY=VALUE (repeatable)."),
+        align: bool | None = typer.Option(
+            None,
+            "--align/--no-align",
+            help="Align the session to the prior map first (see `chamelion align`). Default: only when "
+            "the poses are missing or clearly not in the map frame, with a notice.",
+            show_default=False,
+        ),
+        initial_pose: str | None = typer.Option(
+            None, "--initial-pose", help="With alignment: first scan's pose in the map, x,y,z,yaw (deg)."
+        ),
         force: bool = typer.Option(False, "--force", "-f", help="Overwrite an existing run directory."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary."),
     ) -> None:
         from rich.console import Console
 
         from chamelion_cli.detect.pipeline import detect
+
+        def notice(text: str) -> None:
+            Console(stderr=True, quiet=quiet).print(f"[yellow]notice:[/yellow] {text}")
 
         summary = detect(
             session,
@@ -94,6 +107,9 @@ def register(app: typer.Typer) -> None:
             clamp_min=None if no_clamp else clamp_min,
             clamp_max=None if no_clamp else clamp_max,
             publish_every=publish_every,
+            align=align,
+            initial_pose=initial_pose,
+            notice=notice,
         )
         if not quiet:
             print_summary(Console(), summary)

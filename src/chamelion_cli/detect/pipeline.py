@@ -249,6 +249,9 @@ def detect(
     force: bool = False,
     progress: bool = False,
     detector_options: dict[str, Any] | None = None,
+    align: bool | None = None,
+    initial_pose: str | None = None,
+    notice: Any = None,
     **config: Any,
 ) -> RunSummary:
     """Run change detection over a session against a prior map and write the run directory.
@@ -269,7 +272,17 @@ def detect(
     prior = _load_map(map_path, map_frame)
     session = open_session(session_path, topic=topic, poses=poses, pose_topic=pose_topic, map_frame=map_frame)
     pose_source = str(getattr(session, "pose_source", "none") or "none")
-    if pose_source == "none":
+    # Multi-session alignment (issue #8, see chamelion_cli.align.hook): poses aligned to the prior
+    # map when asked for (align=True / initial_pose) or, with align=None, when the session's poses
+    # are missing or clearly not in the map frame; never with align=False. ``notice`` is told why.
+    from chamelion_cli.align.hook import plan_alignment
+
+    try:
+        aligner = plan_alignment(session, prior, align=align, initial_pose=initial_pose, notice=notice)
+    except BaseException:
+        session.close()
+        raise
+    if pose_source == "none" and aligner is None:
         session.close()
         reason = getattr(session, "no_pose_reason", None) or f"{session_path}: the scans have no poses"
         raise PoseError(f"{reason} (detect needs the sensor pose in the map frame for every scan)")
@@ -290,6 +303,7 @@ def detect(
             poses,
             pose_topic,
             map_frame,
+            aligner,
         )
     finally:
         session.close()
@@ -311,7 +325,9 @@ def _run(
     poses: str | os.PathLike[str] | None,
     pose_topic: str | None,
     map_frame: str,
+    aligner: Any = None,
 ) -> RunSummary:
+    from chamelion_cli.align.hook import ALIGN_COLUMNS
     from chamelion_cli.io.runbag import BAG_DIRNAME, RunBagWriter
 
     t_start = time.perf_counter()
@@ -342,6 +358,7 @@ def _run(
                     "num_map_observed",
                 ]
                 + [f"t_{s}" for s in STAGES]
+                + (ALIGN_COLUMNS if aligner is not None else [])
             )
             task = (
                 bar.add_task("detect", total=getattr(session, "num_messages", None), rate=0.0)
@@ -349,7 +366,7 @@ def _run(
                 else None
             )
             last_stamp = 0
-            it = iter(session)
+            it = iter(session) if aligner is None else aligner.wrap(session)
             while True:
                 t0 = time.perf_counter()
                 scan = next(it, None)
@@ -393,6 +410,7 @@ def _run(
                         res.num_observed,
                     ]
                     + [f"{timings[s]:.6f}" for s in STAGES]
+                    + (aligner.columns(scan.index) if aligner is not None else [])
                 )
                 totals["scans"] += 1
                 totals["points"] += scan.num_points
@@ -410,6 +428,9 @@ def _run(
             bag.write_map(last_stamp, prior.points, change, p_removed)
             seconds = time.perf_counter() - t_start
             skipped = int(getattr(session, "skipped_no_pose", 0) or 0)
+            if aligner is not None:  # issue #8: the aligned poses and how they were found
+                pose_source = aligner.pose_source
+                aligner.write_poses(tmp / "poses_aligned.tum")
             summary = RunSummary(
                 run_dir=out,
                 method=method,
@@ -441,6 +462,8 @@ def _run(
                 "versions": _versions(),
                 "summary": summary.to_dict(),
             }
+            if aligner is not None:
+                run_info["alignment"] = aligner.summary()
             bag.set_config(run_info["config"] | {"inputs": run_info["inputs"], "pose_source": pose_source})
             _write_map_files(tmp, prior, change, p_removed)
             stage_total["write"] += time.perf_counter() - t1
