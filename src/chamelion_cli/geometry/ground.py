@@ -134,79 +134,98 @@ class PatchworkGround:
         return mask
 
 
+def _cell_keys(xy: np.ndarray, cell: float, dx: int = 0, dy: int = 0) -> np.ndarray:
+    from chamelion_cli.geometry.voxels import pack_keys
+
+    c = np.floor(xy / cell).astype(np.int64)
+    return pack_keys(np.column_stack([c[:, 0] + dx, c[:, 1] + dy, np.zeros(len(c), np.int64)]))
+
+
+class _CellHeights:
+    """A low quantile of ground z per square cell, capped at ``step`` above the lowest neighbour."""
+
+    def __init__(self, g: np.ndarray, cell: float, quantile: float, step: float) -> None:
+        self.cell = cell
+        if len(g) == 0:
+            self.keys, self.z = np.zeros(0, np.int64), np.zeros(0)
+            return
+        keys = _cell_keys(g[:, :2], cell)
+        order = np.lexsort((g[:, 2], keys))
+        ks = keys[order]
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+        counts = np.diff(np.r_[starts, len(ks)])
+        self.keys = ks[starts]
+        self.z = g[order[starts + (counts * quantile).astype(np.int64)], 2]
+        # A cell whose only "ground" is the bottom of an object stands above its neighbours:
+        # no cell may be more than `step` above the lowest of its 8 neighbours.
+        xy = g[order[starts], :2]
+        lowest = self.z.copy()
+        for dx, dy in _NEIGHBOURS:
+            lowest = np.minimum(lowest, self.lookup(_cell_keys(xy, cell, dx, dy)))
+        self.z = np.minimum(self.z, lowest + step)
+
+    def lookup(self, keys: np.ndarray) -> np.ndarray:
+        if len(self.keys) == 0:
+            return np.full(len(keys), np.inf)
+        pos = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        return np.where(self.keys[pos] == keys, self.z[pos], np.inf)
+
+    def fill(self, xy: np.ndarray, z: np.ndarray) -> None:
+        """Where ``z`` is unknown (inf): this level's cell, else the lowest of its 8 neighbours."""
+        miss = np.flatnonzero(np.isinf(z))
+        if len(miss) == 0:
+            return
+        own = self.lookup(_cell_keys(xy[miss], self.cell))
+        z[miss] = own
+        miss = miss[np.isinf(own)]
+        if len(miss):
+            best = np.full(len(miss), np.inf)
+            for dx, dy in _NEIGHBOURS:
+                best = np.minimum(best, self.lookup(_cell_keys(xy[miss], self.cell, dx, dy)))
+            z[miss] = best
+
+
+_NEIGHBOURS = [(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy]
+
+
 class GroundGrid:
     """Local ground height from a scan's ground points: a low quantile of z per square cell.
 
     A low quantile (not the median) because segmenters take in the bottoms of objects: in a
     cell half covered by a box, its lowest 20 cm may be "ground" and would lift a median.
 
-    ``height(points)`` is each point's height above the ground under it; cells without ground
-    points (under a car, say) borrow the lowest median of their 8 neighbours; inf where none.
+    ``height(points)`` is each point's height above the ground under it. A cell without ground
+    points (under a car, or far out where rings are sparse) borrows from its 8 neighbours, then
+    from a grid ``coarse`` times coarser; inf where none has ground.
     """
 
     def __init__(
-        self, ground_points: np.ndarray, cell: float = 1.0, quantile: float = 0.1, step: float = 0.08
+        self,
+        ground_points: np.ndarray,
+        cell: float = 1.0,
+        quantile: float = 0.1,
+        step: float = 0.08,
+        coarse: int = 4,
     ) -> None:
-        from chamelion_cli.geometry.voxels import pack_keys
-
-        self.cell = float(cell)
-        self._pack = pack_keys
         g = np.asarray(ground_points, np.float64).reshape(-1, 3)
-        if len(g) == 0:
-            self.keys = np.zeros(0, np.int64)
-            self.z = np.zeros(0)
-            return
-        keys = self._keys(g)
-        order = np.lexsort((g[:, 2], keys))
-        ks = keys[order]
-        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-        counts = np.diff(np.r_[starts, len(ks)])
-        self.keys = ks[starts]
-        z = g[order[starts + (counts * quantile).astype(np.int64)], 2]
-        # A cell whose only "ground" is the bottom of an object stands above its neighbours:
-        # no cell may be more than `step` above the lowest of its 8 neighbours.
-        self.z = z
-        cells = np.floor(g[order[starts], :2] / self.cell).astype(np.int64)
-        lowest = z.copy()
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                if dx or dy:
-                    nb = self._pack(
-                        np.column_stack([cells[:, 0] + dx, cells[:, 1] + dy, np.zeros(len(cells), np.int64)])
-                    )
-                    lowest = np.minimum(lowest, self._lookup(nb))
-        self.z = np.minimum(z, lowest + step)
-
-    def _keys(self, pts: np.ndarray, dx: int = 0, dy: int = 0) -> np.ndarray:
-        c = np.floor(pts[:, :2] / self.cell).astype(np.int64)
-        c[:, 0] += dx
-        c[:, 1] += dy
-        return self._pack(np.column_stack([c, np.zeros(len(c), np.int64)]))
-
-    def _lookup(self, keys: np.ndarray) -> np.ndarray:
-        if len(self.keys) == 0:
-            return np.full(len(keys), np.inf)
-        pos = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
-        return np.where(self.keys[pos] == keys, self.z[pos], np.inf)
+        self.levels = [
+            _CellHeights(g, float(cell), quantile, step),
+            _CellHeights(g, float(cell) * coarse, quantile, step * coarse),
+        ]
 
     def ground_z(self, points: np.ndarray) -> np.ndarray:
         """Ground height under each point (inf where unknown)."""
         pts = np.asarray(points, np.float64).reshape(-1, 3)
-        z = self._lookup(self._keys(pts))
-        miss = np.flatnonzero(~np.isfinite(z))
-        if len(miss):
-            best = np.full(len(miss), np.inf)
-            for dx in (-1, 0, 1):
-                for dy in (-1, 0, 1):
-                    if dx or dy:
-                        best = np.minimum(best, self._lookup(self._keys(pts[miss], dx, dy)))
-            z[miss] = best
+        z = np.full(len(pts), np.inf)
+        for level in self.levels:
+            level.fill(pts[:, :2], z)
         return z
 
     def height(self, points: np.ndarray) -> np.ndarray:
         """Height of each point above the local ground (inf where the ground is unknown)."""
         pts = np.asarray(points, np.float64).reshape(-1, 3)
-        return pts[:, 2] - self.ground_z(pts)
+        gz = self.ground_z(pts)
+        return np.where(np.isfinite(gz), pts[:, 2] - gz, np.inf)
 
 
 GROUND_METHODS = {"travel": TravelGround, "patchwork": PatchworkGround}

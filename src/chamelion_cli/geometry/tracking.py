@@ -1,14 +1,15 @@
 """Multi-object tracking of clusters in the map frame: constant-velocity Kalman filters on the box
 centre (x, y), Hungarian association with gates on distance, overlap and size change.
 
-A track is *dynamic* once it has been matched ``min_hits`` times and its centre has moved farther
-from where it was first seen than its own largest side (and at least ``min_motion``): the paper's
-Sec. III-A rule. The decision is sticky, so every point the track ever owned can be dropped.
+A track is *dynamic* when it has been matched ``min_hits`` times and its centre has moved farther
+from where it was first seen than its own largest side so far (and at least ``min_motion``): the
+paper's Sec. III-A rule. Callers take the verdict when the track ends, so every point the track
+ever owned can be dropped.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,6 +31,7 @@ class TrackerConfig:
     init_speed: float = 2.0  # m/s, prior speed uncertainty of a new track
     min_hits: int = 3  # matches before a track may be called dynamic
     min_motion: float = 0.5  # m: never dynamic for less displacement than this
+    size_quantile: float = 1.0  # "its own size": this quantile of the largest box side over its hits
 
 
 @dataclass
@@ -47,6 +49,7 @@ class Track:
     hits: int = 1
     misses: int = 0
     max_side: float = 0.0
+    sides: list[float] = field(default_factory=list)
     max_displacement: float = 0.0
     dynamic: bool = False
 
@@ -138,9 +141,12 @@ class MultiObjectTracker:
         c = self.config
         size = t.hi - t.lo
         t.max_side = max(t.max_side, float(size.max()))
+        t.sides.append(float(size.max()))
         t.max_displacement = max(t.max_displacement, float(np.hypot(*(t.centre[:2] - t.first_centre[:2]))))
-        if not t.dynamic and t.hits >= c.min_hits:
-            t.dynamic = t.max_displacement > max(t.max_side, c.min_motion)
+        # Re-judged at every match: the size seen so far only grows, so a piece of a large
+        # surface that looked like it moved becomes static again once more of it is seen.
+        side = t.max_side if c.size_quantile >= 1 else float(np.quantile(t.sides, c.size_quantile))
+        t.dynamic = t.hits >= c.min_hits and t.max_displacement > max(side, c.min_motion)
 
     def _new(self, det: Cluster, scan: int) -> Track:
         c = self.config

@@ -35,6 +35,7 @@ class _Part:
     labels: np.ndarray | None
     intensity: np.ndarray | None
     pose: np.ndarray
+    testable: np.ndarray | None = None  # points high enough above the ground for the free-space test
 
 
 @dataclass
@@ -61,7 +62,7 @@ class TrackingRemoval(HighDynamicRemoval):
         self,
         accumulator: VoxelAccumulator,
         ground: str = "travel",
-        cluster_cell: tuple[float, float, float] = (0.3, 0.3, 0.5),
+        cluster_cell: tuple[float, float, float] = (0.25, 0.25, 0.5),
         min_cluster_points: int = 2,
         max_track_side: float = 8.0,
         tracker: TrackerConfig | dict | None = None,
@@ -72,6 +73,14 @@ class TrackingRemoval(HighDynamicRemoval):
         attach_margin: float = 0.15,
         attach_below: float = 0.3,
         fragment_margin: float = 0.3,
+        max_object_height: float = 2.3,
+        free_space_check: bool = True,
+        evidence_lag: float = 0.5,
+        evidence_points: int = 48,
+        evidence_min_votes: int = 8,
+        evidence_free_share: float = 0.3,
+        evidence_confirm_share: float = 0.7,
+        test_min_height: float = 0.3,
         collect_objects: bool = False,
         object_min_points: int = 1000,
         object_max_side: float = 2.0,
@@ -94,6 +103,16 @@ class TrackingRemoval(HighDynamicRemoval):
         self.attach_margin = float(attach_margin)
         self.attach_below = float(attach_below)
         self.fragment_margin = float(fragment_margin)
+        self.max_object_height = float(max_object_height)
+        self.free_space_check = bool(free_space_check)
+        self.evidence_lag = float(evidence_lag)
+        self.evidence_points = int(evidence_points)
+        self.evidence_min_votes = int(evidence_min_votes)
+        self.evidence_free_share = float(evidence_free_share)
+        self.evidence_confirm_share = float(evidence_confirm_share)
+        self.test_min_height = float(test_min_height)
+        self._votes: dict[int, list[int]] = {}
+        self._spec = None
         self.collect_objects = bool(collect_objects)
         self.object_min_points = int(object_min_points)
         self.object_max_side = float(object_max_side)
@@ -116,7 +135,10 @@ class TrackingRemoval(HighDynamicRemoval):
         # cannot join objects into one cluster ...
         h = GroundGrid(pts[seg], self.ground_cell).height(pts)
         ground = seg | (h < self.refine_height)
-        ng = np.flatnonzero(~ground)
+        # Above max_object_height (ceilings, canopies, upper storeys) nothing is tracked: those
+        # points go straight into the map and cannot bridge people to the walls they pass.
+        high = ~ground & np.isfinite(h) & (h > self.max_object_height)
+        ng = np.flatnonzero(~ground & ~high)
         labels = cluster_points(pts[ng], self.cluster_cell, self.min_cluster_points)
         clusters = describe_clusters(pts[ng], labels)
         # ... and the low points inside a cluster's box (feet, wheels) go with the cluster, so
@@ -148,8 +170,10 @@ class TrackingRemoval(HighDynamicRemoval):
         self.acc.add(pts[d], None if frame.labels is None else frame.labels[d], scan=frame.index)
         track_ids, ended = self.tracker.step(dets, frame.stamp_ns * 1e-9, frame.index)
         track_ids = self._absorb_fragments(dets, track_ids)
+        if self.free_space_check:
+            self._gather_evidence(frame)
         for tid, idx in zip(track_ids.tolist(), det_idx, strict=True):
-            self._hold(self.tracker.tracks[tid], frame.subset(idx))
+            self._hold(self.tracker.tracks[tid], frame.subset(idx), h[idx] > self.test_min_height)
         self._end(ended)
         self._bound_memory()
 
@@ -179,18 +203,82 @@ class TrackingRemoval(HighDynamicRemoval):
                     break
         return out
 
-    def _hold(self, track: Track, part: MapFrame) -> None:
+    def _gather_evidence(self, frame: MapFrame) -> None:
+        """Look through this scan at where moving-looking tracks were a while ago.
+
+        A track that seems to move could be a mover or the visible piece of a long wall sliding
+        along it as the sensor moves. The ray of this scan toward a point the track had
+        ``evidence_lag`` seconds ago tells them apart: a return well beyond the point means that
+        space is free now (it moved), a return at the point means it is still there (static).
+        """
+        from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec, project
+
+        candidates = [
+            (tid, self._pending[tid])
+            for tid, t in self.tracker.tracks.items()
+            if tid in self._pending
+            and t.hits >= self.tracker.config.min_hits
+            and t.max_displacement > self.tracker.config.min_motion
+        ]
+        if not candidates:
+            return
+        spec = self._spec
+        if spec is None:
+            spec = self._spec = RangeImageSpec.fit(
+                frame.points_sensor, h_res_deg=0.4, v_res_deg=0.5, margin_deg=1.0
+            )
+        image = RangeImage.from_points(frame.points_sensor, spec)
+        inv_r = frame.pose[:3, :3].T
+        origin = frame.pose[:3, 3]
+        now = frame.stamp_ns
+        lag = int(self.evidence_lag * 1e9)
+        for tid, pend in candidates:
+            old = [
+                p
+                for p in pend.parts
+                if now - p.stamp_ns >= lag and p.testable is not None and p.testable.any()
+            ]
+            if not old:
+                continue
+            pts = np.concatenate([p.points[p.testable] for p in old[-3:]])
+            if len(pts) > self.evidence_points:
+                pts = pts[np.linspace(0, len(pts) - 1, self.evidence_points).astype(np.int64)]
+            local = (pts - origin) @ inv_r.T
+            row, col, rng, inside = project(local, spec)
+            seen = image.ranges[row[inside], col[inside]]
+            dist = rng[inside]
+            ok = np.isfinite(seen)
+            margin = 0.25 + 0.02 * dist
+            free = int((ok & (seen > dist + margin)).sum())
+            occupied = int((ok & (np.abs(seen - dist) <= margin)).sum())
+            votes = self._votes.setdefault(tid, [0, 0])
+            votes[0] += free
+            votes[1] += occupied
+
+    def _is_dynamic(self, track: Track) -> bool:
+        """Final verdict from the motion rule and the free-space votes.
+
+        Dynamic when it moved farther than its size and where it came from is not still occupied
+        (that would be a surface seen sliding), or when it moved at least ``min_motion`` and
+        where it came from is clearly free now (two movers walking together make one box larger
+        than the distance either walks while tracked).
+        """
+        cfg = self.tracker.config
+        if track.hits < cfg.min_hits or track.max_displacement <= cfg.min_motion:
+            return False
+        free, occupied = self._votes.get(track.id, (0, 0))
+        votes = free + occupied
+        if track.dynamic:
+            return not (votes >= self.evidence_min_votes and free < self.evidence_free_share * votes)
+        return votes >= self.evidence_min_votes and free >= self.evidence_confirm_share * votes
+
+    def _hold(self, track: Track, part: MapFrame, testable: np.ndarray | None = None) -> None:
         pend = self._pending.setdefault(track.id, _Pending())
         n = len(part.points_map)
         pend.points_seen += n
-        if track.dynamic:
-            if pend.parts:  # just judged dynamic: what it held never reaches the map
-                pend.points_dropped += sum(len(p.points) for p in pend.parts)
-                pend.parts.clear()
-                pend.snapshots.clear()
-            pend.points_dropped += n
-            return
-        p = _Part(part.index, part.stamp_ns, part.points_map, part.labels, part.intensity, part.pose)
+        p = _Part(
+            part.index, part.stamp_ns, part.points_map, part.labels, part.intensity, part.pose, testable
+        )
         pend.parts.append(p)
         lo, hi = part.points_map.min(axis=0), part.points_map.max(axis=0)
         pend.lo = lo if pend.lo is None else np.minimum(pend.lo, lo)
@@ -214,24 +302,27 @@ class TrackingRemoval(HighDynamicRemoval):
             self.acc.add(p.points, p.labels, scan=p.scan)
 
     def _bound_memory(self) -> None:
-        # A track that stays static for very long (a parked car) would hold its points forever;
-        # past max_buffer_scans its oldest scans go into the map. If it later starts to move,
-        # only the scans since then are removed.
+        # A track that lives very long (a parked car) would hold its points forever; past
+        # max_buffer_scans its oldest scans leave the buffer: into the map if it looks static now,
+        # dropped if it looks like a mover.
         for tid, pend in self._pending.items():
             if len(pend.parts) > self.max_buffer_scans:
                 k = len(pend.parts) - self.max_buffer_scans
-                self._commit(pend.parts[:k])
-                del pend.parts[:k]
                 track = self.tracker.tracks.get(tid)
-                if track is not None:
-                    track.first_centre = track.centre.copy()  # judge motion from here on
+                if track is not None and self._is_dynamic(track):
+                    pend.points_dropped += sum(len(p.points) for p in pend.parts[:k])
+                else:
+                    self._commit(pend.parts[:k])
+                del pend.parts[:k]
 
     def _end(self, tracks: list[Track]) -> None:
         for t in tracks:
             pend = self._pending.pop(t.id, None)
+            dynamic = self._is_dynamic(t)
+            self._votes.pop(t.id, None)
             if pend is None:
                 continue
-            if t.dynamic:
+            if dynamic:
                 self.stats.dynamic_tracks += 1
                 self.stats.points_removed += pend.points_dropped + sum(len(p.points) for p in pend.parts)
                 self.dynamic_track_ids.append(t.id)
