@@ -91,9 +91,10 @@ def main() -> None:
             pose = plan.poses[k]
             rays.append((pose[:3, 3], sensor.directions(k) @ pose[:3, :3].T))
         rc.cast(rays[0][0], rays[0][1], sensor.max_range)  # compile / warm up
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ours = [rc.cast(o, d, sensor.max_range)[0] for o, d in rays]
         t_ours = (time.perf_counter() - t0) / args.frames
+        cpu_ours = (time.process_time() - c0) / args.frames
 
         v, f = tessellate(rc)
         scene = o3d.t.geometry.RaycastingScene()
@@ -102,32 +103,38 @@ def main() -> None:
             o3d.core.Tensor(np.c_[np.broadcast_to(o, d.shape), d].astype(np.float32)) for o, d in rays
         ]
         scene.cast_rays(o3d_rays[0])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         theirs = [scene.cast_rays(r)["t_hit"].numpy() for r in o3d_rays]
         t_o3d = (time.perf_counter() - t0) / args.frames
+        cpu_o3d = (time.process_time() - c0) / args.frames
         a = np.concatenate(ours)
         b = np.concatenate(theirs).astype(np.float64)
         b[b > sensor.max_range] = np.inf
         both = np.isfinite(a) & np.isfinite(b)
         agree = float(np.mean(np.abs(a[both] - b[both]) < 0.01)) if both.any() else float("nan")
         hit_agree = float(np.mean(np.isfinite(a) == np.isfinite(b)))
-        rows.append((name, sensor.rays_per_frame, len(rc.kinds), t_ours, t_o3d, agree, hit_agree))
+        rows.append(
+            (name, sensor.rays_per_frame, len(rc.kinds), t_ours, cpu_ours, t_o3d, cpu_o3d, agree, hit_agree)
+        )
 
     print(
-        "\n| sensor | rays/scan | primitives | ours ms/scan | ours scans/s | Open3D ms/scan | ratio | |d|<1cm | hit/miss agree |"
+        "\n| sensor | rays/scan | primitives | ours ms/scan | ours scans/s | ours CPU ms/scan "
+        "| Open3D ms/scan | Open3D CPU ms/scan | Open3D/ours time | |d|<1cm | hit/miss agree |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
-    for name, nr, npr, to, tb, ag, ha in rows:
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, nr, npr, to, co, tb, cb, ag, ha in rows:
         print(
-            f"| {name} | {nr} | {npr} | {to * 1e3:.1f} | {1 / to:.1f} | {tb * 1e3:.1f} | {tb / to:.2f}x | {ag:.4f} | {ha:.4f} |"
+            f"| {name} | {nr} | {npr} | {to * 1e3:.1f} | {1 / to:.1f} | {co * 1e3:.1f} | {tb * 1e3:.1f} "
+            f"| {cb * 1e3:.1f} | {tb / to:.2f} | {ag:.4f} | {ha:.4f} |"
         )
 
     # the whole session loop (agents, noise, labels) and the end-to-end command (with bag writing)
     sc = build_scenario(scene=args.scene, sensor="os1-32", seed=0, frames=args.frames)
     next(iter(simulate_session(sc, "a")))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = sum(1 for _ in simulate_session(sc, "a"))
     t_sess = (time.perf_counter() - t0) / n
+    cpu_sess = (time.process_time() - c0) / n
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         summary = simulate_scenario(
@@ -135,7 +142,8 @@ def main() -> None:
         )
         t_all = time.perf_counter() - t0
     print(
-        f"\nos1-32 session loop (cast + agents + noise + labels): {t_sess * 1e3:.1f} ms/scan, {1 / t_sess:.1f} scans/s"
+        f"\nos1-32 session loop (cast + agents + noise + labels): {t_sess * 1e3:.1f} ms/scan, "
+        f"{1 / t_sess:.1f} scans/s, CPU {cpu_sess * 1e3:.1f} ms/scan"
     )
     print(
         f"os1-32 end to end ({2 * args.frames} scans, both bags, maps, json): {t_all:.2f} s, "

@@ -1,10 +1,13 @@
 # ruff: noqa: RUF046  (explicit int() keeps the numba kernels typed the same under any numba version)
 """Numba kernels: ray casting against primitives through a uniform 2D grid, and point-to-surface distance.
 
-No library here serves: Open3D's RaycastingScene takes triangle meshes only (cylinders and cones
-would need tessellation and the ground mesh a rebuild per world), and embree bindings are not
-installed. The kernels are small, exact for our three primitive kinds, and per-ray independent, so
-``prange`` gives the same bits for any thread count.
+Why not a library: Open3D's RaycastingScene (Embree) casts faster per ray (about 3x on the same
+scene, ``bench/simulate.py``), but it takes triangle meshes only (every cylinder and cone
+tessellated: millimetre errors on drums and poles), needs a BVH rebuild to move the pedestrians
+each scan, and its multi-threaded BVH build gives no bit-for-bit promise for rays that graze shared
+triangle edges. These kernels are exact for our three primitive kinds, per-ray independent (so
+``prange`` gives the same bits for any thread count), share their grid with the point-to-surface
+distances that the ground-truth rules need, and meet the speed target (>= 20 scans/s for 32k rays).
 
 Primitive layout (one float64 row of ``PARAM_WIDTH`` per primitive):
 
@@ -27,6 +30,7 @@ BOX = 0
 REV = 1
 PARAM_WIDTH = 15
 GROUND = -2  # hit code of the ground height field
+SUPER = 8  # cells per side of the coarse blocks that rays skip when passing above them
 MISS = -1
 
 _EPS = 1e-9
@@ -254,6 +258,8 @@ def cast_rays(
     cell_start,
     cell_items,
     cell_zmax,
+    ground_zmax,
+    sb_zmax,
     kinds,
     params,
     ground,
@@ -343,12 +349,53 @@ def cast_rays(
                 tny = math.inf
                 tdy = math.inf
             tcur = te
+            sb_seen = -1
             while True:
                 tce = min(tnx, tny, tx)
                 za = oz + dz * tcur
+                sbx = ix // SUPER
+                sby = iy // SUPER
+                sb = sbx * sb_zmax.shape[1] + sby
+                if sb != sb_seen:
+                    # entering a superblock of SUPER x SUPER cells: if the ray stays above all
+                    # its contents, jump straight to where it leaves the superblock
+                    sb_seen = sb
+                    if dx > 1e-12:
+                        tsx = (gx0 + min((sbx + 1) * SUPER, nx) * cs - ox) / dx
+                    elif dx < -1e-12:
+                        tsx = (gx0 + sbx * SUPER * cs - ox) / dx
+                    else:
+                        tsx = math.inf
+                    if dy > 1e-12:
+                        tsy = (gy0 + min((sby + 1) * SUPER, ny) * cs - oy) / dy
+                    elif dy < -1e-12:
+                        tsy = (gy0 + sby * SUPER * cs - oy) / dy
+                    else:
+                        tsy = math.inf
+                    tsb = min(tsx, tsy, tx)
+                    if min(za, oz + dz * tsb) > sb_zmax[sbx, sby]:
+                        if tsb >= tx:
+                            break
+                        tcur = tsb
+                        px = ox + dx * (tsb + 1e-9)
+                        py = oy + dy * (tsb + 1e-9)
+                        ix = int(math.floor((px - gx0) / cs))
+                        iy = int(math.floor((py - gy0) / cs))
+                        if ix < 0 or ix >= nx or iy < 0 or iy >= ny:
+                            break
+                        if dx > 1e-12:
+                            tnx = (gx0 + (ix + 1) * cs - ox) / dx
+                        elif dx < -1e-12:
+                            tnx = (gx0 + ix * cs - ox) / dx
+                        if dy > 1e-12:
+                            tny = (gy0 + (iy + 1) * cs - oy) / dy
+                        elif dy < -1e-12:
+                            tny = (gy0 + iy * cs - oy) / dy
+                        continue
                 zb = oz + dz * tce
-                if min(za, zb) <= cell_zmax[ix, iy]:
-                    if has_ground:
+                zmin = min(za, zb)
+                if zmin <= cell_zmax[ix, iy]:
+                    if has_ground and zmin <= ground_zmax[ix, iy]:
                         t, c = _hit_ground_cell(ox, oy, oz, dx, dy, dz, ix, iy, gx0, gy0, cs, ground, best)
                         if t < best:
                             best = t

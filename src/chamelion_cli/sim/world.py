@@ -289,9 +289,11 @@ class RayCaster:
         self.x0, self.y0 = ground.x0, ground.y0
         bounds = _aabb(self.kinds, self.params)
         heights = ground.heights
-        cell_zmax = np.maximum(
+        ground_zmax = np.maximum(
             np.maximum(heights[:-1, :-1], heights[1:, :-1]), np.maximum(heights[:-1, 1:], heights[1:, 1:])
-        ).copy()
+        )
+        self.ground_zmax = np.ascontiguousarray(ground_zmax + 1e-6)
+        cell_zmax = ground_zmax.copy()
         lists: list[list[int]] = [[] for _ in range(self.nx * self.ny)]
         for i, b in enumerate(bounds):
             i0 = max(math.floor((b[0] - self.x0) / cell), 0)
@@ -311,6 +313,11 @@ class RayCaster:
             else np.zeros(0, np.int32)
         )
         self.cell_zmax = np.ascontiguousarray(cell_zmax + 1e-6)
+        sup = self._rc.SUPER
+        nsx, nsy = -(-self.nx // sup), -(-self.ny // sup)
+        padded = np.full((nsx * sup, nsy * sup), -np.inf)
+        padded[: self.nx, : self.ny] = self.cell_zmax
+        self.sb_zmax = np.ascontiguousarray(padded.reshape(nsx, sup, nsy, sup).max(axis=(1, 3)))
         zmax = max(float(heights.max()), float(bounds[:, 5].max()) if len(bounds) else -np.inf)
         zmin = min(float(heights.min()), float(bounds[:, 2].min()) if len(bounds) else np.inf)
         self.zlo, self.zhi = zmin - 0.01, zmax + 0.01
@@ -372,6 +379,8 @@ class RayCaster:
             self.cell_start,
             self.cell_items,
             self.cell_zmax,
+            self.ground_zmax,
+            self.sb_zmax,
             self.kinds,
             self.params,
             self.ground.heights,
