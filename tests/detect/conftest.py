@@ -89,7 +89,7 @@ REMOVED = Box((5.0, 2.5, 0.0), (6.0, 3.5, 1.2))  # in the map, gone now
 ADDED = Box((5.0, -2.0, 0.0), (6.0, -1.0, 1.0))  # new now, absent from the map
 
 
-def make_scene(num_scans: int = 3) -> Scene:
+def make_scene(num_scans: int = 5) -> Scene:
     """Map: ground, WALL, SHIELD, OCCLUDED, REMOVED. Now: ground, WALL, SHIELD, OCCLUDED, ADDED.
 
     The sensor drives along y=0 from x=-2 to x=0, so OCCLUDED stays behind SHIELD in every scan.

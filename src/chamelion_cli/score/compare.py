@@ -23,7 +23,7 @@ from chamelion_cli.errors import InputError
 from chamelion_cli.score.metrics import MapCounts, ScanCounts, map_counts, scan_counts
 from chamelion_cli.types import Label
 
-__all__ = ["RunScore", "score_run", "score_runs"]
+__all__ = ["RunScore", "score_run", "score_runs", "transfer_labels"]
 
 # Points kept per frame for the bird's-eye scan picture: enough to see the pattern, bounded memory.
 _BEV_CHANGE_PER_FRAME = 4000
@@ -42,6 +42,7 @@ class RunScore:
     missing_frames: int
     extra_frames: int
     timings: dict[str, Any]
+    map_gt: str = ""
     # bird's-eye material (map frame): not serialized
     map_xy: np.ndarray | None = field(default=None, repr=False)
     map_outcome: np.ndarray | None = field(default=None, repr=False)
@@ -56,6 +57,7 @@ class RunScore:
                 "method": self.method,
                 "scan": self.scan.to_dict(),
                 "map": self.map.to_dict(),
+                "map_ground_truth": self.map_gt,
                 "missing_frames": self.missing_frames,
                 "extra_frames": self.extra_frames,
                 "timings": self.timings,
@@ -114,6 +116,25 @@ def _timings(run: Path, info: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+_UNLABELLED = 65535
+
+
+def transfer_labels(
+    src_points: np.ndarray, src_labels: np.ndarray, dst_points: np.ndarray, radius: float
+) -> np.ndarray:
+    """Label of the nearest source point within ``radius`` for each destination point (65535: none)."""
+    from chamelion_cli.geometry.neighbors import NearestNeighbors
+
+    finite = np.isfinite(src_points).all(axis=1)
+    nn = NearestNeighbors(src_points[finite])
+    dist, idx = nn.query(np.nan_to_num(dst_points, nan=1e9), k=1, max_distance=radius)
+    lab = np.asarray(src_labels).reshape(-1)[finite]
+    out = np.full(len(dst_points), _UNLABELLED, dtype=np.int64)
+    hit = np.isfinite(dist) & (idx < len(lab))
+    out[hit] = lab[idx[hit]]
+    return out
+
+
 def _sample(rng: np.random.Generator, idx: np.ndarray, n: int) -> np.ndarray:
     return idx if idx.size <= n else rng.choice(idx, n, replace=False)
 
@@ -129,6 +150,7 @@ def score_run(
     map_frame: str = "map",
     run_topic: str | None = None,
     keep_bev: bool = True,
+    label_radius: float = 0.2,
 ) -> RunScore:
     """Score one run directory against the ground truth of ``session`` and ``prior_map``."""
     from chamelion_cli.io.pcd import read_pcd
@@ -149,17 +171,26 @@ def score_run(
     pred_map = read_pcd(labels_path, frame_id=map_frame)
     if "change" not in pred_map.fields:
         raise InputError(f"{labels_path}: no `change` field")
-    if pred_map.num_points != prior.num_points:
-        raise InputError(
-            f"{labels_path} has {pred_map.num_points} points but the prior map {prior_map} has "
-            f"{prior.num_points}: was the run made with this map?"
-        )
     gt_map = np.asarray(prior.fields["label"]).reshape(-1)
+    map_gt_note = f"labels of {prior_map}, point for point"
+    same = pred_map.num_points == prior.num_points and np.array_equal(
+        np.nan_to_num(pred_map.points), np.nan_to_num(prior.points)
+    )
+    if not same:
+        # The run used another map (e.g. one built by build-map) than the ground-truth map: carry each
+        # ground-truth label to the run's map points by nearest neighbour; points with no labelled
+        # neighbour within label_radius are unlabelled and left out.
+        gt_map = transfer_labels(prior.points, gt_map, pred_map.points, label_radius)
+        labelled = int(np.count_nonzero(gt_map != _UNLABELLED))
+        map_gt_note = (
+            f"labels of {prior_map} carried to the run's {pred_map.num_points:,} map points by nearest neighbour "
+            f"within {label_radius} m ({labelled:,} labelled)"
+        )
     pm = np.asarray(pred_map.fields["change"]).reshape(-1)
     mcounts = map_counts(gt_map, pm)
     map_xy = map_outcome = None
     if keep_bev:
-        map_xy = prior.points[:, :2].copy()
+        map_xy = pred_map.points[:, :2].copy()
         map_outcome = _map_outcome(gt_map, pm)
 
     # --- scan side: stream both, match by stamp
@@ -230,6 +261,7 @@ def score_run(
         missing_frames=missing,
         extra_frames=extra,
         timings=_timings(run, info),
+        map_gt=map_gt_note,
         map_xy=map_xy,
         map_outcome=map_outcome,
         scan_xy=np.concatenate(bev_xy) if bev_xy else None,

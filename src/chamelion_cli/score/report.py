@@ -164,6 +164,8 @@ def _report_markdown(score: RunScore, images: list[tuple[str, str]]) -> str:
         "|---:|---:|---:|---:|---:|---:|",
         f"| {_fmt(s.iou)} | {_fmt(s.precision)} | {_fmt(s.recall)} | {_fmt(m.pr)} | {_fmt(m.rr)} | {_fmt(m.f1)} |",
         "",
+        f"Map ground truth: {score.map_gt}." if score.map_gt else "",
+        "",
         "All values in %. IoU_PC = TC/(TC+FC+FS) summed over all frames, over scan points with ground truth",
         "0 or 1 (prediction 255 counts as static). PR/RR over prior-map points with ground truth 0 or 2.",
         "",

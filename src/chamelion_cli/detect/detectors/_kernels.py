@@ -20,9 +20,10 @@ __all__ = ["HIT", "NONE", "OCCLUDED", "SEEN", "map_ray_pass"]
 NONE, SEEN, HIT, OCCLUDED = 0, 1, 2, 3
 
 
-@njit(cache=True, parallel=True, fastmath=True)
+# no fastmath: its no-inf/no-NaN assumption would turn the "empty pixel" (inf) tests into always-true.
+@njit(cache=True, parallel=True)
 def _map_ray_pass(pts, rot_t, origin, h_res, v_res, v_max, height, width, min_range, max_range,
-                  own, wmin, tol_abs, tol_rel, flat, rng, state, margin):  # fmt: skip
+                  own, wmin, tol_abs, tol_rel, require_own, scan_pts, index, lat_abs, lat_rel, flat, rng, state, margin):  # fmt: skip
     n = pts.shape[0]
     for i in prange(n):
         # float32 math after the float64 subtraction: ranges of a 50 m crop need no more (and it is
@@ -50,7 +51,27 @@ def _map_ray_pass(pts, rot_t, origin, h_res, v_res, v_max, height, width, min_ra
         tol = tol_abs + tol_rel * r
         w = wmin[row, col]
         o = own[row, col]
-        if math.isfinite(w) and w > r + tol:
+        passed = True
+        if require_own:
+            # a ray must pass the point itself: its own pixel holds a return whose ray runs within the
+            # lateral tolerance of the point (thin wires and frames sit between rays)
+            j = index[row, col]
+            if j < 0 or not math.isfinite(o) or o <= 0.0:
+                passed = False
+            else:
+                ux = scan_pts[j, 0] / o
+                uy = scan_pts[j, 1] / o
+                uz = scan_pts[j, 2] / o
+                along = x * ux + y * uy + z * uz
+                perp2 = r * r - along * along
+                lat = lat_abs + lat_rel * r
+                passed = perp2 <= lat * lat
+        if not passed:
+            if math.isfinite(o) and abs(o - r) <= tol:
+                state[i] = HIT
+            elif math.isfinite(o) and o < r - tol:
+                state[i] = OCCLUDED
+        elif math.isfinite(w) and w > r + tol:
             state[i] = SEEN
             margin[i] = (w - r) / tol
         elif math.isfinite(o) and abs(o - r) <= tol:
@@ -84,11 +105,25 @@ def map_ray_pass(
     wmin: np.ndarray,
     tol_abs: float,
     tol_rel: float,
+    require_own: bool = True,
+    scan_points: np.ndarray | None = None,
+    index: np.ndarray | None = None,
+    lat_abs: float = 0.05,
+    lat_rel: float = 0.0015,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For map-frame points: (flat pixel or -1, range, state NONE/SEEN/HIT/OCCLUDED, margin).
 
     ``own`` is the scan's z-buffer, ``wmin`` its window minimum (both (H, W) float32, inf = empty).
+    SEEN needs every return of the window beyond the point and, with ``require_own``, a ray that
+    actually passed the point: the return in its own pixel (``index`` into the sensor-frame
+    ``scan_points``) must run within ``lat_abs + lat_rel * r`` of it, not only rays above and below
+    it (thin wires and frames sit between rays).
     """
+    if require_own and (scan_points is None or index is None):
+        raise ValueError("require_own needs the scan points and the z-buffer's index image")
+    if scan_points is None or index is None:
+        scan_points = np.zeros((1, 3), dtype=np.float32)
+        index = np.full((1, 1), -1, dtype=np.int64)
     n = len(map_points)
     flat = np.empty(n, dtype=np.int64)
     rng = np.empty(n, dtype=np.float32)
@@ -111,6 +146,11 @@ def map_ray_pass(
             np.ascontiguousarray(wmin, dtype=np.float32),
             float(tol_abs),
             float(tol_rel),
+            bool(require_own),
+            np.ascontiguousarray(scan_points, dtype=np.float32),
+            np.ascontiguousarray(index, dtype=np.int64),
+            float(lat_abs),
+            float(lat_rel),
             flat,
             rng,
             state,

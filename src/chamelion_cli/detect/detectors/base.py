@@ -218,7 +218,11 @@ def build_options(options_cls: type, options: dict[str, Any], method: str) -> An
     values: dict[str, Any] = {}
     for key, value in options.items():
         default = getattr(defaults, key)
-        if isinstance(value, str) and not isinstance(default, str):
+        if isinstance(value, str) and isinstance(default, bool):
+            if value.lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
+                raise InputError(f"option {key}={value!r} of method {method!r} is not a boolean")
+            value = value.lower() in ("1", "true", "yes", "on")
+        elif isinstance(value, str) and not isinstance(default, str):
             try:
                 value = type(default)(float(value)) if isinstance(default, (int, float)) else value
             except ValueError as exc:

@@ -7,11 +7,14 @@ The prior map and each scan are voxelized on one grid (``voxel`` metres, map sid
   face neighbours, to absorb grid aliasing) is a positive change, provided the map knows that place
   at all (the map has points in the same ``known_cell`` × ``known_cell`` column): where the prior
   map has no data there is nothing to compare with (``p_change`` 0.5). Confidence is 1 for a voxel
-  shared with the map, 0.7 when only a neighbour is, 0 otherwise.
+  shared with the map, 0.7 when only a neighbour is, 0 otherwise. Scan points within
+  ``ground_clearance`` of the map's ground height in their column count as occupied by the map
+  (the far ground of a sparse map is rings, see ``_ground``).
 * map side — a map voxel holding scan points (or next to one) is confirmed static. A map voxel with
   no scan points is a negative change only where the scan observed that space: its points were seen
   through by the scan's rays (free-space test in the scan's range image, the same window and
-  range-dependent tolerance as ``visibility``). Otherwise (occluded, outside the field of view, no
+  range-dependent tolerance as ``visibility``; the ray in the point's own pixel must pass within
+  ``lateral_abs + lateral_rel * r`` of it, half a voxel by default: a ray through the voxel). Otherwise (occluded, outside the field of view, no
   returns) the voxel gets confidence 0 and the map update ignores it.
 """
 
@@ -21,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from chamelion_cli.detect.detectors._ground import MapGround
 from chamelion_cli.detect.detectors._kernels import SEEN, map_ray_pass
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
 from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec
@@ -46,6 +50,11 @@ class OccupancyOptions:
     window_v_deg: float = 2.4
     tol_abs: float = 0.3
     tol_rel: float = 0.01
+    ground_clearance: float = 0.2
+    ground_cell: float = 1.0
+    require_ray: bool = True
+    lateral_abs: float = 0.15  # half a voxel: a ray through the voxel frees it
+    lateral_rel: float = 0.0015
 
     def __post_init__(self) -> None:
         if self.voxel <= 0 or self.known_cell <= 0:
@@ -75,6 +84,7 @@ class OccupancyDetector:
         self._map_keys = np.zeros(0, dtype=np.int64)
         self._map_voxel = np.zeros(0, dtype=np.int64)
         self._known = np.zeros(0, dtype=np.int64)
+        self._ground = None
 
     def prepare(self, prior_map, config) -> None:  # type: ignore[no-untyped-def]
         """Voxelize the whole prior map once: sorted voxel keys, each point's voxel, known columns."""
@@ -88,6 +98,7 @@ class OccupancyDetector:
         self._map_voxel = inv.reshape(-1).astype(np.int64)
         cells = np.floor(pts[:, :2] / o.known_cell).astype(np.int64)
         self._known = np.unique(pack_keys(np.c_[cells, np.zeros(len(cells), np.int64)]))
+        self._ground = MapGround(pts, o.ground_cell) if o.ground_clearance > 0 else None
 
     def _neighbour_hits(self, coords: np.ndarray, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For voxel coords: found in ``table`` as is, and found in a face neighbour."""
@@ -123,6 +134,11 @@ class OccupancyDetector:
         vox_c = np.where(own, 1.0, np.where(near, 0.7, 0.0))
         p_change[vi] = vox_p[sinv]
         confidence[vi] = vox_c[sinv]
+        if self._ground is not None:
+            # sparse far ground of the map: a later scan's rings fall between its rings (see _ground)
+            on_ground = self._ground.near_ground(frame.points_map[vi], o.ground_clearance)
+            p_change[vi[on_ground]] = 0.05
+            confidence[vi[on_ground]] = 1.0
 
         # --- map side: voxels without scan points that the scan's rays passed through.
         if k and self._map_keys.size:
@@ -132,7 +148,18 @@ class OccupancyDetector:
             scan_img = RangeImage.from_points(frame.points, spec, frame.valid)
             wmin = scan_img.min_filter(o.window_h_deg, o.window_v_deg)
             _flat, _rng, state, _margin = map_ray_pass(
-                frame.map_points, frame.pose, spec, scan_img.ranges, wmin, o.tol_abs, o.tol_rel
+                frame.map_points,
+                frame.pose,
+                spec,
+                scan_img.ranges,
+                wmin,
+                o.tol_abs,
+                o.tol_rel,
+                o.require_ray,
+                frame.points,
+                scan_img.index,
+                o.lateral_abs,
+                o.lateral_rel,
             )
             seen = state == SEEN
             nvox = self._map_keys.size

@@ -8,15 +8,22 @@ Both the scan and the local map are projected into the scan's spherical range im
   a window of ±``window_v_deg`` × ±``window_h_deg`` around the map point's ray must lie beyond it
   (by a range-dependent tolerance). The window is what keeps ground and other surfaces at grazing
   incidence from being "seen through" between two beams: the next beam down hits the ground in front
-  of such a point. A return at the map point's range (within tolerance) confirms it (static,
-  confident); a return in front of it occludes it (no evidence, confidence 0), as do an empty
-  window and points outside the scan's field of view or range.
+  of such a point. With ``require_ray`` a ray must also pass the point itself: the return in its own
+  pixel runs within ``lateral_abs + lateral_rel * r`` of it (thin wires sit between rays). And a map
+  point whose ``support_voxel`` voxel holds scan points of this frame is never "seen through": a
+  mesh fence is seen through and hit at once. A return at the map point's range (within tolerance)
+  confirms it (static, confident); a return in front of it occludes it (no evidence, confidence 0),
+  as do an empty window and points outside the scan's field of view or range. ``p_hit`` and
+  ``p_seen``..``p_seen_max`` are the observation probabilities handed to the map update; a hit
+  weighs as much as the most confident see-through.
 * scan side — a scan point lying clearly in front of the map surface along its ray (the map's
   z-buffer, window ±``map_window_deg``) is new, graded by its distance to the nearest prior-map
   point. The confidence is the paper's cross-visibility: 1 where a prior-map point lies within
   ``static_dist``, decaying exponentially (scale ``conf_decay``) with the distance, so a point the
   map explains is never called new. A scan point behind the map surface (the map could not see it)
   or with no map along its ray has nothing to compare with: ``p_change`` 0.5, i.e. not a change.
+  A scan point within ``ground_clearance`` of the map's ground height in its column is explained by
+  the map (the far ground of a sparse map is rings, see ``_ground``).
 
 Tolerances grow with range: ``tol(r) = tol_abs + tol_rel * r`` (range noise plus the footprint of a
 pixel at distance r).
@@ -28,9 +35,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from chamelion_cli.detect.detectors._ground import MapGround
 from chamelion_cli.detect.detectors._kernels import HIT, SEEN, map_ray_pass, zbuffer
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
 from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec, project
+from chamelion_cli.geometry.voxels import pack_keys, voxel_coords
 
 __all__ = ["VisibilityDetector", "VisibilityOptions", "nearest_map_distance", "ray_compare_map"]
 
@@ -49,6 +58,17 @@ class VisibilityOptions:
     static_dist: float = 0.15
     conf_decay: float = 0.1
     max_nn_dist: float = 1.0
+    ground_clearance: float = 0.2
+    ground_cell: float = 1.0
+    require_ray: bool = True
+    lateral_abs: float = 0.05
+    support_voxel: float = 0.2
+    # observation probabilities of "gone": a hit weighs as much as the most confident see-through, so
+    # a see-through surface hit as often as it is seen through stays
+    p_hit: float = 0.1
+    p_seen: float = 0.6
+    p_seen_max: float = 0.8
+    lateral_rel: float = 0.0015
 
     def __post_init__(self) -> None:
         for name in ("h_res_deg", "v_res_deg", "tol_abs", "static_dist", "conf_decay", "max_nn_dist"):
@@ -121,6 +141,13 @@ class VisibilityDetector:
         self._config = config
         pts = np.ascontiguousarray(prior_map.points, dtype=np.float32)
         self._tree = KDTree(pts) if len(pts) else None
+        self._ground = MapGround(pts, self.options.ground_cell) if self.options.ground_clearance > 0 else None
+        self._support = None
+        if self.options.support_voxel > 0 and len(pts):
+            keys = pack_keys(voxel_coords(pts, self.options.support_voxel))
+            vkeys, inv = np.unique(keys, return_inverse=True)
+            # map voxel keys, each point's voxel, and a reusable "holds scan points now" flag per voxel
+            self._support = (vkeys, inv.reshape(-1).astype(np.int64), np.zeros(len(vkeys), dtype=bool))
 
     def detect(self, frame: FrameInput) -> DetectionOutput:
         """Per-ray comparison of one scan with its local map crop."""
@@ -145,12 +172,37 @@ class VisibilityDetector:
         if k:
             wmin = scan_img.min_filter(o.window_h_deg, o.window_v_deg)
             flat, rng_m, state, margin = map_ray_pass(
-                frame.map_points, frame.pose, spec, scan_img.ranges, wmin, o.tol_abs, o.tol_rel
+                frame.map_points,
+                frame.pose,
+                spec,
+                scan_img.ranges,
+                wmin,
+                o.tol_abs,
+                o.tol_rel,
+                o.require_ray,
+                frame.points,
+                scan_img.index,
+                o.lateral_abs,
+                o.lateral_rel,
             )
             seen = state == SEEN
             hit = state == HIT
+            if self._support is not None:
+                # a see-through surface (mesh fence, frame) is seen through *and* hit: a map point
+                # whose voxel holds scan points of this frame is not gone, whatever its own ray says
+                vkeys, vox, flag = self._support
+                skeys = pack_keys(voxel_coords(frame.points_map[valid], o.support_voxel))
+                pos = np.searchsorted(vkeys, skeys)
+                pos = np.minimum(pos, len(vkeys) - 1)
+                touched = pos[vkeys[pos] == skeys]
+                flag[touched] = True
+                supported = flag[vox[frame.map_indices]]
+                flag[touched] = False
+                seen &= ~supported
             ramp = np.clip(margin - 1.0, 0.0, 1.0)
-            p_removed = np.where(seen, 0.6 + 0.3 * ramp, np.where(hit, 0.15, 0.5)).astype(np.float32)
+            p_removed = np.where(
+                seen, o.p_seen + (o.p_seen_max - o.p_seen) * ramp, np.where(hit, o.p_hit, 0.5)
+            ).astype(np.float32)
             map_conf = (seen | hit).astype(np.float32)
             map_img = RangeImage(
                 spec, zbuffer(flat, rng_m, spec.height, spec.width), np.empty((0, 0), np.int64)
@@ -172,6 +224,11 @@ class VisibilityDetector:
             grade = np.clip((dist - o.static_dist) / 0.5, 0.0, 1.0)
             pc = np.where(front, 0.6 + 0.35 * grade, 0.5)
         explained = dist <= o.static_dist
+        if self._ground is not None:
+            # sparse far ground of the map: a later scan's rings fall between its rings (see _ground)
+            on_ground = self._ground.near_ground(frame.points_map[vi], o.ground_clearance)
+            explained |= on_ground
+            conf = np.where(on_ground, np.float32(1.0), conf)
         pc = np.where(explained, 0.05, pc)
         p_change[vi] = pc
         confidence[vi] = conf
