@@ -134,6 +134,29 @@ def test_observations_count_distinct_scans_even_out_of_order():
         assert acc.observations().tolist() == [len(seen)]
 
 
+def test_one_batch_of_many_scans_equals_scan_by_scan():
+    rng = np.random.default_rng(6)
+    pts = rng.uniform(0, 2, size=(3000, 3))
+    scans = rng.integers(0, 90, size=3000)  # beyond the 64-scan window too
+    labels = rng.choice([0, 251], size=3000)
+    one = VoxelAccumulator(0.5)
+    one.add(pts, labels, scan=scans)
+    many = VoxelAccumulator(0.5)
+    for s in np.unique(scans):
+        sel = scans == s
+        many.add(pts[sel], labels[sel], scan=int(s))
+    a, b = one.alive_ids(), many.alive_ids()
+    order_a = np.argsort(one.voxel_keys(a))
+    order_b = np.argsort(many.voxel_keys(b))
+    np.testing.assert_allclose(one.centroids(a)[order_a], many.centroids(b)[order_b])
+    assert np.array_equal(one.observations(a)[order_a], many.observations(b)[order_b])
+    assert np.array_equal(one.majority_labels(a)[order_a], many.majority_labels(b)[order_b])
+    # the truth: distinct scans per voxel
+    keys = one.keys_of(pts)
+    truth = {k: len(set(scans[keys == k].tolist())) for k in np.unique(keys).tolist()}
+    assert [truth[k] for k in one.voxel_keys(a).tolist()] == one.observations(a).tolist()
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     st.lists(st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(-5, 5)), min_size=1, max_size=200),

@@ -121,21 +121,25 @@ class MultiObjectTracker:
         ok = (dist <= c.gate_distance) & overlap & (change <= c.max_size_change)
         return np.where(ok, cost, np.inf), ids
 
-    def _update(self, t: Track, det: Cluster, scan: int) -> None:
-        c = self.config
-        H = np.zeros((2, 4))
-        H[0, 0] = H[1, 1] = 1.0
-        R = np.eye(2) * c.meas_noise**2
-        z = det.centre[:2]
-        S = H @ t.P @ H.T + R
-        K = t.P @ H.T @ np.linalg.inv(S)
-        t.x = t.x + K @ (z - H @ t.x)
-        t.P = (np.eye(4) - K @ H) @ t.P
-        t.lo, t.hi = det.lo.copy(), det.hi.copy()
-        t.hits += 1
-        t.misses = 0
-        t.last_scan = scan
-        self._judge(t)
+    def _update(self, pairs: list[tuple[Track, Cluster]], scan: int) -> None:
+        """Kalman update of every matched track at once (position-only measurement)."""
+        if not pairs:
+            return
+        r2 = self.config.meas_noise**2
+        x = np.stack([t.x for t, _ in pairs])
+        P = np.stack([t.P for t, _ in pairs])
+        z = np.stack([(d.lo[:2] + d.hi[:2]) / 2 for _, d in pairs])
+        S = P[:, :2, :2] + r2 * np.eye(2)
+        K = P[:, :, :2] @ np.linalg.inv(S)  # (k, 4, 2)
+        x = x + np.einsum("kij,kj->ki", K, z - x[:, :2])
+        P = P - K @ P[:, :2, :]
+        for i, (t, det) in enumerate(pairs):
+            t.x, t.P = x[i], P[i]
+            t.lo, t.hi = det.lo.copy(), det.hi.copy()
+            t.hits += 1
+            t.misses = 0
+            t.last_scan = scan
+            self._judge(t)
 
     def _judge(self, t: Track) -> None:
         c = self.config
@@ -173,12 +177,14 @@ class MultiObjectTracker:
             if finite.any():
                 big = np.where(finite, cost, 1e6)
                 rows, cols = linear_sum_assignment(big)
+                pairs = []
                 for r, col in zip(rows, cols, strict=True):
                     if finite[r, col]:
                         tid = ids[r]
-                        self._update(self.tracks[tid], detections[col], scan)
+                        pairs.append((self.tracks[tid], detections[col]))
                         assigned[col] = tid
                         matched.add(tid)
+                self._update(pairs, scan)
         for j, det in enumerate(detections):
             if assigned[j] < 0:
                 t = self._new(det, scan)

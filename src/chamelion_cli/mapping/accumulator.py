@@ -89,16 +89,20 @@ class VoxelAccumulator:
         """Packed voxel keys of map-frame points."""
         return pack_keys(voxel_coords(points, self.voxel))
 
-    def add(self, points: np.ndarray, labels: np.ndarray | None = None, scan: int = -1) -> np.ndarray:
-        """Add the points of one scan (map frame, (N, 3)); returns each point's voxel id.
+    def add(
+        self, points: np.ndarray, labels: np.ndarray | None = None, scan: int | np.ndarray = -1
+    ) -> np.ndarray:
+        """Add map-frame points (N, 3); returns each point's voxel id.
 
-        Each voxel hit counts as one observation per distinct ``scan`` (``scan=-1``: always a new
-        observation).
+        ``scan`` is the scan each point comes from (one int for all, or one per point, so that
+        points of several scans can be added in one call). Each voxel counts one observation per
+        distinct scan that hit it, whatever the order scans arrive in (``scan=-1``: every call is
+        a new observation).
         """
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if len(pts) == 0:
             return np.zeros(0, np.int64)
-        # Reduce within the scan first, so the cost is O(points), not O(map voxels).
+        # Reduce within the batch first, so the cost is O(points), not O(map voxels).
         ukeys, inverse = np.unique(self.keys_of(pts), return_inverse=True)
         inverse = inverse.reshape(-1)
         hit = self.index.insert(ukeys)
@@ -107,10 +111,17 @@ class VoxelAccumulator:
         for axis in range(3):
             self._sum[hit, axis] += np.bincount(inverse, weights=pts[:, axis], minlength=m)
         self._npts[hit] += np.bincount(inverse, minlength=m)
-        if scan < 0:
+        scans = np.asarray(scan, dtype=np.int64)
+        if scans.ndim == 0 and int(scans) < 0:
             self._obs[hit] += 1
+        elif scans.ndim == 0:
+            self._observe(hit, np.full(m, int(scans), np.int64), np.arange(m))
         else:
-            self._observe(hit, int(scan))
+            if len(scans) != len(pts):
+                raise ValueError(f"{len(scans)} scan indices for {len(pts)} points")
+            # one (voxel, scan) pair per distinct combination in the batch
+            pair = np.unique(inverse.astype(np.int64) << 24 | (scans & 0xFFFFFF))
+            self._observe(hit, pair & 0xFFFFFF, pair >> 24)
         self._alive[hit] = True
         if labels is not None:
             lab = np.asarray(labels).reshape(-1)
@@ -124,26 +135,34 @@ class VoxelAccumulator:
         self.points_added += len(pts)
         return ids
 
-    def _observe(self, hit: np.ndarray, scan: int) -> None:
+    def _observe(self, hit: np.ndarray, pair_scan: np.ndarray, pair_voxel: np.ndarray) -> None:
         """Count one observation per voxel per distinct scan, also for scans added out of order.
 
-        Tracked objects' points reach the map when their track ends, after later scans: each
-        voxel keeps a 64-bit mask of which of the 64 scans up to its latest one hit it, so a late
-        batch is not counted twice. Batches more than 64 scans late count as new (rare: voxels
-        shared by an object and its surroundings).
+        ``(hit[pair_voxel[i]], pair_scan[i])`` are distinct (voxel, scan) pairs. Tracked objects'
+        points reach the map when their track ends, after later scans: each voxel keeps a 64-bit
+        mask of which of the 64 scans up to its latest one hit it, so a late batch is not counted
+        twice. Scans more than 64 behind a voxel's latest count as new (rare: voxels shared by an
+        object and its surroundings).
         """
-        last = self._last[hit]
-        mask = self._recent[hit]
-        newer = scan > last
-        d = np.where(newer, scan - last, last - scan)
-        small = d < _WINDOW
-        shift = np.where(small, d, 0).astype(np.uint64)
-        bit = np.left_shift(np.uint64(1), shift)
-        older_seen = ~newer & small & ((mask & bit) != 0)
-        self._obs[hit] += (~older_seen).astype(np.int32)
-        shifted = np.where(small, np.left_shift(mask, shift), np.uint64(0))
-        self._recent[hit] = np.where(newer, shifted | np.uint64(1), np.where(small, mask | bit, mask))
-        self._last[hit] = np.maximum(last, scan)
+        m = len(hit)
+        latest = np.full(m, -1, np.int64)
+        np.maximum.at(latest, pair_voxel, pair_scan)
+        old_last = self._last[hit]
+        new_last = np.maximum(old_last, latest)
+        shift = new_last - old_last
+        mask = np.where(
+            shift < _WINDOW,
+            np.left_shift(self._recent[hit], np.minimum(shift, 63).astype(np.uint64)),
+            np.uint64(0),
+        )
+        d = new_last[pair_voxel] - pair_scan
+        inwin = d < _WINDOW
+        bit = np.where(inwin, np.left_shift(np.uint64(1), np.minimum(d, 63).astype(np.uint64)), np.uint64(0))
+        seen = inwin & ((mask[pair_voxel] & bit) != 0)
+        self._obs[hit] += np.bincount(pair_voxel, weights=~seen, minlength=m).astype(np.int32)
+        np.bitwise_or.at(mask, pair_voxel, bit)
+        self._recent[hit] = mask
+        self._last[hit] = new_last
 
     def remove_voxels(self, ids: np.ndarray) -> int:
         """Drop voxels by id (their points leave the map); returns how many were alive."""

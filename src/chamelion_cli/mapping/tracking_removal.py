@@ -112,6 +112,7 @@ class TrackingRemoval(HighDynamicRemoval):
         self.evidence_confirm_share = float(evidence_confirm_share)
         self.test_min_height = float(test_min_height)
         self._votes: dict[int, list[int]] = {}
+        self._queue: list[_Part] = []
         self._spec = None
         self.collect_objects = bool(collect_objects)
         self.object_min_points = int(object_min_points)
@@ -127,6 +128,7 @@ class TrackingRemoval(HighDynamicRemoval):
         n = len(frame.points_map)
         if n == 0:
             self._end(self.tracker.step([], frame.stamp_ns * 1e-9, frame.index)[1])
+            self._flush()
             return
         pts = frame.points_map
         seg = self.ground(frame.points_sensor)
@@ -167,7 +169,16 @@ class TrackingRemoval(HighDynamicRemoval):
             dets.append(c)
             det_idx.append(idx)
         d = np.flatnonzero(owner == -1)
-        self.acc.add(pts[d], None if frame.labels is None else frame.labels[d], scan=frame.index)
+        self._queue.append(
+            _Part(
+                frame.index,
+                frame.stamp_ns,
+                pts[d],
+                None if frame.labels is None else frame.labels[d],
+                None,
+                frame.pose,
+            )
+        )
         track_ids, ended = self.tracker.step(dets, frame.stamp_ns * 1e-9, frame.index)
         track_ids = self._absorb_fragments(dets, track_ids)
         if self.free_space_check:
@@ -176,6 +187,7 @@ class TrackingRemoval(HighDynamicRemoval):
             self._hold(self.tracker.tracks[tid], frame.subset(idx), h[idx] > self.test_min_height)
         self._end(ended)
         self._bound_memory()
+        self._flush()
 
     def _absorb_fragments(self, dets: list[Cluster], track_ids: np.ndarray) -> np.ndarray:
         """Give clusters that just started a track next to a moving object to that object.
@@ -186,21 +198,24 @@ class TrackingRemoval(HighDynamicRemoval):
         dynamic track's detection of this scan is dropped and its points go with the mover.
         """
         tracks = self.tracker.tracks
-        movers = [j for j, t in enumerate(track_ids.tolist()) if tracks[t].dynamic]
-        if not movers:
+        ids = track_ids.tolist()
+        movers = np.array([j for j, t in enumerate(ids) if tracks[t].dynamic], np.int64)
+        born = np.array([j for j, t in enumerate(ids) if tracks[t].hits == 1], np.int64)
+        if len(movers) == 0 or len(born) == 0:
             return track_ids
         m = self.fragment_margin
+        lo = np.array([d.lo for d in dets])
+        hi = np.array([d.hi for d in dets])
+        touch = ((lo[born, None] - m <= hi[None, movers]) & (lo[None, movers] - m <= hi[born, None])).all(
+            axis=2
+        )
         out = track_ids.copy()
-        for j, tid in enumerate(track_ids.tolist()):
-            t = tracks.get(tid)
-            if t is None or t.hits > 1 or t.dynamic:
-                continue
-            for k in movers:
-                a, b = dets[j], dets[k]
-                if np.all(a.lo - m <= b.hi) and np.all(b.lo - m <= a.hi):
-                    out[j] = track_ids[k]
-                    self.tracker.drop(tid)
-                    break
+        for bi, mi in zip(*np.nonzero(touch), strict=True):
+            j = born[bi]
+            if out[j] != track_ids[j]:
+                continue  # already given to another mover
+            self.tracker.drop(ids[j])
+            out[j] = track_ids[movers[mi]]
         return out
 
     def _gather_evidence(self, frame: MapFrame) -> None:
@@ -228,32 +243,41 @@ class TrackingRemoval(HighDynamicRemoval):
                 frame.points_sensor, h_res_deg=0.4, v_res_deg=0.5, margin_deg=1.0
             )
         image = RangeImage.from_points(frame.points_sensor, spec)
-        inv_r = frame.pose[:3, :3].T
-        origin = frame.pose[:3, 3]
         now = frame.stamp_ns
         lag = int(self.evidence_lag * 1e9)
+        chunks, owners = [], []
         for tid, pend in candidates:
-            old = [
-                p
-                for p in pend.parts
-                if now - p.stamp_ns >= lag and p.testable is not None and p.testable.any()
-            ]
+            old: list[np.ndarray] = []
+            for p in reversed(pend.parts):  # the latest parts at least `lag` old
+                if now - p.stamp_ns >= lag and p.testable is not None and p.testable.any():
+                    old.append(p.points[p.testable])
+                    if len(old) == 3:
+                        break
             if not old:
                 continue
-            pts = np.concatenate([p.points[p.testable] for p in old[-3:]])
+            pts = np.concatenate(old)
             if len(pts) > self.evidence_points:
                 pts = pts[np.linspace(0, len(pts) - 1, self.evidence_points).astype(np.int64)]
-            local = (pts - origin) @ inv_r.T
-            row, col, rng, inside = project(local, spec)
-            seen = image.ranges[row[inside], col[inside]]
-            dist = rng[inside]
-            ok = np.isfinite(seen)
-            margin = 0.25 + 0.02 * dist
-            free = int((ok & (seen > dist + margin)).sum())
-            occupied = int((ok & (np.abs(seen - dist) <= margin)).sum())
+            chunks.append(pts)
+            owners.append(np.full(len(pts), tid, np.int64))
+        if not chunks:
+            return
+        pts = np.concatenate(chunks)
+        owner = np.concatenate(owners)
+        local = (pts - frame.pose[:3, 3]) @ frame.pose[:3, :3]
+        row, col, rng, inside = project(local, spec)
+        seen = np.where(inside, image.ranges[row, col], np.inf)
+        ok = np.isfinite(seen)
+        margin = 0.25 + 0.02 * rng
+        free = ok & (seen > rng + margin)
+        occupied = ok & (np.abs(seen - rng) <= margin)
+        tids, inv = np.unique(owner, return_inverse=True)
+        n_free = np.bincount(inv, weights=free, minlength=len(tids))
+        n_occ = np.bincount(inv, weights=occupied, minlength=len(tids))
+        for tid, f, o in zip(tids.tolist(), n_free.tolist(), n_occ.tolist(), strict=True):
             votes = self._votes.setdefault(tid, [0, 0])
-            votes[0] += free
-            votes[1] += occupied
+            votes[0] += int(f)
+            votes[1] += int(o)
 
     def _is_dynamic(self, track: Track) -> bool:
         """Final verdict from the motion rule and the free-space votes.
@@ -298,8 +322,20 @@ class TrackingRemoval(HighDynamicRemoval):
         pend.seen_parts += 1
 
     def _commit(self, parts: list[_Part]) -> None:
-        for p in parts:
-            self.acc.add(p.points, p.labels, scan=p.scan)
+        self._queue.extend(parts)
+
+    def _flush(self) -> None:
+        """Everything that reached the map during one scan, in one accumulator call."""
+        parts = [p for p in self._queue if len(p.points)]
+        self._queue.clear()
+        if not parts:
+            return
+        pts = np.concatenate([p.points for p in parts])
+        scans = np.concatenate([np.full(len(p.points), p.scan, np.int64) for p in parts])
+        labels = None
+        if all(p.labels is not None for p in parts):
+            labels = np.concatenate([p.labels for p in parts])
+        self.acc.add(pts, labels, scan=scans)
 
     def _bound_memory(self) -> None:
         # A track that lives very long (a parked car) would hold its points forever; past
@@ -365,6 +401,7 @@ class TrackingRemoval(HighDynamicRemoval):
 
     def finish(self) -> None:
         self._end(self.tracker.flush())
+        self._flush()
         self.stats.extra["ground"] = self.ground_name
 
     def objects(self) -> list[ObjectRecord]:
