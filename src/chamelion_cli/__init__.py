@@ -19,6 +19,10 @@ _API = {
     "open_session": "chamelion_cli.io.session",
     "read_pcd": "chamelion_cli.io.pcd",
     "write_pcd": "chamelion_cli.io.pcd",
+    "detect": "chamelion_cli.detect.pipeline",
+    "RunSummary": "chamelion_cli.detect.pipeline",
+    "score_run": "chamelion_cli.score.compare",
+    "score_runs": "chamelion_cli.score.compare",
 }
 
 __all__ = ["__version__", *_API]
