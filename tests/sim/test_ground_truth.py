@@ -1,7 +1,8 @@
 """Ground truth of a simulated scenario, checked geometrically against the world, not trusted.
 
-The world is rebuilt in memory from the same arguments as the ``small_scenario`` fixture
-(``build_scenario`` is deterministic and cheap), and the written files are read back.
+Each test runs on both shared fixtures (``small_scenario``: site; ``small_office_scenario``: office
+with pose noise). The world is rebuilt in memory from the fixture's arguments (``build_scenario``
+is deterministic and cheap), and the written files are read back.
 """
 
 from __future__ import annotations
@@ -23,10 +24,23 @@ VOXEL = 0.1
 NOISE_TOL = 0.1  # 5 sigma of the os1-32 range noise (0.02 m)
 
 
+# the fixtures' arguments (tests/conftest.py), to rebuild the same world in memory
+SCENARIOS = {
+    "small_scenario": dict(scene="site", sensor="os1-32", seed=0, frames=20),
+    "small_office_scenario": dict(scene="office", sensor="os1-32", seed=0, frames=20, pose_noise=1.0),
+}
+
+
+@pytest.fixture(scope="module", params=list(SCENARIOS))
+def scenario_dir(request) -> Path:
+    return request.getfixturevalue(request.param)
+
+
 @pytest.fixture(scope="module")
-def world_of_small_scenario(small_scenario: Path):
-    summary = json.loads((small_scenario / "scenario.json").read_text())
-    sc = build_scenario(scene="site", sensor="os1-32", seed=0, frames=20)
+def world(scenario_dir: Path):
+    summary = json.loads((scenario_dir / "scenario.json").read_text())
+    name = next(k for k, v in SCENARIOS.items() if v["scene"] == summary["scene"])
+    sc = build_scenario(**SCENARIOS[name])
     # the rebuilt world is the one that was simulated: same objects, same changes
     assert [o["id"] for o in summary["objects"] if o["status"] != "static"] == [
         i.id for i in sc.world.instances if i.status != "static" and i.category != "structure"
@@ -45,20 +59,21 @@ def _session_points(path: Path, poses: Path) -> tuple[list[np.ndarray], list[np.
 
 
 @pytest.fixture(scope="module")
-def session_b(small_scenario: Path):
-    pts, labels, origins = _session_points(small_scenario / "session_b", small_scenario / "poses_b.tum")
+def session_b(scenario_dir: Path):
+    # the true poses: with --pose-noise the bag's own poses are the perturbed ones
+    pts, labels, origins = _session_points(scenario_dir / "session_b", scenario_dir / "poses_b.tum")
     return np.concatenate(pts), np.concatenate(labels), np.concatenate(origins)
 
 
 @pytest.fixture(scope="module")
-def session_a(small_scenario: Path):
-    pts, labels, _ = _session_points(small_scenario / "session_a", small_scenario / "poses_a.tum")
+def session_a(scenario_dir: Path):
+    pts, labels, _ = _session_points(scenario_dir / "session_a", scenario_dir / "poses_a.tum")
     return pts, labels
 
 
-def test_positive_points_are_farther_than_a_voxel_from_the_prior_map(small_scenario: Path, session_b) -> None:
+def test_positive_points_are_farther_than_a_voxel_from_the_prior_map(scenario_dir: Path, session_b) -> None:
     pts, labels, _ = session_b
-    prior = read_pcd(small_scenario / "prior_map.pcd")
+    prior = read_pcd(scenario_dir / "prior_map.pcd")
     d, _ = cKDTree(prior.points.astype(np.float64)).query(pts[labels == 1])
     assert (labels == 1).sum() > 200
     assert d.min() > VOXEL
@@ -67,8 +82,8 @@ def test_positive_points_are_farther_than_a_voxel_from_the_prior_map(small_scena
     assert np.median(d0) < VOXEL
 
 
-def test_static_points_of_b_lie_on_surfaces_of_a(world_of_small_scenario, session_b) -> None:
-    sc, _ = world_of_small_scenario
+def test_static_points_of_b_lie_on_surfaces_of_a(world, session_b) -> None:
+    sc, _ = world
     pts, labels, _ = session_b
     caster_a = sc.caster("a")
     d_static = caster_a.surface_distance(pts[labels == 0], cutoff=1.0)
@@ -81,11 +96,11 @@ def test_static_points_of_b_lie_on_surfaces_of_a(world_of_small_scenario, sessio
 
 
 def test_negative_map_points_are_on_removed_objects_that_b_does_not_hit(
-    world_of_small_scenario, session_b, small_scenario: Path
+    world, session_b, scenario_dir: Path
 ) -> None:
-    sc, summary = world_of_small_scenario
+    sc, summary = world
     world = sc.world
-    prior = read_pcd(small_scenario / "prior_map.pcd")
+    prior = read_pcd(scenario_dir / "prior_map.pcd")
     lab = np.asarray(prior.fields["label"])
     neg = prior.points[lab == 2].astype(np.float64)
     assert len(neg) > 50
@@ -117,12 +132,10 @@ def test_negative_map_points_are_on_removed_objects_that_b_does_not_hit(
     assert crossed.sum() > 20
 
 
-def test_pedestrians_are_absent_from_the_prior_map(
-    world_of_small_scenario, session_a, small_scenario: Path
-) -> None:
-    sc, _ = world_of_small_scenario
-    prior = read_pcd(small_scenario / "prior_map.pcd")
-    raw = read_pcd(small_scenario / "prior_map_raw.pcd")
+def test_pedestrians_are_absent_from_the_prior_map(world, session_a, scenario_dir: Path) -> None:
+    sc, _ = world
+    prior = read_pcd(scenario_dir / "prior_map.pcd")
+    raw = read_pcd(scenario_dir / "prior_map_raw.pcd")
     raw_lab = np.asarray(raw.fields["label"])
     assert (raw_lab == 251).sum() > 100
     # prior_map is the raw map without its 251 points

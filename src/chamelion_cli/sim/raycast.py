@@ -526,13 +526,17 @@ def surface_distance(
         fy = (y - gy0) / cs
         cx = int(math.floor(fx))
         cy = int(math.floor(fy))
-        if has_ground and 0 <= cx < nx and 0 <= cy < ny:
-            u = fx - cx
-            v = fy - cy
-            h00 = ground[cx, cy]
-            h10 = ground[cx + 1, cy]
-            h01 = ground[cx, cy + 1]
-            h11 = ground[cx + 1, cy + 1]
+        # the ground: points up to one cell outside the field (a noisy return at its very edge)
+        # use the border cell's plane
+        if has_ground and -1 <= cx <= nx and -1 <= cy <= ny:
+            gxc = min(max(cx, 0), nx - 1)
+            gyc = min(max(cy, 0), ny - 1)
+            u = fx - gxc
+            v = fy - gyc
+            h00 = ground[gxc, gyc]
+            h10 = ground[gxc + 1, gyc]
+            h01 = ground[gxc, gyc + 1]
+            h11 = ground[gxc + 1, gyc + 1]
             if u >= v:
                 h = h00 + u * (h10 - h00) + v * (h11 - h10)
             else:
