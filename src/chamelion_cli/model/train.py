@@ -111,8 +111,9 @@ class ExampleConfig:
     scale: tuple[float, float] = (0.9, 1.1)  # per axis
     scan_keep: tuple[float, float] = (0.6, 1.0)  # fraction of scan points kept
     map_keep: tuple[float, float] = (0.8, 1.0)
-    pose_sigma_xyz: float = 0.04  # metres: registration noise between scan and map
-    pose_sigma_yaw_deg: float = 0.4
+    pose_sigma_xyz: float = 0.05  # metres: registration noise between scan and map
+    pose_sigma_yaw_deg: float = 0.5
+    pose_sigma_rp_deg: float = 0.3
 
 
 @dataclass
@@ -167,7 +168,12 @@ def make_example(
     if cfg.augment and cfg.pose_sigma_xyz > 0:
         # Registration noise: move the scan a little relative to the map (labels stay with points).
         jitter = np.eye(4)
-        jitter[:3, :3] = _rot_z(math.radians(rng.normal(0, cfg.pose_sigma_yaw_deg)))
+        roll, pitch = np.radians(rng.normal(0, cfg.pose_sigma_rp_deg, 2))
+        yaw = math.radians(rng.normal(0, cfg.pose_sigma_yaw_deg))
+        cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        jitter[:3, :3] = _rot_z(yaw) @ ry @ rx
         jitter[:3, 3] = rng.normal(0, cfg.pose_sigma_xyz, 3) * [1, 1, 0.5]
         pose_used = pose @ jitter
     else:
@@ -249,7 +255,8 @@ class TrainData:
     def __init__(self, roots: Sequence[Path], val_fraction: float, seed: int) -> None:
         if not roots:
             raise InputError("no training directory given")
-        self.sets = [TrainingSet(Path(r)) for r in roots]
+        # Sorted, so the split and order do not depend on how the directories were listed.
+        self.sets = [TrainingSet(Path(r)) for r in sorted({str(Path(r)) for r in roots})]
         self.maps: list[_SortedMap | None] = [None] * len(self.sets)
         pairs = [(s, i) for s, ts in enumerate(self.sets) for i in range(len(ts))]
         if len(pairs) < 2:
@@ -675,6 +682,13 @@ def run_train(
 
         def on(ev: dict[str, Any]) -> None:
             if ev["event"] == "step":
+                if not console.is_terminal and ev["step"] % 25 == 0:
+                    # No live bar in a log file: a plain line now and then instead.
+                    console.print(
+                        f"step {ev['step']} epoch {ev['epoch'] + 1} {ev['done']}/{ev['total']} "
+                        f"loss {ev['loss']:.4f} (cls {ev['cls']:.4f} conf {ev['conf']:.4f}) "
+                        f"{ev['samples_per_s']:.2f} samples/s"
+                    )
                 bar.update(
                     task,
                     completed=ev["done"],

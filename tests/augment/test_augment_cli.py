@@ -1,0 +1,69 @@
+"""`chamelion augment` end to end on a simulated session: build-map objects -> composed samples."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from chamelion_cli.augment.dataset import TrainingSet
+from chamelion_cli.cli import run
+
+
+@pytest.fixture(scope="module")
+def mapped(small_scenario: Path, tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("aug")
+    session = small_scenario / "session_a"
+    prior, objects = root / "prior.pcd", root / "objects"
+    code = run(["build-map", str(session), "-o", str(prior), "--objects", str(objects), "--object-min-points", "200",
+                "--object-max-side", "4", "--max-scans", "12", "-q"])  # fmt: skip
+    assert code == 0
+    return {"session": session, "prior": prior, "objects": objects, "root": root}
+
+
+def _augment(m: dict[str, Path], out: Path, seed: int, *extra: str) -> int:
+    return run(["augment", str(m["session"]), "--map", str(m["prior"]), "--objects", str(m["objects"]),
+                "-o", str(out), "-n", "5", "--seed", str(seed), *extra])  # fmt: skip
+
+
+def test_augment_writes_samples_reproducibly(mapped, capsys):
+    a, b = mapped["root"] / "a", mapped["root"] / "b"
+    assert _augment(mapped, a, 7) == 0
+    assert "positive-change objects pasted" in capsys.readouterr().out
+    assert _augment(mapped, b, 7) == 0
+    ta, tb = TrainingSet(a), TrainingSet(b)
+    assert len(ta) == len(tb) == 5
+    assert ta.manifest["seed"] == 7 and ta.manifest["counts"]["samples"] == 5
+    assert ta.manifest["counts"]["pc_objects"] > 0 and ta.manifest["counts"]["nc_objects"] > 0
+    for i in range(5):
+        sa, sb = ta[i], tb[i]
+        np.testing.assert_array_equal(sa.scan_points, sb.scan_points)
+        np.testing.assert_array_equal(sa.scan_labels, sb.scan_labels)
+        np.testing.assert_array_equal(sa.nc_points, sb.nc_points)
+        # Labels are the documented codes; added map points lie within the placement range.
+        assert set(np.unique(sa.scan_labels)) <= {0, 1, 255}
+        if len(sa.nc_points):
+            d = np.hypot(*(sa.nc_points[:, :2] - sa.pose[:2, 3]).T)
+            assert d.max() < 20.0 + 4.0
+    # Every pasted object of the manifest contributed the points it says.
+    e = ta.manifest["samples"][0]
+    pc = [o for o in e["objects"] if o["kind"] == "pc"]
+    assert sum(o["points"] for o in pc) == int((ta[0].scan_labels == 1).sum())
+    c = TrainingSet(mapped["root"] / "a")
+    assert c.map_points.shape[1] == 3
+
+
+def test_augment_errors(mapped, capsys):
+    out = mapped["root"] / "a2"
+    assert _augment(mapped, out, 1) == 0
+    capsys.readouterr()
+    assert _augment(mapped, out, 1) == 2  # exists, no --force
+    assert "exists" in capsys.readouterr().err
+    assert _augment(mapped, out, 1, "--force") == 0
+    bad = run(["augment", str(mapped["session"]), "--map", str(mapped["prior"]), "--objects",
+               str(mapped["root"] / "none"), "-o", str(mapped["root"] / "c")])  # fmt: skip
+    assert bad == 2
+    assert "object database" in capsys.readouterr().err
+    assert _augment(mapped, mapped["root"] / "d", 1, "--pc", "5-2") == 2
+    assert not (mapped["root"] / "d").exists()
