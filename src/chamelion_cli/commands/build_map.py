@@ -146,23 +146,29 @@ def run_build_map(
             if n % 10 == 0:
                 status.update(f"building the map: {n} scans")
 
-        summary = build_map(
-            scans,
-            output,
-            voxel=voxel,
-            hd_removal=hd_removal,
-            objects_dir=objects,
-            crop=crop,
-            carry_labels=carry_labels,
-            force=force,
-            removal_options=options,
-            object_min_points=object_min_points,
-            object_max_side=object_max_side,
-            compressed=compressed,
-            progress=progress,
-            source=str(session),
-            map_frame=map_frame,
-        )
+        try:
+            summary = build_map(
+                scans,
+                output,
+                voxel=voxel,
+                hd_removal=hd_removal,
+                objects_dir=objects,
+                crop=crop,
+                carry_labels=carry_labels,
+                force=force,
+                removal_options=options,
+                object_min_points=object_min_points,
+                object_max_side=object_max_side,
+                compressed=compressed,
+                progress=progress,
+                source=str(session),
+                map_frame=map_frame,
+            )
+        except InputError as exc:
+            skipped = getattr(sess, "skipped_no_pose", 0)
+            if skipped and "no scans" in str(exc):
+                raise InputError(f"{exc}: all {skipped} scans lie outside the poses' time range") from None
+            raise
     if json_out is not None:
         from chamelion_cli.mapping.build import write_text_atomic
 
