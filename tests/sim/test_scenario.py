@@ -236,3 +236,28 @@ def test_cli_simulate_and_its_errors(tmp_path: Path, capsys) -> None:
     capsys.readouterr()
     assert not bad.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("scene", ["site", "office"])
+def test_routes_run_through_free_space_and_overlap(scene: str) -> None:
+    sc = build_scenario(scene=scene, seed=4, frames=300)
+    world = sc.world
+    for name in ("a", "b"):
+        poses = sc.sessions[name].poses
+        caster = sc.caster(name)
+        # the sensor keeps clear of every object and structure (ground excluded) ...
+        clear = caster.surface_distance(poses[:, :3, 3], cutoff=2.0, ground=False)
+        assert clear.min() > 0.3
+        # ... and rides at its mount height above the ground
+        ground = world.ground.height_at(poses[:, 0, 3], poses[:, 1, 3])
+        assert np.allclose(poses[:, 2, 3] - ground, 2.0 if scene == "site" else 1.8, atol=0.05)
+        # 10 Hz at the platform's speed
+        step = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1)
+        assert np.allclose(step, (4.0 if scene == "site" else 1.3) / 10, rtol=0.1, atol=0.02)
+    a = sc.sessions["a"].poses[:, :2, 3]
+    b = sc.sessions["b"].poses[:, :2, 3]
+    d_ba = np.linalg.norm(b[:, None, :] - a[None, :, :], axis=2).min(axis=1)
+    # a different route (other side of the aisle, other direction, may leave A's route) that
+    # stays mostly within sight of A's
+    assert np.median(d_ba) > 0.3
+    assert np.mean(d_ba < 10.0) > 0.5

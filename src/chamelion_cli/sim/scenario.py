@@ -258,8 +258,8 @@ def build_scenario(
     path_a, nodes_a = route_a(sc.layout, rr, plat, used_a)
     poses_a = platform_poses(path_a, sc.world.ground, plat, frames, rate, rr)
     used_b = plat.speed * (frames_b - 1) / rate
-    path_b, _ = route_b(sc.layout, rr, plat, used_b + used_a, nodes_a, path_a, used_a)
-    s0_b = start_offset_b(path_b, path_a, used_a)
+    path_b, _, lead = route_b(sc.layout, rr, plat, used_b, nodes_a, path_a, used_a)
+    s0_b = start_offset_b(path_b, path_a, used_a, search=lead + 2 * plat.turn_radius + sc.layout.aisle)
     poses_b = platform_poses(path_b, sc.world.ground, plat, frames_b, rate, rr, s0=s0_b)
 
     xy_a = poses_a[:, :2, 3]

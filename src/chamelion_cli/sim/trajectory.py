@@ -173,7 +173,7 @@ def route_a(layout: Layout, rng: np.random.Generator, platform: Platform, length
     """Session A's route: a walk from a random grid node."""
     start = (int(rng.integers(len(layout.xs))), int(rng.integers(len(layout.ys))))
     first = layout.neighbours(*start)[int(rng.integers(len(layout.neighbours(*start))))]
-    nodes = grid_walk(layout, rng, start, first, length + 2 * layout.aisle)
+    nodes = grid_walk(layout, rng, start, first, length + 4 * layout.aisle + 10.0)
     offset = platform.lateral * layout.aisle / 2
     return path_from_nodes(layout, nodes, offset, platform.turn_radius), nodes
 
@@ -186,7 +186,7 @@ def route_b(
     nodes_a: list,
     path_a: Path,
     used_a: float,
-) -> tuple[Path, list]:
+) -> tuple[Path, list, float]:
     """Session B's route: it starts halfway along A's driven part and goes the other way.
 
     It prefers A's aisles, so most of what B sees was seen by A, but it drives on the other side,
@@ -203,19 +203,21 @@ def route_b(
     k = int(np.argmin(seg_d))
     start, first = nodes_a[k + 1], nodes_a[k]
     prefer = {frozenset((nodes_a[i], nodes_a[i + 1])) for i in range(len(nodes_a) - 1)}
-    # begin before the midpoint's node so that the first frames look at A's middle part
-    nodes = grid_walk(
-        layout, rng, start, first, length + 2 * layout.aisle + np.linalg.norm(pts[k + 1] - mid[0]), prefer
-    )
+    # long enough for B's frames after its start near A's middle, with slack for cut corners
+    lead = float(np.linalg.norm(pts[k + 1] - mid[0]))
+    nodes = grid_walk(layout, rng, start, first, length + lead + 4 * layout.aisle + 10.0, prefer)
     offset = platform.lateral * layout.aisle / 2
     path = path_from_nodes(layout, nodes, offset, platform.turn_radius)
-    return path, nodes
+    return path, nodes, lead
 
 
-def start_offset_b(path_b: Path, path_a: Path, used_a: float) -> float:
-    """Arc length on B's path closest to the middle of A's driven part (where B's recording starts)."""
+def start_offset_b(path_b: Path, path_a: Path, used_a: float, search: float | None = None) -> float:
+    """Arc length on B's path where B's recording starts: a little before the point closest to the
+    middle of A's driven part, looking only at B's first ``search`` metres (B's walk may come back
+    to the same place later)."""
     mid, _ = path_a.at(np.array([used_a / 2]))
-    s = np.linspace(0, path_b.length, max(int(path_b.length / 0.1), 2))
+    end = path_b.length if search is None else min(path_b.length, search)
+    s = np.linspace(0, end, max(int(end / 0.1), 2))
     pos, _ = path_b.at(s)
     k = int(np.argmin(np.linalg.norm(pos - mid[0], axis=1)))
     # start a little before it so that B's first half overlaps A's driven part
