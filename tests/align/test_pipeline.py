@@ -28,7 +28,7 @@ def _with_poses(scans, poses):
 
 @pytest.fixture(scope="module")
 def toy_index(toy_map):
-    return MapIndex(toy_map.points, voxel=0.2)
+    return MapIndex(toy_map.points, voxel=AlignConfig().map_voxel)
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +103,7 @@ def sim(small_scenario):
     scans = list(open_session(small_scenario / "session_b"))[:12]
     track = load_pose_file(small_scenario / "poses_b.tum")
     truth = [track.at(s.stamp_ns) for s in scans]
-    index = MapIndex(read_pcd(small_scenario / "prior_map.pcd").points, voxel=0.2)
+    index = MapIndex(read_pcd(small_scenario / "prior_map.pcd").points, voxel=AlignConfig().map_voxel)
     return scans, truth, index
 
 
@@ -146,7 +146,9 @@ def test_initial_pose_seeds_the_alignment(sim):
 def test_a_session_elsewhere_is_refused(sim, toy_world_class):
     # The simulated site's scans do not fit a toy yard anywhere, with or without a seed.
     scans, _, _ = sim
-    yard = MapIndex(toy_world_class(seed=7, extent=20.0, boxes=12).prior_map().points, voxel=0.2)
+    yard = MapIndex(
+        toy_world_class(seed=7, extent=20.0, boxes=12).prior_map().points, voxel=AlignConfig().map_voxel
+    )
     with pytest.raises(AlignmentError, match="--initial-pose x,y,z,yaw"):
         align_session(scans, yard, config=FAST)
     with pytest.raises(AlignmentError, match="check the --initial-pose"):

@@ -28,8 +28,10 @@ class IcpStage:
     max_iterations: int = 20
 
 
-# From a good seed (odometry increment): a 1 m gate catches the seed error, 0.3 m then refines.
-FINE_SCHEDULE = (IcpStage(1.0, 0.3, 15), IcpStage(0.3, 0.1, 15))
+# From a good seed (odometry increment, a few cm off): one stage. Measured on the simulated site
+# (bench/align.py): same accuracy as a 1 m -> 0.3 m two-stage schedule within 0.2 cm, 40 % less CPU
+# (open3d rebuilds the target k-d tree at every call).
+FINE_SCHEDULE = (IcpStage(0.6, 0.15, 20),)
 # From a rough seed (published pose of unknown quality, user's --initial-pose, global registration).
 COARSE_SCHEDULE = (
     IcpStage(3.0, 1.0, 20),

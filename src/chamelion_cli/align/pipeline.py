@@ -48,8 +48,8 @@ class AlignConfig:
     min_range: float = 0.5
     max_range: float = 80.0
     scan_voxel: float = 0.3  # source subsampling for per-scan ICP
-    max_source_points: int = 5000  # then at most this many (bounds the ICP cost per scan)
-    map_voxel: float = 0.2  # the map index resolution
+    max_source_points: int = 4000  # then at most this many (bounds the ICP cost per scan)
+    map_voxel: float = 0.3  # the map index resolution (normals from 12 neighbours at this spacing)
     submap_scans: int = 10  # scans merged for the initial alignment
     submap_voxel: float = 0.2
     max_submap_points: int = 10000
