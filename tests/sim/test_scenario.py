@@ -261,3 +261,40 @@ def test_routes_run_through_free_space_and_overlap(scene: str) -> None:
     # stays mostly within sight of A's
     assert np.median(d_ba) > 0.3
     assert np.mean(d_ba < 10.0) > 0.5
+
+
+@pytest.mark.parametrize("scene", ["site", "office"])
+def test_objects_stand_inside_the_site_without_overlap(scene: str) -> None:
+    sc = build_scenario(scene=scene, seed=1, frames=100, changes=12)
+    x0, y0, x1, y1 = sc.scene.layout.bounds
+    for session in ("a", "b"):
+        insts = [
+            i for i in sc.world.instances
+            if i.category == "object" and (i.in_a if session == "a" else i.in_b)
+        ]  # fmt: skip
+        for inst in insts:
+            hx, hy, _ = inst.half_size
+            c, s = abs(math.cos(inst.yaw)), abs(math.sin(inst.yaw))
+            ex, ey = hx * c + hy * s, hx * s + hy * c
+            assert x0 <= inst.x - ex and inst.x + ex <= x1 and y0 <= inst.y - ey and inst.y + ey <= y1, inst
+        # footprints (oriented rectangles) of one session's objects do not overlap: separating axes
+        for i, a in enumerate(insts):
+            for b in insts[i + 1 :]:
+                assert not _overlap(a, b), (a.kind, a.id, b.kind, b.id)
+
+
+def _overlap(a, b) -> bool:
+    def corners(o):
+        hx, hy, _ = o.half_size
+        c, s = math.cos(o.yaw), math.sin(o.yaw)
+        loc = np.array([[hx, hy], [hx, -hy], [-hx, hy], [-hx, -hy]])
+        return loc @ np.array([[c, s], [-s, c]]) + [o.x, o.y]
+
+    ca, cb = corners(a), corners(b)
+    for o in (a, b):
+        for ang in (o.yaw, o.yaw + math.pi / 2):
+            axis = np.array([math.cos(ang), math.sin(ang)])
+            pa, pb = ca @ axis, cb @ axis
+            if pa.max() <= pb.min() or pb.max() <= pa.min():
+                return False
+    return True

@@ -217,7 +217,7 @@ def _site(rng: np.random.Generator, size: str) -> Scene:
     world = World(ground)
     world.add(Instance(0, "ground", "structure", 0, 0, 0, 0, (0, 0, 0)), [])
     bx0, by0, bx1, by1 = layout.bounds
-    occ = Occupancy((bx0 - 1.5, by0 - 1.5, bx1 + 1.5, by1 + 1.5))
+    occ = Occupancy(layout.bounds)  # nothing is placed outside the hoarding
     scene = Scene("site", world, layout, occ, lib.MOVABLE_SITE, platform="drive")
     # aisles are never built on
     for x in layout.xs:
@@ -327,7 +327,7 @@ def _office(rng: np.random.Generator, size: str) -> Scene:
     world.ground.refl = lib.M["carpet"]
     world.add(Instance(0, "ground", "structure", 0, 0, 0, 0, (0, 0, 0)), [])
     bx0, by0, bx1, by1 = layout.bounds
-    occ = Occupancy((bx0 - 0.5, by0 - 0.5, bx1 + 0.5, by1 + 0.5))
+    occ = Occupancy(layout.bounds)  # nothing is placed outside the walls
     scene = Scene("office", world, layout, occ, lib.MOVABLE_OFFICE, platform="walk", gap=0.1)
     for x in layout.xs:
         occ.mark(float(x), 0.0, 0.0, layout.aisle / 2, (by1 - by0) / 2 + 1)
