@@ -226,3 +226,25 @@ def test_failure_midway_leaves_nothing(inputs, tmp_path, capsys):
     assert _detect(inputs, "-o", str(rd), "--method", "test-fails-midway") == 1
     assert "boom" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_score_against_another_map_carries_labels(inputs, scene, tmp_path):
+    # the run uses every other prior point (as a map built by build-map would differ); ground truth
+    # comes from the full labelled map by nearest neighbour
+    sub = scene.prior.points[::2]
+    write_pcd(tmp_path / "sub.pcd", sub)
+    rd = tmp_path / "run"
+    assert (
+        run(["detect", str(inputs / "session"), "--map", str(tmp_path / "sub.pcd"), "-o", str(rd), "-q"]) == 0
+    )
+    assert (
+        run(["score", str(rd), "--session", str(inputs / "session"), "--map", str(inputs / "prior.pcd")]) == 0
+    )
+    s = json.loads((rd / "score.json").read_text())
+    assert "nearest neighbour" in s["map_ground_truth"]
+    m = s["map"]
+    n_nc = int(np.count_nonzero(scene.prior.fields["label"][::2] == 2))
+    # (the removed box's lowest row coincides with ground points: a few ties may take the ground label)
+    assert abs(m["removed_nc"] + m["kept_nc"] - n_nc) <= 0.02 * n_nc
+    assert m["kept_static"] + m["removed_static"] + m["removed_nc"] + m["kept_nc"] == len(sub)
+    assert m["rr"] > 0.5 and m["pr"] > 0.999

@@ -10,14 +10,9 @@ from chamelion_cli.commands._common import PANEL_SCORE
 
 HELP = """Score one or more detect runs against ground-truth labels; write score.json and report.md.
 
-Predictions come from each run's bag (the annotated scans' `change` field) and map_labels.pcd, so
-runs of any tool that follows the data contract can be scored. Ground truth comes from the
-session's per-point `label` field and the prior map's `label` field. Metrics: scan-wise IoU_PC
-(micro average over frames), PC precision/recall, map-wise PR, RR, F1.
+Predictions come from each run's bag (the annotated scans' `change` field) and map_labels.pcd, so runs of any tool that follows the data contract can be scored. Ground truth comes from the session's per-point `label` field and the prior map's `label` field. Metrics: scan-wise IoU_PC (micro average over frames), PC precision/recall, map-wise PR, RR, F1.
 
-Each run gets score.json, report.md and pictures (in the run directory, or OUT/<run name>/ with
---output). Several runs also give one comparison table (comparison.md/.json in --output, default
-the first run's parent directory).
+Each run gets score.json, report.md and pictures (in the run directory, or OUT/<run name>/ with --output). Several runs also give one comparison table (comparison.md/.json in --output, default the first run's parent directory).
 
 [bold]Example[/bold]
 
@@ -36,7 +31,7 @@ def register(app: typer.Typer) -> None:
         session: Path = typer.Option(
             ..., "--session", "-s", help="The session the runs were made on (with labels)."
         ),
-        map_path: Path = typer.Option(..., "--map", "-m", help="The prior map with its `label` field."),
+        map_path: Path = typer.Option(..., "--map", "-m", help="The ground-truth prior map (`label` field). If the run used another map (e.g. from build-map), labels are carried to its points by nearest neighbour."),
         output: Path | None = typer.Option(
             None, "--output", "-o", help="Where to write reports (see above)."
         ),

@@ -18,6 +18,7 @@ from numba import njit, prange
 __all__ = ["HIT", "NONE", "OCCLUDED", "SEEN", "map_ray_pass"]
 
 NONE, SEEN, HIT, OCCLUDED = 0, 1, 2, 3
+_DEG = 180.0 / math.pi
 
 
 # no fastmath: its no-inf/no-NaN assumption would turn the "empty pixel" (inf) tests into always-true.
@@ -34,18 +35,19 @@ def _map_ray_pass(pts, rot_t, origin, h_res, v_res, v_max, height, width, min_ra
         x = rot_t[0, 0] * dx + rot_t[0, 1] * dy + rot_t[0, 2] * dz
         y = rot_t[1, 0] * dx + rot_t[1, 1] * dy + rot_t[1, 2] * dz
         z = rot_t[2, 0] * dx + rot_t[2, 1] * dy + rot_t[2, 2] * dz
-        horiz = math.hypot(x, y)
-        r = math.hypot(horiz, z)
+        h2 = x * x + y * y
+        horiz = math.sqrt(h2)  # sqrt, not hypot: no overflow at these magnitudes, and much cheaper
+        r = math.sqrt(h2 + z * z)
         rng[i] = r
         flat[i] = -1
         state[i] = NONE
         margin[i] = 0.0
         if not (r >= min_range and r <= max_range):
             continue
-        rowf = math.floor((v_max - math.degrees(math.atan2(z, horiz))) / v_res)
+        rowf = math.floor((v_max - _DEG * math.atan2(z, horiz)) / v_res)
         if rowf < 0 or rowf >= height:
             continue
-        col = int(math.floor((math.degrees(math.atan2(y, x)) + 180.0) / h_res)) % width
+        col = int(math.floor((_DEG * math.atan2(y, x) + 180.0) / h_res)) % width
         row = int(rowf)
         flat[i] = row * width + col
         tol = tol_abs + tol_rel * r
@@ -78,6 +80,40 @@ def _map_ray_pass(pts, rot_t, origin, h_res, v_res, v_max, height, width, min_ra
             state[i] = HIT
         elif math.isfinite(o) and o < r - tol:
             state[i] = OCCLUDED
+
+
+@njit(cache=True)
+def _observation(state, margin, supported, p_hit, p_seen, p_seen_max):
+    n = state.shape[0]
+    p = np.empty(n, dtype=np.float32)
+    c = np.empty(n, dtype=np.float32)
+    for i in range(n):
+        st = state[i]
+        if st == SEEN and not supported[i]:
+            ramp = min(max(margin[i] - 1.0, 0.0), 1.0)
+            p[i] = p_seen + (p_seen_max - p_seen) * ramp
+            c[i] = 1.0
+        elif st == HIT:
+            p[i] = p_hit
+            c[i] = 1.0
+        else:
+            p[i] = 0.5
+            c[i] = 0.0
+    return p, c
+
+
+def observation(
+    state: np.ndarray,
+    margin: np.ndarray,
+    supported: np.ndarray,
+    p_hit: float,
+    p_seen: float,
+    p_seen_max: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Map-side (p_removed, confidence) from the ray states: SEEN (unless ``supported``) -> p_seen ..
+    p_seen_max graded by the margin (1 to 2 tolerances), HIT -> p_hit, both confidence 1; else 0.5, 0."""
+    return _observation(state, margin, np.ascontiguousarray(supported, dtype=np.bool_), float(p_hit),
+                        float(p_seen), float(p_seen_max))  # fmt: skip
 
 
 @njit(cache=True)

@@ -149,7 +149,10 @@ class DetectionOutput:
             arr = np.asarray(getattr(self, name), dtype=np.float32).reshape(-1)
             if arr.shape[0] != size:
                 raise ValueError(f"detector output {name} has {arr.shape[0]} values, expected {size}")
-            setattr(self, name, np.clip(np.nan_to_num(arr, nan=0.0), 0.0, 1.0))
+            arr = np.clip(arr, 0.0, 1.0)  # a copy: the detector's arrays are never modified
+            if not np.isfinite(arr.sum(dtype=np.float64)):  # one cheap pass; NaN only in buggy detectors
+                arr[np.isnan(arr)] = 0.0
+            setattr(self, name, arr)
         return self
 
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from chamelion_cli.detect.detectors._ground import MapGround
-from chamelion_cli.detect.detectors._kernels import HIT, SEEN, map_ray_pass, zbuffer
+from chamelion_cli.detect.detectors._kernels import map_ray_pass, observation, zbuffer
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
 from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec, project
 from chamelion_cli.geometry.voxels import pack_keys, voxel_coords
@@ -185,8 +185,7 @@ class VisibilityDetector:
                 o.lateral_abs,
                 o.lateral_rel,
             )
-            seen = state == SEEN
-            hit = state == HIT
+            supported = np.zeros(k, dtype=bool)
             if self._support is not None:
                 # a see-through surface (mesh fence, frame) is seen through *and* hit: a map point
                 # whose voxel holds scan points of this frame is not gone, whatever its own ray says
@@ -198,19 +197,21 @@ class VisibilityDetector:
                 flag[touched] = True
                 supported = flag[vox[frame.map_indices]]
                 flag[touched] = False
-                seen &= ~supported
-            ramp = np.clip(margin - 1.0, 0.0, 1.0)
-            p_removed = np.where(
-                seen, o.p_seen + (o.p_seen_max - o.p_seen) * ramp, np.where(hit, o.p_hit, 0.5)
-            ).astype(np.float32)
-            map_conf = (seen | hit).astype(np.float32)
+            p_removed, map_conf = observation(state, margin, supported, o.p_hit, o.p_seen, o.p_seen_max)
             map_img = RangeImage(
                 spec, zbuffer(flat, rng_m, spec.height, spec.width), np.empty((0, 0), np.int64)
             )
 
         # --- scan side: in front of the map surface and far from any map point = new.
         vi = np.flatnonzero(valid)
-        dist = nearest_map_distance(self._tree, frame.points_map[vi], o.max_nn_dist)
+        on_ground = np.zeros(vi.size, dtype=bool)
+        if self._ground is not None:
+            # sparse far ground of the map: a later scan's rings fall between its rings (see _ground)
+            on_ground = self._ground.near_ground(frame.points_map[vi], o.ground_clearance)
+        # ground points are explained already: the k-d tree only sees the rest (often half the scan)
+        dist = np.zeros(vi.size, dtype=np.float32)
+        off = np.flatnonzero(~on_ground)
+        dist[off] = nearest_map_distance(self._tree, frame.points_map[vi[off]], o.max_nn_dist)
         conf = cross_visibility(dist, o.static_dist, o.conf_decay)
         pc = np.full(vi.size, 0.5, dtype=np.float32)
         if map_img is not None:
@@ -223,12 +224,7 @@ class VisibilityDetector:
             # distance to the map beyond static_dist grades how sure "new" is (0..0.5 m -> 0.6..0.95)
             grade = np.clip((dist - o.static_dist) / 0.5, 0.0, 1.0)
             pc = np.where(front, 0.6 + 0.35 * grade, 0.5)
-        explained = dist <= o.static_dist
-        if self._ground is not None:
-            # sparse far ground of the map: a later scan's rings fall between its rings (see _ground)
-            on_ground = self._ground.near_ground(frame.points_map[vi], o.ground_clearance)
-            explained |= on_ground
-            conf = np.where(on_ground, np.float32(1.0), conf)
+        explained = (dist <= o.static_dist) | on_ground
         pc = np.where(explained, 0.05, pc)
         p_change[vi] = pc
         confidence[vi] = conf
