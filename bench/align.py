@@ -9,6 +9,7 @@
 3. The same session with its poses dropped: KISS-ICP odometry + global initial alignment.
 4. Odometry choice: KISS-ICP vs open3d scan-to-scan GICP on session B (per-step error, drift,
    speed), against the true poses.
+5. detect's map F1 with the true poses, the noisy published poses and ``--align``.
 """
 
 from __future__ import annotations
@@ -86,8 +87,8 @@ def bench_levels(workdir: Path, levels: list[float], frames: int) -> tuple[list[
 
     lines = [
         "| session B | poses in | published error (median) | aligned error median / p90 / max"
-        " | fallbacks | initial | scans/s |",
-        "|---|---|---|---|---|---|---|",
+        " | fallbacks | initial | scans/s (wall) | CPU ms/scan |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     keep = {}
     for level in levels:
@@ -103,7 +104,9 @@ def bench_levels(workdir: Path, levels: list[float], frames: int) -> tuple[list[
                 dropped.append(s2)
             runs.append(("dropped", dropped))
         for name, data in runs:
+            c0 = time.process_time()
             res = align_session(data, index)
+            cpu = (time.process_time() - c0) / len(res)
             et, er = _errors(res.poses, truth)
             speed = len(res) / res.seconds
             keep[(level, name)] = res
@@ -112,7 +115,8 @@ def bench_levels(workdir: Path, levels: list[float], frames: int) -> tuple[list[
                 f"| --pose-noise {level:g} | {name} | {pub} | "
                 f"{np.median(et) * 100:.2f} / {np.percentile(et, 90) * 100:.2f} / {et.max() * 100:.2f} cm, "
                 f"{np.median(er):.3f} / {np.percentile(er, 90):.3f} / {er.max():.3f}° | "
-                f"{res.fallbacks}/{len(res)} | {res.initial.method} ({res.initial.seconds:.1f} s) | {speed:.1f} |"
+                f"{res.fallbacks}/{len(res)} | {res.initial.method} ({res.initial.seconds:.1f} s) | {speed:.1f} | "
+                f"{cpu * 1000:.0f} |"
             )
     return lines, keep
 
@@ -146,11 +150,45 @@ def bench_odometry(workdir: Path, level: float, frames: int) -> list[str]:
     return lines
 
 
+def bench_detect_f1(workdir: Path, levels: list[float], frames: int) -> list[str]:
+    """Map F1 of detect with true poses, with the noisy published poses, and with --align."""
+    from chamelion_cli.detect.pipeline import detect
+    from chamelion_cli.io.pcd import read_pcd
+    from chamelion_cli.score.metrics import map_counts
+
+    lines = [
+        "| session B | detect poses | map PR | map RR | map F1 | F1 - F1(true poses) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for level in levels:
+        sc = _scenario(workdir, level, frames)
+        gt = np.asarray(read_pcd(sc / "prior_map.pcd").fields["label"]).reshape(-1)
+        base = None
+        for name, kwargs in [
+            ("true (poses_b.tum)", {"poses": sc / "poses_b.tum", "align": False}),
+            ("published, not aligned", {"align": False}),
+            ("published + --align", {"align": True}),
+        ]:
+            out = (
+                workdir
+                / f"run_{sc.name}_{name.split()[0].strip(',')}_{'align' if kwargs['align'] else 'raw'}"
+            )
+            detect(sc / "session_b", sc / "prior_map.pcd", out, force=True, **kwargs)
+            pred = np.asarray(read_pcd(out / "map_labels.pcd").fields["change"]).reshape(-1)
+            m = map_counts(gt, pred)
+            base = m.f1 if base is None else base
+            lines.append(
+                f"| --pose-noise {level:g} | {name} | {m.pr:.3f} | {m.rr:.3f} | {m.f1:.3f} | {m.f1 - base:+.3f} |"
+            )
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--levels", type=float, nargs="+", default=[1.0, 2.0, 3.0])
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/align_bench"))
+    parser.add_argument("--no-detect", action="store_true", help="Skip the detect F1 comparison.")
     args = parser.parse_args()
     args.workdir.mkdir(parents=True, exist_ok=True)
 
@@ -165,6 +203,8 @@ def main() -> None:
     lines, _results = bench_levels(args.workdir, args.levels, args.frames)
     print("\n".join(lines), "\n")
     print("\n".join(bench_odometry(args.workdir, args.levels[0], args.frames)), "\n")
+    if not args.no_detect:
+        print("\n".join(bench_detect_f1(args.workdir, args.levels, args.frames)), "\n")
 
 
 if __name__ == "__main__":

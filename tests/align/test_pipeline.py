@@ -144,13 +144,13 @@ def test_initial_pose_seeds_the_alignment(sim):
 
 
 def test_a_session_elsewhere_is_refused(sim, toy_world_class):
-    # The simulated site's scans do not fit a toy yard anywhere, with or without a seed.
+    # The simulated site's scans do not fit a toy yard at their poses nor at a given seed. (Global
+    # registration failing too is covered through the CLI in test_cli.py.)
     scans, _, _ = sim
-    yard = MapIndex(
-        toy_world_class(seed=7, extent=20.0, boxes=12).prior_map().points, voxel=AlignConfig().map_voxel
-    )
-    with pytest.raises(AlignmentError, match="--initial-pose x,y,z,yaw"):
-        align_session(scans, yard, config=FAST)
+    yard = MapIndex(toy_world_class(seed=7, extent=20.0, boxes=12).prior_map().points, voxel=0.3)
+    local_only = AlignConfig(submap_scans=6, use_global=False)
+    with pytest.raises(AlignmentError, match=r"may not overlap the map.*--initial-pose x,y,z,yaw"):
+        align_session(scans, yard, config=local_only)
     with pytest.raises(AlignmentError, match="check the --initial-pose"):
         align_session(scans, yard, initial_pose=np.eye(4), config=FAST)
 

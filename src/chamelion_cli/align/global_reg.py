@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,13 +36,14 @@ def fpfh_ransac(
     tries: int = 3,
     max_iterations: int = 100_000,
     seed: int = 0,
-) -> list[GlobalCandidate]:
-    """Candidate transforms (best first) that place ``submap`` in the map.
+) -> Iterator[GlobalCandidate]:
+    """Candidate transforms that place ``submap`` in the map, one RANSAC run each, lazily.
 
     Both clouds are voxel-downsampled to ``voxel``; features are FPFH at 5 voxels, matched by
     mutual nearest neighbour in feature space; RANSAC on 3-point samples with edge-length and
     distance checks. Several tries with different seeds, because a single RANSAC run on a
-    repetitive site can settle on a look-alike place; the caller refines and validates each.
+    repetitive site can settle on a look-alike place; the caller refines and validates each and
+    stops asking once one fits (features are computed once, before the first candidate).
     """
     import open3d as o3d
 
@@ -52,7 +54,6 @@ def fpfh_ransac(
     dst_pts = voxelize(map_points, voxel)[0]
     src, src_f = _features(src_pts, voxel)
     dst, dst_f = _features(dst_pts, voxel)
-    out: list[GlobalCandidate] = []
     for k in range(tries):
         o3d.utility.random.seed(seed + k)
         result = reg.registration_ransac_based_on_feature_matching(
@@ -70,6 +71,4 @@ def fpfh_ransac(
             ],
             reg.RANSACConvergenceCriteria(max_iterations, 0.9999),
         )
-        out.append(GlobalCandidate(np.array(result.transformation), float(result.fitness)))
-    out.sort(key=lambda c: -c.fitness)
-    return out
+        yield GlobalCandidate(np.array(result.transformation), float(result.fitness))

@@ -54,7 +54,7 @@ class AlignConfig:
     submap_voxel: float = 0.2
     max_submap_points: int = 10000
     global_voxel: float = 0.5  # FPFH / RANSAC resolution
-    global_tries: int = 3
+    global_tries: int = 2
     use_global: bool = True  # allow global registration when no seed fits
     fitness_distance: float = 0.3
     min_fitness: float = 0.3  # per scan: inlier fraction below this -> fallback
@@ -62,6 +62,7 @@ class AlignConfig:
     max_jump_m: float = 0.5  # per scan: correction of the seed larger than this -> fallback
     max_jump_deg: float = 3.0
     min_initial_fitness: float = 0.4  # submap: structure points within fitness_distance
+    accept_initial_fitness: float = 0.75  # a global candidate this good ends the search
     odometry: str = "auto"  # auto | session | kiss-icp | open3d-gicp
 
 
@@ -262,6 +263,8 @@ class SessionAligner:
                 fit = _structure_fitness(submap, structure, self.index, res.transform, cfg.fitness_distance)
                 if fit > best[2]:
                     best = ("global", res.transform, fit)
+                if fit >= cfg.accept_initial_fitness:
+                    break
         method, pose, fit = best
         if fit < cfg.min_initial_fitness:
             if self.initial_pose is not None:
