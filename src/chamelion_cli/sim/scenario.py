@@ -363,18 +363,55 @@ def simulate_session(scenario: Scenario, session: str, caster: RayCaster | None 
         yield Frame(k, int(plan.stamps_ns[k]), pose, pts, intensity[keep], label, inst)
 
 
-def _voxel_map(points: np.ndarray, labels: np.ndarray, intensity: np.ndarray, voxel: float):
-    """Centroid per (voxel, label): mixed voxels keep one point per label, so the truth stays exact."""
-    from chamelion_cli.geometry.voxels import pack_keys, voxel_coords
-
-    keys = pack_keys(voxel_coords(points, voxel))
+def _reduce(keys, labels, sums, isum, counts):
+    """Sum rows that share (voxel key, label); output sorted by (key, label)."""
     order = np.lexsort((labels, keys))
     k, lab = keys[order], labels[order]
     start = np.flatnonzero(np.r_[True, (k[1:] != k[:-1]) | (lab[1:] != lab[:-1])])
-    counts = np.diff(np.r_[start, len(k)])
-    sums = np.add.reduceat(points[order], start, axis=0)
-    isum = np.add.reduceat(intensity[order].astype(np.float64), start)
-    return sums / counts[:, None], lab[start], (isum / counts).astype(np.float32), counts
+    return (
+        k[start],
+        lab[start],
+        np.add.reduceat(sums[order], start, axis=0),
+        np.add.reduceat(isum[order], start),
+        np.add.reduceat(counts[order], start),
+    )
+
+
+class _MapAccumulator:
+    """Centroid per (voxel, label), accumulated scan by scan so long sessions stay small in memory.
+
+    Mixed voxels keep one point per label, so the ground truth stays exact.
+    """
+
+    def __init__(self, voxel: float) -> None:
+        self.voxel = voxel
+        self.parts: list[tuple] = []
+        self.rows = 0
+
+    def add(self, points: np.ndarray, labels: np.ndarray, intensity: np.ndarray) -> None:
+        from chamelion_cli.geometry.voxels import pack_keys, voxel_coords
+
+        if len(points) == 0:
+            return
+        keys = pack_keys(voxel_coords(points, self.voxel))
+        part = _reduce(keys, labels, points, intensity.astype(np.float64), np.ones(len(keys), np.int64))
+        self.parts.append(part)
+        self.rows += len(part[0])
+        if self.rows > 4_000_000 and len(self.parts) > 1:
+            self._compact()
+
+    def _compact(self) -> None:
+        merged = _reduce(*(np.concatenate([p[i] for p in self.parts]) for i in range(5)))
+        self.parts = [merged]
+        self.rows = len(merged[0])
+
+    def result(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(centroids (M, 3) float64, labels (M,), mean intensity (M,) float32)."""
+        if not self.parts:
+            return np.zeros((0, 3)), np.zeros(0, np.uint8), np.zeros(0, np.float32)
+        self._compact()
+        _, lab, sums, isum, counts = self.parts[0]
+        return sums / counts[:, None], lab, (isum / counts).astype(np.float32)
 
 
 def _write_tum(path: Path, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
@@ -390,10 +427,10 @@ def _write_tum(path: Path, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
 
 def _write_session(
     bag_dir: Path, frames_iter: Iterator[Frame], plan: SessionPlan, meta: dict, on_frame
-) -> list[Frame]:
+) -> int:
     from chamelion_cli.io.bagwriter import BagWriter
 
-    kept: list[Frame] = []
+    written = 0
     with BagWriter(bag_dir) as bag:
         bag.set_metadata("chamelion_simulate", json.dumps(meta, sort_keys=True))
         for fr in frames_iter:
@@ -412,9 +449,9 @@ def _write_session(
             )
             bag.write_odometry(TOPIC_ODOM, fr.stamp_ns, MAP_FRAME, SENSOR_FRAME, pub)
             bag.write_tf(fr.stamp_ns, [(MAP_FRAME, SENSOR_FRAME, pub)])
-            kept.append(fr)
+            written += 1
             on_frame(fr)
-    return kept
+    return written
 
 
 def _label_counts(labels: np.ndarray) -> dict[str, int]:
@@ -500,21 +537,30 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
     # -- session A and the prior map -----------------------------------------------------------
     plan_a = sc.sessions["a"]
     caster_a = sc.caster("a")
-    t0 = time.perf_counter()
-    frames_a = _write_session(tmp / "session_a", simulate_session(sc, "a", caster_a), plan_a,
-                              {**meta, "session": "a"}, tick("session A", len(plan_a.poses)))  # fmt: skip
-    timing["session_a_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    pts_a = np.concatenate([f.points_in_map() for f in frames_a]) if frames_a else np.zeros((0, 3))
-    lab_a = np.concatenate([f.label for f in frames_a])
-    inst_a = np.concatenate([f.instance for f in frames_a])
-    int_a = np.concatenate([f.intensity for f in frames_a])
     gone = np.array([not i.in_b and i.category == "object" for i in world.instances], bool)
     if "b" not in sc.sessions:
         gone[:] = False
-    cls = lab_a.copy()
-    cls[(cls == 0) & gone[inst_a]] = Label.NEGATIVE
-    mpts, mlab, mint, _ = _voxel_map(pts_a, cls, int_a, voxel)
+    acc = _MapAccumulator(voxel)
+    per_obj_a = np.zeros(len(world.instances), np.int64)
+    tally_a = np.zeros(256, np.int64)
+    tick_a = tick("session A", len(plan_a.poses))
+
+    def on_a(fr: Frame) -> None:
+        # map classes: 0 static, 2 on objects gone in B (checked against B's world below), 251
+        cls = fr.label.copy()
+        cls[(cls == Label.STATIC) & gone[fr.instance]] = Label.NEGATIVE
+        acc.add(fr.points_in_map(), cls, fr.intensity)
+        per_obj_a[:] += np.bincount(fr.instance, minlength=len(per_obj_a))
+        tally_a[:] += np.bincount(fr.label, minlength=256)
+        tick_a(fr)
+
+    t0 = time.perf_counter()
+    _write_session(
+        tmp / "session_a", simulate_session(sc, "a", caster_a), plan_a, {**meta, "session": "a"}, on_a
+    )
+    timing["session_a_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mpts, mlab, mint = acc.result()
     if "b" in sc.sessions and (mlab == Label.NEGATIVE).any():
         # a point on a removed object that is within one voxel of a surface still there in B
         # (the ground under a barrel's rim) is not a change at this resolution
@@ -531,7 +577,6 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
     timing["maps_s"] = time.perf_counter() - t0
     _write_tum(tmp / "poses_a.tum", plan_a.stamps_ns, plan_a.poses)
 
-    per_obj_a = np.bincount(inst_a, minlength=len(world.instances))
     per_obj_b = np.zeros(len(world.instances), np.int64)
     counts_b: dict[str, int] = {}
     unseen = 0
@@ -564,10 +609,9 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
                 yield fr
 
         t0 = time.perf_counter()
-        frames_b = _write_session(tmp / "session_b", labelled(), plan_b, {**meta, "session": "b"},
-                                  tick("session B", len(plan_b.poses)))  # fmt: skip
+        _write_session(tmp / "session_b", labelled(), plan_b, {**meta, "session": "b"},
+                       tick("session B", len(plan_b.poses)))  # fmt: skip
         timing["session_b_s"] = time.perf_counter() - t0
-        del frames_b
         counts_b = {str(i): int(c) for i, c in enumerate(tally) if c}
         _write_tum(tmp / "poses_b.tum", plan_b.stamps_ns, plan_b.poses)
         if sc.pose_noise > 0:
@@ -624,13 +668,13 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
         },
         "objects": objects,
         "labels": {
-            "session_a": _label_counts(lab_a),
+            "session_a": {str(i): int(c) for i, c in enumerate(tally_a) if c},
             **({"session_b": counts_b} if "b" in sc.sessions else {}),
             "prior_map": _label_counts(prior_lab),
             "prior_map_raw": _label_counts(mlab),
         },
         "points": {
-            "session_a": len(lab_a),
+            "session_a": int(tally_a.sum()),
             **({"session_b": int(n_b)} if "b" in sc.sessions else {}),
             "prior_map": len(prior_pts),
             "prior_map_raw": len(mpts),
