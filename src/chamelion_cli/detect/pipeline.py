@@ -89,14 +89,38 @@ class FrameProcessor:
     """The loop body without I/O: crop, detect, decide and update for scans with poses."""
 
     def __init__(
-        self, prior_map: PriorMap, detector: Detector, config: DetectConfig, cell: float = 5.0
+        self,
+        prior_map: PriorMap,
+        detector: Detector,
+        config: DetectConfig,
+        cell: float = 5.0,
+        crop_slack: float = 1.5,
     ) -> None:
         self.prior_map = prior_map
         self.detector = detector
         self.config = config
         self.index = LocalMapIndex(prior_map.points, cell=cell)
+        # The crop is reused while the sensor stays within crop_slack of where it was taken (taken
+        # with radius and height window widened by the slack, so it always covers what is in range);
+        # the detectors' own range tests decide what is observed, so a superset is harmless.
+        self.crop_slack = float(crop_slack)
+        self._crop_center: np.ndarray | None = None
+        self._crop: tuple[np.ndarray, np.ndarray] | None = None
         self.map_state = LogOddsMap(prior_map.num_points, config.map_update())
         detector.prepare(prior_map, config)
+
+    def _local_crop(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cfg, slack = self.config, self.crop_slack
+        if (
+            self._crop is None
+            or self._crop_center is None
+            or np.linalg.norm(center - self._crop_center) > slack
+        ):
+            self._crop = self.index.crop_points(
+                center, cfg.max_range + slack, cfg.crop_z_min - slack, cfg.crop_z_max + slack
+            )
+            self._crop_center = np.array(center, dtype=np.float64)
+        return self._crop
 
     def make_frame(self, scan: Scan) -> FrameInput:
         """The detector's view of one scan: judged points and the local map crop."""
@@ -115,7 +139,7 @@ class FrameProcessor:
             points_map[:, i] = (
                 p64[:, 0] * pose[i, 0] + p64[:, 1] * pose[i, 1] + p64[:, 2] * pose[i, 2] + pose[i, 3]
             )
-        idx, map_points = self.index.crop_points(pose[:3, 3], cfg.max_range, cfg.crop_z_min, cfg.crop_z_max)
+        idx, map_points = self._local_crop(pose[:3, 3])
         fields = {k: v for k, v in scan.fields.items() if k != "label"}  # inference never sees ground truth
         return FrameInput(
             index=scan.index,

@@ -24,8 +24,10 @@ state; it returns probabilities and confidences only:
   are all input points in the sensor frame and input order; ``valid`` (N,) marks the points to judge
   (finite and within [min_range, max_range]); ``pose`` 4x4 sensor->map; ``points_map`` (N, 3)
   float64 the same points in the map frame; ``map_indices`` (K,) int64 indices into the prior map
-  of the local crop (unique, ascending); ``map_points`` (K, 3) float32 those map points in the map
-  frame; ``map_points_sensor`` (lazy) the same in the sensor frame; ``fields`` the other per-point
+  of the local crop (unique, in no particular order): every prior point within ``max_range``
+  (horizontally) and the height window, and possibly some up to the pipeline's crop slack (1.5 m)
+  beyond, since the crop is reused while the sensor moves less than that — a detector must apply
+  its own range test; ``map_points`` (K, 3) float32 those map points in the map frame; ``map_points_sensor`` (lazy) the same in the sensor frame; ``fields`` the other per-point
   input fields (``label`` is removed: inference never sees ground truth).
 * :class:`DetectionOutput` — per scan point ``p_change`` (probability of a positive change) and
   ``confidence``; per local-map point (aligned with ``map_indices``) ``p_removed`` (probability
