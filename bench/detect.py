@@ -80,27 +80,78 @@ def accuracy(args: argparse.Namespace) -> None:
         print(f"| {r[0]} | {r[1]} | {r[2]} | {vals} | {r[9]:.1f} |")
 
 
+class _StageCpu:
+    """Wraps the pipeline's stage functions to add up process CPU time per stage (wall time on this
+    shared, oversubscribed machine says more about the neighbours than about this code)."""
+
+    def __init__(self) -> None:
+        import chamelion_cli.detect.pipeline as pl
+        from chamelion_cli.io import runbag
+
+        self.cpu = dict.fromkeys(("crop", "detect", "update", "write"), 0.0)
+        self._orig = []
+        fp = pl.FrameProcessor
+        self._wrap(fp, "make_frame", "crop")
+        self._wrap(fp, "_run_detector", "detect")
+        self._wrap(pl.LogOddsMap, "update", "update")
+        self._wrap(runbag.RunBagWriter, "write_scan", "write")
+        self._wrap(runbag.RunBagWriter, "write_pose", "write")
+
+    def _wrap(self, owner: type, name: str, stage: str) -> None:
+        fn = getattr(owner, name)
+        self._orig.append((owner, name, fn))
+        cpu = self.cpu
+
+        def timed(*a, **k):
+            c0 = time.process_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                cpu[stage] += time.process_time() - c0
+
+        setattr(owner, name, timed)
+
+    def restore(self) -> None:
+        for owner, name, fn in self._orig:
+            setattr(owner, name, fn)
+
+
 def speed(args: argparse.Namespace) -> None:
     import csv
+    import os
 
     root = Path(args.out)
     sc = _scenario(root, "site", args.sensor, args.frames, args.seed)
-    print(f"{platform.processor() or platform.machine()}, {len(__import__('os').sched_getaffinity(0))} cores")
+    threads = os.environ.get("NUMBA_NUM_THREADS", "all"), os.environ.get("OMP_NUM_THREADS", "all")
+    print(f"{platform.machine()}, {len(os.sched_getaffinity(0))} cores, load average {os.getloadavg()[0]:.1f}, "
+          f"numba/OpenMP threads {threads[0]}/{threads[1]}")  # fmt: skip
     for method in ("bench-noop", *METHODS):
         run = sc / f"speed_{method}"
         detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True)  # warm-up (JIT, cache)
-        c0, w0 = time.process_time(), time.perf_counter()
-        summ = detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True)
-        cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+        stages = _StageCpu()
+        try:
+            c0, w0 = time.process_time(), time.perf_counter()
+            summ = detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True)
+            cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+        finally:
+            stages.restore()
         with (run / "frames.csv").open() as fh:
             rows = list(csv.DictReader(fh))
-        stages = {k[2:]: 1000 * np.mean([float(r[k]) for r in rows]) for k in rows[0] if k.startswith("t_")}
+        wall_stages = {
+            k[2:]: 1000 * np.mean([float(r[k]) for r in rows]) for k in rows[0] if k.startswith("t_")
+        }
         crop = np.mean([int(r["num_map_local"]) for r in rows])
         pts = np.mean([int(r["num_points"]) for r in rows])
+        n = summ.num_scans
+        cpu_stages = {k: 1000 * v / n for k, v in stages.cpu.items()}
         print(
-            f"{method:12s} {summ.num_scans / wall:6.1f} scans/s wall, {summ.num_scans / cpu:6.1f} scans/s per CPU-second; "
-            f"{pts:,.0f} points/scan, {crop:,.0f} map points/crop; ms/scan "
-            + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()),
+            f"{method:12s} end to end (prepare and final map files included): {n / wall:5.1f} scans/s wall, "
+            f"{n / cpu:5.1f} scans per CPU-second ({1000 * cpu / n:.1f} ms CPU/scan); {pts:,.0f} points/scan, "
+            f"{crop:,.0f} map points/crop\n"
+            f"{'':12s} CPU ms/scan "
+            + ", ".join(f"{k} {v:.1f}" for k, v in cpu_stages.items())
+            + "; wall ms/scan "
+            + ", ".join(f"{k} {v:.1f}" for k, v in wall_stages.items()),
             flush=True,
         )
 

@@ -159,7 +159,7 @@ class FrameProcessor:
         t0 = time.perf_counter()
         frame = self.make_frame(scan)
         t1 = time.perf_counter()
-        out = self.detector.detect(frame).check(frame)
+        out = self._run_detector(frame)
         t2 = time.perf_counter()
         change = decide_scan(out.p_change, out.confidence, frame.valid, self.config.tau_scan)
         p_change = np.where(frame.valid, out.p_change, 0.0).astype(np.float32)
@@ -177,6 +177,9 @@ class FrameProcessor:
             num_observed=observed,
             timings={"crop": t1 - t0, "detect": t2 - t1, "decide": t3 - t2, "update": t4 - t3},
         )
+
+    def _run_detector(self, frame: FrameInput) -> DetectionOutput:
+        return self.detector.detect(frame).check(frame)
 
     def map_change(self) -> tuple[np.ndarray, np.ndarray]:
         """Per prior point: change code (0 kept, 2 removed) and P(removed)."""
