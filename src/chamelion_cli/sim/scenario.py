@@ -397,7 +397,7 @@ class _MapAccumulator:
         part = _reduce(keys, labels, points, intensity.astype(np.float64), np.ones(len(keys), np.int64))
         self.parts.append(part)
         self.rows += len(part[0])
-        if self.rows > 4_000_000 and len(self.parts) > 1:
+        if self.rows > 1_500_000 and len(self.parts) > 1:
             self._compact()
 
     def _compact(self) -> None:
