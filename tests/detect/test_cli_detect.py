@@ -80,6 +80,7 @@ def test_run_directory_follows_the_contract(runs, inputs, scene):
     info = json.loads((rd / "run.json").read_text())
     assert info["method"] == "visibility"
     assert info["config"]["tau_scan"] == 0.5
+    assert info["config"]["options"]["window_v_deg"] == 2.4  # the detector's effective options, defaults too
     assert "Odometry" in info["pose_source"]
     assert info["summary"]["num_scans"] == len(scene.scans)
     rows = (rd / "frames.csv").read_text().strip().splitlines()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import json
 import os
 import platform
@@ -294,6 +295,9 @@ def detect(
     options = {**(detector_options or {}), **extra}
     cfg = DetectConfig(method=method, options=options, **pipeline_kwargs)
     detector = get_detector(method, **options)  # unknown method / options fail before any work
+    effective = getattr(detector, "options", None)
+    if dataclasses.is_dataclass(effective) and not isinstance(effective, type):
+        cfg.options = dataclasses.asdict(effective)  # record every option, defaults included
     if out.exists() and not force:
         raise OutputExistsError(f"{out} exists; pass --force to overwrite it")
     prior = _load_map(map_path, map_frame)
