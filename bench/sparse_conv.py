@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import platform
 import statistics
 import time
@@ -32,6 +33,7 @@ from chamelion_cli.model.sparse import (
     submanifold_kernel_map,
 )
 from chamelion_cli.model.sparse.coords import key_delta
+from chamelion_cli.model.sparse.ops import set_backend
 
 # ----------------------------------------------------------------------------- synthetic street
 
@@ -100,15 +102,20 @@ def synthetic_frame(seed: int = 0, crop: float = 50.0) -> tuple[np.ndarray, np.n
 # ----------------------------------------------------------------------------- timing helpers
 
 
-def _time(fn, repeat: int) -> float:
-    """Median wall time in ms of ``repeat`` calls after one warm-up call."""
+def _time(fn, repeat: int) -> tuple[float, float]:
+    """(median wall ms, minimum process-CPU ms) of ``repeat`` calls after one warm-up call.
+
+    On a machine shared with other jobs, single-thread CPU time is the steadier number.
+    """
     fn()
-    ts = []
+    ts, cs = [], []
     for _ in range(repeat):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1000.0
+        cs.append(time.process_time() - c0)
+    return statistics.median(ts) * 1000.0, min(cs) * 1000.0
 
 
 def _naive_kernel_map(coords, kernel) -> KernelMap:
@@ -192,15 +199,21 @@ def bench_network(scan: np.ndarray, map_points: np.ndarray, repeat: int) -> dict
         res["uncached_fused"] = _time(lambda: fused(build_input(scan, map_points, 0.1)), repeat)
         t0 = time.perf_counter()
         cache = MapCache(fused, map_points)
-        res["cache_build"] = (time.perf_counter() - t0) * 1000.0
+        res["cache_build"] = ((time.perf_counter() - t0) * 1000.0, float("nan"))
         res["cached_input"] = _time(lambda: cache.input(scan), repeat)
         res["cached_fused"] = _time(lambda: fused(cache.input(scan)), repeat)
         # Forward alone on a prepared input (kernel maps already built): the pure network cost.
         prepared = build_input(scan, map_points, 0.1)
         fused(prepared)
         res["forward_only"] = _time(lambda: fused(prepared), repeat)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            res["forward_only_bf16"] = _time(lambda: fused(prepared), max(2, repeat // 2))
+        set_backend("torch")
+        try:
+            res["cached_fused_torch_backend"] = _time(lambda: fused(cache.input(scan)), repeat)
+            res["forward_only_torch_backend"] = _time(lambda: fused(prepared), repeat)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                res["forward_only_bf16_autocast"] = _time(lambda: fused(prepared), max(2, repeat // 2))
+        finally:
+            set_backend("auto")
     return res
 
 
@@ -213,17 +226,23 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     scan, map_points = synthetic_frame(0, 50.0)
     print(f"# sparse_conv benchmark — {datetime.date.today()} — {platform.processor() or platform.machine()}")
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}\n")
+    load = os.getloadavg()[0]
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, load average at start {load:.1f}\n")
     targets = [20_000, 60_000] if args.quick else [20_000, 60_000, 150_000]
     rows = bench_conv(np.concatenate([map_points, scan]), targets, args.repeat)
-    print("| voxels | pairs | kernel map (naive) ms | forward (naive) ms | fwd+bwd (naive) ms |")
-    print("|---:|---:|---:|---:|---:|")
+    print("wall ms (median); in brackets process CPU ms (best); naive = baseline, x = naive / ours (wall)\n")
+    print("| voxels | pairs | kernel map | naive map | forward | naive fwd | fwd+bwd | naive fwd+bwd |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+
+    def cell(v: tuple[float, float]) -> str:
+        return f"{v[0]:.1f} [{v[1]:.0f}]"
+
     for r in rows:
         print(
-            f"| {r['voxels']:,} | {r['pairs']:,} | {r['km']:.1f} ({r['km_naive']:.1f}, "
-            f"{r['km_naive'] / r['km']:.1f}x) | {r['fwd']:.1f} ({r['fwd_naive']:.1f}, "
-            f"{r['fwd_naive'] / r['fwd']:.1f}x) | {r['fb']:.1f} ({r['fb_naive']:.1f}, "
-            f"{r['fb_naive'] / r['fb']:.1f}x) |"
+            f"| {r['voxels']:,} | {r['pairs']:,} | {cell(r['km'])} | {cell(r['km_naive'])} "
+            f"({r['km_naive'][0] / r['km'][0]:.1f}x) | {cell(r['fwd'])} | {cell(r['fwd_naive'])} "
+            f"({r['fwd_naive'][0] / r['fwd'][0]:.1f}x) | {cell(r['fb'])} | {cell(r['fb_naive'])} "
+            f"({r['fb_naive'][0] / r['fb'][0]:.1f}x) |"
         )
     for name, (s, m) in {
         "50 m crop": (scan, map_points),
@@ -242,9 +261,11 @@ def main() -> None:
             "cached_input",
             "cached_fused",
             "forward_only",
-            "forward_only_bf16",
+            "cached_fused_torch_backend",
+            "forward_only_torch_backend",
+            "forward_only_bf16_autocast",
         ):
-            print(f"- {k}: {r[k]:.1f} ms")
+            print(f"- {k}: {r[k][0]:.1f} ms wall [{r[k][1]:.0f} ms CPU]")
 
 
 if __name__ == "__main__":

@@ -300,3 +300,38 @@ def test_offsets_order_matches_dense_layout():
     assert offs[0].tolist() == [0, -1, -1, -1, 0] and offs[13].tolist() == [0, 0, 0, 0, 0]
     assert [tuple(o) for o in offs[:, 1:4].tolist()] == list(itertools.product((-1, 0, 1), repeat=3))
     assert kernel_offsets((2, 2, 2, 1), stride=4)[-1].tolist() == [0, 4, 4, 4, 0]
+
+
+def test_fused_numba_kernel_matches_torch_path(make_coords):
+    from chamelion_cli.model.sparse import fused
+    from chamelion_cli.model.sparse.ops import get_backend, set_backend
+
+    if not fused.available():
+        pytest.skip("numba not installed")
+    coords = make_coords(500, 10, t_values=(-1, 0))
+    km = submanifold_kernel_map(coords, (3, 3, 3, 3))
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(len(coords), 6, generator=g)
+    w = torch.randn(81, 6, 8, generator=g)
+    bias = torch.randn(8, generator=g)
+    before = get_backend()
+    try:
+        set_backend("torch")
+        ref = sparse_conv(x, w, km, bias)
+        set_backend("numba")
+        got = sparse_conv(x, w, km, bias)
+        # A composite map (blocks over row ranges, as the map cache builds) gives the same too.
+        _, dkm = down_kernel_map(coords, (2, 2, 2, 1))
+        set_backend("torch")
+        dref = sparse_conv(x, w[:8], dkm)
+        set_backend("numba")
+        dgot = sparse_conv(x, w[:8], dkm)
+        torch.set_num_threads(2)
+        again = sparse_conv(x, w, km, bias)
+    finally:
+        set_backend(before)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(dgot, dref, rtol=1e-5, atol=1e-5)
+    assert torch.equal(got, again)  # thread count does not change the bits
+    with pytest.raises(ValueError):
+        set_backend("fast")

@@ -15,16 +15,51 @@ reduction that parallelizes over output elements only.
 
 from __future__ import annotations
 
+import os
 import threading
 
 import torch
 
 from chamelion_cli.model.sparse.kernel_map import KernelMap
 
-__all__ = ["sparse_conv", "sparse_conv_naive"]
+__all__ = ["get_backend", "set_backend", "sparse_conv", "sparse_conv_naive"]
 
 _CHUNK = 256
 _local = threading.local()
+_BACKENDS = ("auto", "torch", "numba")
+_backend = os.environ.get("CHAMELION_SPARSE_BACKEND", "auto")
+# The fused kernel does the arithmetic with plain vector loops; it wins where the torch path is
+# memory-bound (few channels) and loses to MKL's GEMM at wide layers (see docs/benchmarks.md).
+_FUSED_MAX_WEIGHT = 16 * 16
+
+
+def set_backend(name: str) -> None:
+    """Inference backend for CPU float32 convolutions without autograd.
+
+    ``"auto"`` (default): the fused Numba kernel (:mod:`.fused`) where it is faster (up to
+    ``Cin x Cout`` = 256) and Numba is installed, else the torch path; ``"torch"``: always the
+    torch path; ``"numba"``: always the fused kernel. Training (autograd) and CUDA always use torch.
+    The environment variable ``CHAMELION_SPARSE_BACKEND`` sets the initial value.
+    """
+    global _backend
+    if name not in _BACKENDS:
+        raise ValueError(f"backend must be one of {_BACKENDS}, got {name!r}")
+    _backend = name
+
+
+def get_backend() -> str:
+    """The current inference backend name."""
+    return _backend
+
+
+def _use_fused(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    if _backend == "torch" or x.device.type != "cpu" or x.dtype != torch.float32:
+        return False
+    if _backend == "auto" and weight.shape[1] * weight.shape[2] > _FUSED_MAX_WEIGHT:
+        return False
+    from chamelion_cli.model.sparse import fused
+
+    return fused.available()
 
 
 def _workspace(name: str, rows: int, cols: int, like: torch.Tensor) -> torch.Tensor:
@@ -181,6 +216,10 @@ def sparse_conv(
     x = x.contiguous()
     if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
         out = _SparseConvFunction.apply(x, weight, kmap)
+    elif _use_fused(x, weight):
+        from chamelion_cli.model.sparse.fused import fused_conv
+
+        return fused_conv(x, weight, kmap, bias)
     else:
         out = _conv_forward(x, weight, kmap)
     if bias is not None:
