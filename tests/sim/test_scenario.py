@@ -298,3 +298,27 @@ def _overlap(a, b) -> bool:
             if pa.max() <= pb.min() or pb.max() <= pa.min():
                 return False
     return True
+
+
+def test_pedestrians_walk_and_some_stand_still_for_a_while() -> None:
+    sc = build_scenario(scene="site", seed=2, frames=100, pedestrians=8)
+    t = np.arange(100) / 10.0
+    paused = 0
+    for agents in (sc.sessions["a"].agents, sc.sessions["b"].agents):
+        for a in agents:
+            pos, _ = a.pose(t)
+            step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+            if a.pause_for > 0 and a.pause_at + a.pause_for < t[-1]:
+                still = (t[1:] > a.pause_at + 0.1) & (t[1:] < a.pause_at + a.pause_for - 0.05)
+                if still.any():
+                    paused += 1
+                    assert np.all(step[still] < 1e-9)
+                    # the body does not move either (legs included)
+                    k0, k1 = np.flatnonzero(still)[[0, -1]]
+                    r0 = a.rows(t[k0 + 1], sc.world.ground)[1]
+                    r1 = a.rows(t[k1 + 1], sc.world.ground)[1]
+                    assert np.allclose(r0, r1)
+            walking = np.ones(len(step), bool) if a.pause_for == 0 else (t[1:] < a.pause_at)
+            if walking.sum() > 3:
+                assert np.median(step[walking]) == pytest.approx(a.speed / 10, rel=0.05)
+    assert paused >= 1

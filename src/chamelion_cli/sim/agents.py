@@ -30,10 +30,17 @@ class Agent:
     scale: float
     instance: int = -1
     phase: float = 0.0
+    pause_at: float = math.inf  # seconds: when the agent stops walking for a while
+    pause_for: float = 0.0
+
+    def walked(self, t: np.ndarray) -> np.ndarray:
+        """Seconds of walking up to each time ``t`` (time spent standing still is left out)."""
+        t = np.asarray(t, float)
+        return t - np.clip(t - self.pause_at, 0.0, self.pause_for)
 
     def pose(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (K, 2) and headings (K,) at times ``t`` (seconds from the session start)."""
-        return self.path.at(self.s0 + self.speed * np.asarray(t, float))
+        return self.path.at(self.s0 + self.speed * self.walked(t))
 
     def parts(self, t: float) -> list[Part]:
         """The body at time ``t`` in the agent's local frame."""
@@ -48,7 +55,9 @@ class Agent:
                     out.append(box_part((sx, sy, 0.35), (0.7, 0.25, 0.7), lib.M["black"]))
             return out
         s = self.scale
-        stride = 0.25 * s * math.sin(2 * math.pi * 1.0 * self.speed * t + self.phase)
+        # legs swing with the distance walked, so a pedestrian standing still stands still
+        walked = float(self.walked(np.array([t]))[0])
+        stride = 0.25 * s * math.sin(2 * math.pi * 1.0 * self.speed * walked + self.phase)
         cloth = lib.M["fabric"]
         return [
             cylinder_part(stride, 0.1 * s, 0.0, 0.85 * s, 0.075 * s, cloth),
@@ -76,7 +85,7 @@ def plan_agents(
     vehicles: int,
 ) -> list[Agent]:
     """Agents for one session, starting near the platform's route and never closer than 1.5 m to it
-    (4 m for vehicles) at the same instant."""
+    (4 m for vehicles) at the same instant. About a third of the pedestrians stop for 1.5-5 s."""
     agents: list[Agent] = []
     t = np.arange(len(platform_xy)) / rate_hz
     for kind, count in (("pedestrian", pedestrians), ("vehicle", vehicles)):
@@ -98,6 +107,11 @@ def plan_agents(
                 agent = Agent(
                     kind, path, speed, s0, float(rng.uniform(0.92, 1.1)), phase=float(rng.uniform(0, 6.28))
                 )
+                if kind == "pedestrian" and rng.random() < 0.35:
+                    # some stop for a while (a chat, a phone call): the hard case for removing
+                    # moving things, which must not keep them as static
+                    agent.pause_at = float(rng.uniform(0.0, duration * 0.7))
+                    agent.pause_for = float(rng.uniform(1.5, 5.0))
                 pos, _ = agent.pose(t)
                 clear = 1.5 if kind == "pedestrian" else 4.0
                 if np.min(np.linalg.norm(pos - platform_xy, axis=1)) < clear:
