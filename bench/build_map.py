@@ -82,23 +82,33 @@ def speed(root: Path, frames: int, seed: int, sensor: str, repeats: int) -> dict
     scen = _scenario(root, "site", frames, seed, sensor)
     scans = list(open_session(scen / "session_a", require_poses=True))
     n_points = int(np.mean([s.num_points for s in scans]))
+    # Wall time and this process's CPU time: on a shared machine (other jobs on the same two
+    # cores) the wall clock mostly measures the neighbours; CPU time is what one core spends.
     best: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     for _ in range(repeats):
         for method in ("none", "tracking"):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             build_map(scans, root / f"speed_{method}.pcd", hd_removal=method, force=True)
             best[method] = min(best.get(method, np.inf), time.perf_counter() - t0)
-    t0 = time.perf_counter()
+            cpu[method] = min(cpu.get(method, np.inf), time.process_time() - c0)
+    t0, c0 = time.perf_counter(), time.process_time()
     build_map(scen / "session_a", root / "speed_e2e.pcd", force=True)
-    e2e = time.perf_counter() - t0
+    e2e, e2e_cpu = time.perf_counter() - t0, time.process_time() - c0
+    n = len(scans)
     res = {
         "sensor": sensor,
-        "scans": len(scans),
+        "scans": n,
         "points_per_scan": n_points,
-        "none_scans_per_s": len(scans) / best["none"],
-        "tracking_scans_per_s": len(scans) / best["tracking"],
-        "tracking_end_to_end_scans_per_s": len(scans) / e2e,
+        "load_average": os.getloadavg()[0],
+        "none_scans_per_s": n / best["none"],
+        "tracking_scans_per_s": n / best["tracking"],
+        "tracking_end_to_end_scans_per_s": n / e2e,
+        "none_scans_per_cpu_s": n / cpu["none"],
+        "tracking_scans_per_cpu_s": n / cpu["tracking"],
+        "tracking_end_to_end_scans_per_cpu_s": n / e2e_cpu,
         "ratio_tracking_to_none_time": best["tracking"] / best["none"],
+        "ratio_tracking_to_none_cpu": cpu["tracking"] / cpu["none"],
     }
     print(json.dumps(res, indent=1), flush=True)
     return res
