@@ -35,12 +35,12 @@ def _errors(estimates, truths) -> tuple[np.ndarray, np.ndarray]:
     return np.array([np.linalg.norm(x[:3, 3]) for x in d]), np.array([rotation_angle_deg(x) for x in d])
 
 
-def _scenario(workdir: Path, level: float, frames: int) -> Path:
+def _scenario(workdir: Path, level: float, frames: int, scene: str = "site") -> Path:
     from chamelion_cli.sim import simulate_scenario
 
-    out = workdir / f"site_vlp32_f{frames}_noise{level:g}"
+    out = workdir / f"{scene}_vlp32_f{frames}_noise{level:g}"
     if not (out / "scenario.json").exists():
-        simulate_scenario(out, scene="site", sensor="vlp32", seed=0, frames=frames, pose_noise=level)
+        simulate_scenario(out, scene=scene, sensor="vlp32", seed=0, frames=frames, pose_noise=level)
     return out
 
 
@@ -82,41 +82,53 @@ def bench_pair() -> list[str]:
     ]
 
 
-def bench_levels(workdir: Path, levels: list[float], frames: int) -> tuple[list[str], dict]:
+def bench_levels(
+    workdir: Path, levels: list[float], frames: int, scenes: tuple[str, ...] = ("site",)
+) -> tuple[list[str], dict]:
     from chamelion_cli.align import AlignConfig, MapIndex, align_session
 
     lines = [
         "| session B | poses in | published error (median) | aligned error median / p90 / max"
-        " | fallbacks | initial | scans/s (wall) | CPU ms/scan |",
+        " | fallbacks | initial | scans/s (wall, all) | per scan after the initial alignment: wall / CPU ms |",
         "|---|---|---|---|---|---|---|---|",
     ]
     keep = {}
-    for level in levels:
-        scenario = _scenario(workdir, level, frames)
+    for scene, level in [(sc, lv) for sc in scenes for lv in levels]:
+        scenario = _scenario(workdir, level, frames, scene)
         scans, truth, prior, _ = _read(scenario)
         index = MapIndex(prior.points, voxel=AlignConfig().map_voxel)
         pub_t, pub_r = _errors([s.pose for s in scans], truth)
         runs = [("published", scans)]
-        if level == levels[0]:
+        if level == levels[0] and scene == scenes[0]:
             dropped = []
             for s in scans:
                 s2 = type(s)(s.index, s.stamp_ns, s.frame_id, s.points, s.fields, s.valid, None)
                 dropped.append(s2)
             runs.append(("dropped", dropped))
         for name, data in runs:
-            c0 = time.process_time()
-            res = align_session(data, index)
-            cpu = (time.process_time() - c0) / len(res)
+            cfg = AlignConfig()
+            steady_cpu: list[float] = []
+            state = {"cpu": time.process_time()}
+
+            def on_scan(row, steady_cpu=steady_cpu, state=state, cfg=cfg) -> None:
+                now = time.process_time()
+                if row.index >= cfg.submap_scans:
+                    steady_cpu.append(now - state["cpu"])
+                state["cpu"] = now
+
+            res = align_session(data, index, config=cfg, on_scan=on_scan)
+            wall = float(np.median(res.seconds_per_scan[cfg.submap_scans :]))
+            cpu = float(np.median(steady_cpu))
             et, er = _errors(res.poses, truth)
             speed = len(res) / res.seconds
-            keep[(level, name)] = res
+            keep[(scene, level, name)] = res
             pub = f"{np.median(pub_t):.3f} m, {np.median(pub_r):.2f}°" if name == "published" else "—"
             lines.append(
-                f"| --pose-noise {level:g} | {name} | {pub} | "
+                f"| {scene}, --pose-noise {level:g} | {name} | {pub} | "
                 f"{np.median(et) * 100:.2f} / {np.percentile(et, 90) * 100:.2f} / {et.max() * 100:.2f} cm, "
                 f"{np.median(er):.3f} / {np.percentile(er, 90):.3f} / {er.max():.3f}° | "
                 f"{res.fallbacks}/{len(res)} | {res.initial.method} ({res.initial.seconds:.1f} s) | {speed:.1f} | "
-                f"{cpu * 1000:.0f} |"
+                f"{wall * 1000:.0f} / {cpu * 1000:.0f} |"
             )
     return lines, keep
 
@@ -189,6 +201,7 @@ def main() -> None:
     parser.add_argument("--levels", type=float, nargs="+", default=[1.0, 2.0, 3.0])
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/align_bench"))
     parser.add_argument("--no-detect", action="store_true", help="Skip the detect F1 comparison.")
+    parser.add_argument("--scenes", nargs="+", default=["site", "office"], help="Scenes for the pose table.")
     args = parser.parse_args()
     args.workdir.mkdir(parents=True, exist_ok=True)
 
@@ -197,10 +210,10 @@ def main() -> None:
     print(
         f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores (load average {load:.1f} at start: the machine is shared), "
-        f"site scene, VLP-32 (34,688 rays), {args.frames} scans a session.\n"
+        f"simulated site and office scenes (seed 0), VLP-32 (34,688 rays), {args.frames} scans a session.\n"
     )
     print("\n".join(bench_pair()), "\n")
-    lines, _results = bench_levels(args.workdir, args.levels, args.frames)
+    lines, _results = bench_levels(args.workdir, args.levels, args.frames, tuple(args.scenes))
     print("\n".join(lines), "\n")
     print("\n".join(bench_odometry(args.workdir, args.levels[0], args.frames)), "\n")
     if not args.no_detect:

@@ -91,6 +91,16 @@ def test_jump_check_rejects_a_large_correction(toy_world, toy_index, toy_truth):
     assert 0.7 < result.corrections[6, 0] < 0.9  # the registration found the glitch
 
 
+def test_a_scan_without_pose_is_predicted_at_constant_velocity(toy_world, toy_index, toy_truth):
+    scans = toy_world.scans(toy_truth, published=list(toy_truth))
+    scans[3].pose = None  # inside the initial submap
+    scans[9].pose = None  # later on
+    result = align_session(scans, toy_index)
+    et, _ = _pose_errors(result.poses, toy_truth)
+    assert len(result) == len(toy_truth) and result.fallbacks == 0
+    assert et.max() < 0.03
+
+
 # -- simulated site session (os1-32): odometry and global registration --------------------------
 
 

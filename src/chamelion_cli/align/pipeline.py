@@ -200,7 +200,7 @@ class SessionAligner:
         self._odometry = None
         self._prev_odom: np.ndarray | None = None
         self._prev_pose: np.ndarray | None = None
-        self._prev_delta = np.eye(4)
+        self._read_odom: list[np.ndarray] = []  # odometry of the last two scans read
 
     # -- odometry ---------------------------------------------------------------------------
     def _choose_odometry(self, first: Scan) -> None:
@@ -218,11 +218,17 @@ class SessionAligner:
 
     def _odom(self, scan: Scan, points: np.ndarray) -> np.ndarray:
         if self._odometry is not None:
-            return self._odometry.update(points)
-        if scan.pose is not None:
-            return np.asarray(scan.pose, dtype=np.float64)
-        # A scan without a pose in a session that has them: constant-velocity prediction.
-        return self._prev_odom @ self._prev_delta
+            odom = self._odometry.update(points)
+        elif scan.pose is not None:
+            odom = np.asarray(scan.pose, dtype=np.float64)
+        elif len(self._read_odom) == 2:
+            # A scan without a pose in a session that has them: constant-velocity prediction.
+            a, b = self._read_odom
+            odom = b @ (invert(a) @ b)
+        else:
+            odom = self._read_odom[-1].copy()
+        self._read_odom = [*self._read_odom[-1:], odom]
+        return odom
 
     # -- initial alignment --------------------------------------------------------------------
     def _initialize(self, first: list[tuple[Scan, np.ndarray, np.ndarray]]) -> np.ndarray:
@@ -288,9 +294,7 @@ class SessionAligner:
         cfg = self.config
         t0 = time.perf_counter()
         if seed is None:
-            delta = invert(self._prev_odom) @ odom
-            seed = self._prev_pose @ delta
-            self._prev_delta = delta
+            seed = self._prev_pose @ (invert(self._prev_odom) @ odom)
         src = cap_points(subsample(points, cfg.scan_voxel), cfg.max_source_points, seed=scan.index)
         res = icp(src, self.index, seed, FINE_SCHEDULE, cfg.fitness_distance)
         corr = invert(seed) @ res.transform
