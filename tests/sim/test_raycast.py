@@ -154,3 +154,50 @@ def test_cast_hits_lie_on_surfaces() -> None:
     assert ok.sum() > 1000
     p = o + d[ok] * t[ok, None]
     assert np.abs(rc.surface_distance(p, cutoff=1.0)).max() < 1e-7
+
+
+def test_agrees_with_open3d_embree_on_boxes_and_ground() -> None:
+    """An independent caster (Open3D's Embree scene on the same boxes and ground triangles)."""
+    o3d = pytest.importorskip("open3d")
+    rng = np.random.default_rng(11)
+    h = 0.3 * np.sin(np.add.outer(np.arange(41) / 5.0, np.arange(41) / 7.0))
+    w = _world(h)
+    for _ in range(60):
+        x, y = rng.uniform(-15, 15, 2)
+        size = tuple(rng.uniform([0.05, 0.05, 0.2], [2.0, 2.0, 3.0]))
+        _add(
+            w,
+            [box_part((0, 0, size[2] / 2), size, 0.5, yaw=rng.uniform(0, 3), pitch=rng.uniform(-0.3, 0.3))],
+            x=x,
+            y=y,
+        )
+    rc = w.caster()
+    cube = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])  # fmt: skip
+    verts, tris = [], []
+    for p in rc.params:
+        verts.append((cube * p[3:6]) @ p[6:15].reshape(3, 3).T + p[:3])
+        tris.append(faces + 8 * len(tris))
+    gx, gy = np.meshgrid(-20.0 + np.arange(41), -20.0 + np.arange(41), indexing="ij")
+    base = 8 * len(tris)
+    verts.append(np.c_[gx.ravel(), gy.ravel(), h.ravel()])
+    idx = np.arange(41 * 41).reshape(41, 41)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    tris.append(np.vstack([np.c_[a, b, c], np.c_[a, c, d]]) + base)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.vstack(verts).astype(np.float32)),
+        o3d.core.Tensor(np.vstack(tris).astype(np.uint32)),
+    )
+    d = _unit(np.c_[rng.normal(size=(5000, 2)), rng.normal(size=5000) * 0.4 - 0.1])
+    o = np.array([0.3, -0.2, 1.5])
+    ours, _, _ = rc.cast(o, d, 100.0)
+    rays = np.c_[np.broadcast_to(o, d.shape), d].astype(np.float32)
+    theirs = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+    theirs[theirs > 100.0] = np.inf
+    assert np.isfinite(ours).sum() > 3000
+    # both hit or both miss, except rays grazing an edge within float32 precision
+    assert np.mean(np.isfinite(ours) == np.isfinite(theirs)) > 0.999
+    both = np.isfinite(ours) & np.isfinite(theirs)
+    assert np.mean(np.abs(ours[both] - theirs[both]) < 1e-3) > 0.999
