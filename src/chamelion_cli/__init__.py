@@ -27,6 +27,9 @@ _API = {
     "RunSummary": "chamelion_cli.detect.pipeline",
     "score_run": "chamelion_cli.score.compare",
     "score_runs": "chamelion_cli.score.compare",
+    "align_session": "chamelion_cli.align.pipeline",
+    "AlignmentResult": "chamelion_cli.align.pipeline",
+    "AlignConfig": "chamelion_cli.align.pipeline",
 }
 
 __all__ = ["__version__", *_API]
