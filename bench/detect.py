@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import platform
-import resource
 import shutil
 import sys
 import threading
@@ -156,12 +155,16 @@ def speed(args: argparse.Namespace) -> None:
         )
 
 
-def _rss_mb() -> float:
+def _rss_mb() -> dict[str, float]:
+    """VmRSS and its anonymous / file-backed parts (MB). File-backed pages are the session reader's
+    memory-mapped MCAP chunks: they grow with the bytes read and the kernel reclaims them freely."""
+    out = {}
     with open("/proc/self/status") as fh:
         for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
+            key = line.split(":")[0]
+            if key in ("VmRSS", "RssAnon", "RssFile"):
+                out[key] = int(line.split()[1]) / 1024.0
+    return out
 
 
 def memory(args: argparse.Namespace) -> None:
@@ -183,7 +186,7 @@ def memory(args: argparse.Namespace) -> None:
                 bw.write_pointcloud2("/lidar/points", stamp, s.frame_id, f)
                 bw.write_odometry("/odom", stamp, "map", s.frame_id, s.pose)
     for method in METHODS:
-        samples: list[tuple[float, float]] = []
+        samples: list[tuple[float, dict[str, float]]] = []
         stop = threading.Event()
 
         def sample(samples=samples, stop=stop) -> None:
@@ -198,15 +201,15 @@ def memory(args: argparse.Namespace) -> None:
         summ = detect(long_bag, sc / "prior_map.pcd", root / f"long_run_{method}", method=method, force=True)
         stop.set()
         th.join()
-        rss = np.array([s[1] for s in samples])
         t = np.array([s[0] for s in samples])
-        early = rss[t <= max(t[-1] * 0.05, 2.0)].max()
-        print(
-            f"{method}: {summ.num_scans} scans in {summ.seconds:.0f} s; RSS before {base:.0f} MB, after the first 5 % "
-            f"{early:.0f} MB, peak {rss.max():.0f} MB, growth over the run {rss.max() - early:.0f} MB; "
-            f"ru_maxrss {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB",
-            flush=True,
-        )
+        early_t = max(t[-1] * 0.05, 2.0)
+        parts = []
+        for key in ("VmRSS", "RssAnon", "RssFile"):
+            v = np.array([s[1][key] for s in samples])
+            early = v[t <= early_t].max()
+            parts.append(f"{key} before {base[key]:.0f}, after the first 5 % {early:.0f}, peak {v.max():.0f}, "
+                         f"growth {v.max() - early:.0f} MB")  # fmt: skip
+        print(f"{method}: {summ.num_scans} scans in {summ.seconds:.0f} s; " + "; ".join(parts), flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
