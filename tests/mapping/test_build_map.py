@@ -193,3 +193,28 @@ def test_bad_inputs_raise_typed_errors(scans, tmp_path):
     with pytest.raises(InputError, match="unreadable"):
         load_object_db(tmp_path / "broken")
     assert not list(tmp_path.glob(".*partial*"))  # no half-written database left behind
+
+
+def test_a_registered_method_is_found_by_name(scans, tmp_path):
+    from chamelion_cli.mapping.removal import REMOVAL_METHODS, HighDynamicRemoval, register_removal
+
+    @register_removal
+    class DropHigh(HighDynamicRemoval):
+        """Keeps only points below 1 m: a stand-in for a third-party method."""
+
+        name = "test-drop-high"
+
+        def add(self, frame):
+            low = frame.points_map[:, 2] < 1.0
+            self.acc.add(frame.points_map[low], scan=frame.index)
+            self.stats.points_removed += int((~low).sum())
+
+    try:
+        s = build_map(scans[:5], tmp_path / "m.pcd", hd_removal="test-drop-high")
+        pts = read_pcd(tmp_path / "m.pcd").points
+        assert pts[:, 2].max() < 1.0 and s.points_removed > 0
+        assert s.points_mapped - s.points_removed == sum(
+            int((sc.points_in_map()[:, 2] < 1.0).sum()) for sc in scans[:5]
+        )
+    finally:
+        REMOVAL_METHODS.pop("test-drop-high", None)

@@ -95,3 +95,21 @@ def test_bad_inputs_exit_2_with_one_line(small_scenario, tmp_path, capsys):
     assert "label" in _one_error_line(capsys)
     assert run(["score-map", str(tmp_path / "missing.pcd"), "--raw", str(tmp_path / "nolabel.pcd")]) == 2
     assert "not found" in _one_error_line(capsys)
+
+
+def test_every_and_max_scans_pick_scans(small_scenario, tmp_path):
+    args = [
+        "build-map",
+        str(small_scenario / "session_a"),
+        "-o",
+        str(tmp_path / "m.pcd"),
+        "--hd-removal",
+        "none",
+    ]
+    assert (
+        run([*args, "--every", "3", "--max-scans", "4", "--summary-json", str(tmp_path / "s.json"), "-q"])
+        == 0
+    )
+    assert json.loads((tmp_path / "s.json").read_text())["scans"] == 4
+    assert run([*args, "-q"]) == 2  # exists, no --force
+    assert run([*args, "-q", "--force", "--every", "0"]) == 2
