@@ -80,3 +80,25 @@ def test_fast_gicp_real_pair_matches_relative_txt(real_data):
     assert dt < 0.05 and dr < 0.5, (dt, dr)
     # And the identity start really was off: the test is not passing by doing nothing.
     assert _errors(np.eye(4), truth)[0] > 0.4
+
+
+@pytest.mark.slow
+def test_global_alignment_of_a_real_kitti_revisit(real_data):
+    # Two HDL-64E scans of one place 78 s apart, driven the other way round: no pose is given,
+    # so the global path (FPFH + RANSAC, then ICP) must find it. Without ground truth, the two
+    # directions, found independently, must be each other's inverse.
+    from chamelion_cli.align import AlignConfig, align_session
+    from chamelion_cli.types import Scan
+
+    folder = real_data / "kitti08_revisit_pair"
+    a = np.fromfile(folder / "000720.bin", np.float32).reshape(-1, 4)[:, :3]
+    b = np.fromfile(folder / "001500.bin", np.float32).reshape(-1, 4)[:, :3]
+    cfg = AlignConfig(submap_scans=1)
+    ab = align_session([Scan(0, 0, "velodyne", b)], MapIndex(a, cfg.map_voxel), config=cfg)
+    ba = align_session([Scan(0, 0, "velodyne", a)], MapIndex(b, cfg.map_voxel), config=cfg)
+    assert ab.initial.method == ba.initial.method == "global"
+    assert ab.initial.fitness > 0.6 and ba.initial.fitness > 0.6
+    t_ab = ab.poses[0]
+    assert abs(np.degrees(np.arctan2(t_ab[1, 0], t_ab[0, 0]))) > 90  # far from the identity
+    loop = t_ab @ ba.poses[0]
+    assert np.linalg.norm(loop[:3, 3]) < 0.05 and rotation_angle_deg(loop) < 0.3
