@@ -25,6 +25,10 @@ def test_align_writes_tum_and_report_matching_truth(small_scenario, tmp_path, ca
     from chamelion_cli.io.poses import load_pose_file
 
     out = tmp_path / "aligned.tum"
+    truth = load_pose_file(small_scenario / "poses_b.tum")
+    first = truth.poses[0]
+    x, y, z = first[:3, 3] + [0.5, -0.4, 0.2]  # a rough hand-made guess of the first pose
+    yaw = np.degrees(np.arctan2(first[1, 0], first[0, 0])) - 4.0
     code = run(
         [
             "align",
@@ -35,14 +39,14 @@ def test_align_writes_tum_and_report_matching_truth(small_scenario, tmp_path, ca
             str(out),
             "--max-scans",
             "10",
-            "--ignore-poses",
+            "--initial-pose",
+            f"{x},{y},{z},{yaw}",
         ]
     )
     err = capsys.readouterr().err
     assert code == 0, err
-    assert "kiss-icp" in err and "global" in err  # the summary names the odometry and the method
+    assert "initial-pose" in err and "session" in err  # the summary names the method and the odometry
     aligned = load_pose_file(out)
-    truth = load_pose_file(small_scenario / "poses_b.tum")
     assert len(aligned) == 10
     errors = [invert(truth.at(int(s))) @ p for s, p in zip(aligned.stamps_ns, aligned.poses, strict=True)]
     et = np.array([np.linalg.norm(e[:3, 3]) for e in errors])
