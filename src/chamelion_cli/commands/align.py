@@ -10,16 +10,12 @@ from chamelion_cli.commands._common import PANEL_DETECT
 
 HELP = """Localize a session in the prior map and write its poses (TUM).
 
-Odometry comes from the session's own poses (their increments; their frame may differ from the
-map's) or, when it has none or with [bold]--ignore-poses[/bold], from KISS-ICP. The first scans are placed in
-the map from [bold]--initial-pose[/bold], else from the session's first pose, else by global registration
-(FPFH + RANSAC); then every scan is refined against the map by robust point-to-plane ICP, falling
-back to odometry when the fit is poor. A per-scan report (fitness, RMSE, correction, fallback)
-is written beside the poses.
+Odometry comes from the session's own poses (their increments: their frame may differ from the map's) or, when it has none or with [bold]--ignore-poses[/bold], from KISS-ICP. The first scans are placed in the map from [bold]--initial-pose[/bold], else from the session's first pose, else by global registration (FPFH + RANSAC); then every scan is refined against the map by robust point-to-plane ICP, falling back to odometry (and counting it) when the fit is poor or the correction jumps. A per-scan CSV report (fitness, RMSE, correction, fallback) is written beside the poses.
 
 [bold]Examples[/bold]
 
   chamelion align demo/session_b --map demo/prior_map.pcd -o demo/poses_b_aligned.tum
+
   chamelion align my.bag --map prior.pcd -o aligned.tum --initial-pose 12.5,-3,0.2,90
 """
 
