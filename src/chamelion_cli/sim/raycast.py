@@ -16,7 +16,9 @@ Primitive layout (one float64 row of ``PARAM_WIDTH`` per primitive):
   ``cx cy z0 z1 r0 r1`` (radius ``r0`` at ``z0``, ``r1`` at ``z1``).
 
 The ground is a height field on the grid's own cells (two triangles per cell).
-This module imports numba at import time; :mod:`chamelion_cli.sim.world` imports it lazily.
+This module imports numba at import time; :mod:`chamelion_cli.sim.world` imports it lazily. Only
+the box test and the dispatch are force-inlined (numba IR inlining): measured 25 % less CPU per
+scan for ~10 s more compile time; inlining every helper cost ~50 s more compile for ~15 % more.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ MISS = -1
 _EPS = 1e-9
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _hit_box(ox, oy, oz, dx, dy, dz, p, tmax):
     """Nearest hit in (eps, tmax) of a ray with an oriented box: (t, |cos incidence|); t=inf on miss."""
     rx = ox - p[0]
@@ -150,7 +152,7 @@ def _hit_rev(ox, oy, oz, dx, dy, dz, p, tmax):
     return math.inf, 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _hit_prim(kind, ox, oy, oz, dx, dy, dz, p, tmax):
     if kind == BOX:
         return _hit_box(ox, oy, oz, dx, dy, dz, p, tmax)
