@@ -61,7 +61,7 @@ from chamelion_cli.model.sparse import (
     quantize_points,
     submanifold_kernel_map,
 )
-from chamelion_cli.model.sparse.kernel_map import _mirror_index, search_pairs
+from chamelion_cli.model.sparse.kernel_map import _mirror_index, assemble, mirrored, search_pieces
 
 __all__ = [
     "ChangeNet",
@@ -357,7 +357,7 @@ class MapCache:
             self.down_maps.append(km)
         vol = int(np.prod(cfg.block_kernel))
         self._cross_select = kernel_offsets(cfg.block_kernel)[:, 4] == (MAP_T - SCAN_T)
-        self._mirror = _mirror_index(kernel_offsets(cfg.block_kernel)).to(self.device)
+        self._mirror = _mirror_index(kernel_offsets(cfg.block_kernel)).tolist()
         self._volume = vol
         for c in self.levels:
             km = submanifold_kernel_map(c, cfg.block_kernel)
@@ -394,9 +394,11 @@ class MapCache:
             mm = submanifold_kernel_map(m, cfg.block_kernel)
             ss = submanifold_kernel_map(s, cfg.block_kernel)
             offsets = kernel_offsets(cfg.block_kernel, m.stride, device=self.device)
-            i, o, k = search_pairs(s.keys, m, offsets, select=self._cross_select)
-            sm = KernelMap.from_triplets(i, o, k, self._volume, nm, ns)  # map in -> scan out
-            ms = KernelMap.from_triplets(o, i, self._mirror[k], self._volume, ns, nm)  # scan in -> map out
+            pieces = search_pieces(s.keys, m, offsets, select=self._cross_select)
+            sm = assemble(pieces, self._volume, nm, ns, self.device)  # map in -> scan out
+            ms = assemble(
+                mirrored(pieces, self._mirror), self._volume, ns, nm, self.device
+            )  # scan in -> map out
             u.cache[("sub", tuple(cfg.block_kernel))] = KernelMap.compose(
                 [(mm, 0, 0), (ms, nm, 0), (ss, nm, nm), (sm, 0, nm)], nm + ns, nm + ns
             )

@@ -231,6 +231,7 @@ class TrainConfig:
     alpha: float = 0.5  # weight of the confidence loss (the paper's 0.01 assumes 50 GPU epochs)
     class_weights: tuple[float, float, float] = (1.0, 4.0, 2.0)  # changed points are rare
     val_fraction: float = 0.1
+    val_max: int = 16  # validate on at most this many of the held-out samples (0: all)
     seed: int = 0
     device: str = "auto"
     threads: int = 0  # torch CPU threads (0: leave torch's default)
@@ -358,12 +359,17 @@ def validate(net: Any, data: TrainData, cfg: TrainConfig, device: Any) -> dict[s
     """
     import torch
 
+    from chamelion_cli.model.sparse import release_workspace
+
     ecfg = _replace(cfg.example, augment=False)
     counts = Counts()
     was_training = net.training
     net.eval()
-    with torch.inference_mode():
-        for k, pair in enumerate(data.val):
+    pairs = data.val[: cfg.val_max] if cfg.val_max > 0 else data.val
+    # no_grad, not inference_mode: the engine's reusable work buffers must stay ordinary tensors,
+    # or the training steps after validation write into inference tensors (measured ~10x slower).
+    with torch.no_grad():
+        for k, pair in enumerate(pairs):
             ex = data.example(pair, ecfg, np.random.default_rng(k))
             if len(ex.scan_xyz) == 0 or len(ex.map_xyz) == 0:
                 continue
@@ -376,6 +382,7 @@ def validate(net: Any, data: TrainData, cfg: TrainConfig, device: Any) -> dict[s
             m_c = conf[inp.map_index].cpu().numpy()
             counts.add_scan((s_p[:, 1] > 0.5) & (s_c < cfg.tau_scan), ex.scan_labels)
             counts.add_map((m_p[:, 2] > 0.5) & (m_c > cfg.tau_map), ex.map_labels)
+    release_workspace()
     net.train(was_training)
     return counts.metrics()
 

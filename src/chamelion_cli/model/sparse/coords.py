@@ -107,6 +107,7 @@ class Coords:
         self.stride = int(stride)
         self.keys = pack(self.coords) if keys is None else keys
         self._sorted: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.sorted_is_identity = False
         self.cache: dict[Any, Any] = {}
 
     def __len__(self) -> int:
@@ -120,13 +121,19 @@ class Coords:
     def sorted_keys(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Sorted keys and the permutation ``order`` with ``keys[order] == sorted``."""
         if self._sorted is None:
-            if len(self) > 1 and bool((self.keys[1:] > self.keys[:-1]).all()):
+            if len(self) <= 1 or bool((self.keys[1:] > self.keys[:-1]).all()):
                 order = torch.arange(len(self), device=self.device)
                 self._sorted = (self.keys, order)
+                self.sorted_is_identity = True
             else:
                 sk, order = torch.sort(self.keys)
                 self._sorted = (sk, order)
         return self._sorted
+
+    def mark_sorted(self) -> None:
+        """Declare the keys sorted ascending (the caller guarantees it; skips a check)."""
+        self._sorted = (self.keys, torch.arange(len(self), device=self.device))
+        self.sorted_is_identity = True
 
     def lookup(self, query_keys: torch.Tensor) -> torch.Tensor:
         """Row index of each query key in this set, -1 where absent."""
@@ -151,6 +158,6 @@ class Coords:
             keys = pack(c)
             ukeys, inverse = torch.unique(keys, sorted=True, return_inverse=True)
             coarse = Coords(unpack(ukeys), s, keys=ukeys)
-            coarse._sorted = (ukeys, torch.arange(len(ukeys), device=ukeys.device))
+            coarse.mark_sorted()
             self.cache[ck] = (coarse, inverse)
         return self.cache[ck]

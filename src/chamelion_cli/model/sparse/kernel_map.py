@@ -24,9 +24,11 @@ from chamelion_cli.model.sparse.coords import _MULT, Coords, key_delta
 
 __all__ = [
     "KernelMap",
+    "assemble",
     "down_kernel_map",
     "kernel_offsets",
-    "search_pairs",
+    "mirrored",
+    "search_pieces",
     "submanifold_kernel_map",
     "up_kernel_map",
 ]
@@ -157,19 +159,24 @@ class KernelMap:
         return KernelMap(in_idx.contiguous(), out_idx.contiguous(), bounds, n_in, n_out)
 
 
-def search_pairs(
-    out_keys: torch.Tensor, ref: Coords, offsets: torch.Tensor, select: torch.Tensor | None = None
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """All (in, out, k) with ``ref.keys[in] == out_keys[out] + key(offsets[k])``.
+Pieces = dict[int, tuple[torch.Tensor, torch.Tensor]]
+"""Pairs of a kernel map by offset: ``k -> (in_idx, out_idx)``."""
 
-    ``select`` (K,) bool limits the search to some offsets (their indices are kept). Returns
-    unordered triplets.
+
+def search_pieces(
+    out_keys: torch.Tensor, ref: Coords, offsets: torch.Tensor, select: torch.Tensor | None = None
+) -> Pieces:
+    """For each offset ``k``: all (in, out) with ``ref.keys[in] == out_keys[out] + key(offsets[k])``.
+
+    ``select`` (K,) bool limits the search to some offsets. Pairs come out grouped by offset
+    (no global sort: a per-column mask over a handful of offsets is cheaper).
     """
+    pieces: Pieces = {}
     dev = out_keys.device
-    empty = torch.zeros(0, dtype=torch.int64, device=dev)
     if out_keys.numel() == 0 or len(ref) == 0 or offsets.shape[0] == 0:
-        return empty, empty, empty
+        return pieces
     sk, order = ref.sorted_keys()
+    identity = ref.sorted_is_identity
     n_ref = sk.shape[0]
     zt_mult = torch.tensor(_MULT[3:], dtype=torch.int64)
     off_cpu = offsets.cpu()
@@ -182,23 +189,18 @@ def search_pairs(
         columns.setdefault(tuple(off_cpu[k, :3].tolist()), []).append(k)
     n_q = out_keys.shape[0]
     q_idx = torch.arange(n_q, device=dev)
-    outs, ins, kks = [], [], []
     for col, members in columns.items():
         base = int(key_delta(torch.tensor([[*col, 0, 0]]))[0])
         mz = zt[members]
         lo, hi = int(mz.min()), int(mz.max())
-        table = torch.full((hi - lo + 1,), -1, dtype=torch.int64)
-        table[mz - lo] = torch.tensor(members)
-        table = table.to(dev)
         q_lo = out_keys + (base + lo)
         p_lo = torch.searchsorted(sk, q_lo)
         if hi == lo:
             # One offset in this column: a plain exact lookup.
-            pc = p_lo.clamp(max=n_ref - 1)
-            hit = sk[pc] == q_lo
-            outs.append(q_idx[hit])
-            ins.append(order[pc[hit]])
-            kks.append(table[0].expand(int(hit.sum())))
+            pc = p_lo.clamp_(max=n_ref - 1)
+            hit = torch.nonzero(sk[pc] == q_lo)[:, 0]
+            pos = pc[hit]
+            pieces[members[0]] = (pos if identity else order[pos], hit)
             continue
         p_hi = torch.searchsorted(sk, out_keys + (base + hi), right=True)
         cnt = p_hi - p_lo
@@ -208,14 +210,44 @@ def search_pairs(
         qi = torch.repeat_interleave(q_idx, cnt)
         start = torch.cumsum(cnt, 0) - cnt
         pos = p_lo[qi] + (torch.arange(total, device=dev) - start[qi])
-        kk = table[sk[pos] - out_keys[qi] - (base + lo)]
-        hit = kk >= 0
-        outs.append(qi[hit])
-        ins.append(order[pos[hit]])
-        kks.append(kk[hit])
-    if not outs:
-        return empty, empty, empty
-    return torch.cat(ins), torch.cat(outs), torch.cat(kks)
+        d = sk[pos] - out_keys[qi] - (base + lo)
+        table = torch.full((hi - lo + 1,), -1, dtype=torch.int64)
+        table[mz - lo] = torch.tensor(members)
+        kk = table.to(dev)[d]
+        hit = torch.nonzero(kk >= 0)[:, 0]
+        qi, pos, kk = qi[hit], pos[hit], kk[hit]
+        if not identity:
+            pos = order[pos]
+        for m in members:
+            sel = torch.nonzero(kk == m)[:, 0]
+            if sel.numel():
+                pieces[m] = (pos[sel], qi[sel])
+    return pieces
+
+
+def assemble(
+    pieces: Pieces, volume: int, n_in: int, n_out: int, device: torch.device | str = "cpu"
+) -> KernelMap:
+    """A kernel map from per-offset pieces (offsets without pairs may be missing)."""
+    ins, outs, bounds = [], [], [0]
+    for k in range(volume):
+        p = pieces.get(k)
+        if p is not None:
+            ins.append(p[0])
+            outs.append(p[1])
+            bounds.append(bounds[-1] + int(p[0].shape[0]))
+        else:
+            bounds.append(bounds[-1])
+    if ins:
+        i, o = torch.cat(ins), torch.cat(outs)
+    else:
+        i = o = torch.zeros(0, dtype=torch.int64, device=device)
+    return KernelMap(i, o, bounds, n_in, n_out)
+
+
+def mirrored(pieces: Pieces, mirror: list[int]) -> Pieces:
+    """The pieces of the reversed relation: offset ``mirror[k]`` gets ``(out, in)`` of offset ``k``."""
+    return {mirror[k]: (o, i) for k, (i, o) in pieces.items()}
 
 
 def _mirror_index(offsets: torch.Tensor) -> torch.Tensor:
@@ -234,22 +266,18 @@ def submanifold_kernel_map(coords: Coords, kernel: KernelSize) -> KernelMap:
         return km
     offsets = kernel_offsets(kernel, coords.stride)
     volume = offsets.shape[0]
-    symmetric = all(k % 2 == 1 for k in kernel)
-    if symmetric:
+    dev = coords.device
+    if all(k % 2 == 1 for k in kernel):
         dx, dy = offsets[:, 1], offsets[:, 2]
         positive = (dx > 0) | ((dx == 0) & (dy > 0))
         center_col = (dx == 0) & (dy == 0)
-        i, o, k = search_pairs(coords.keys, coords, offsets.to(coords.device), select=positive | center_col)
-        mirror = _mirror_index(offsets).to(coords.device)
-        from_pos = positive.to(coords.device)[k]
-        i, o, k = (
-            torch.cat([i, o[from_pos]]),
-            torch.cat([o, i[from_pos]]),
-            torch.cat([k, mirror[k[from_pos]]]),
-        )
+        pieces = search_pieces(coords.keys, coords, offsets.to(dev), select=positive | center_col)
+        mirror = _mirror_index(offsets).tolist()
+        pos_k = torch.nonzero(positive)[:, 0].tolist()
+        pieces.update(mirrored({k: pieces[k] for k in pos_k if k in pieces}, mirror))
     else:
-        i, o, k = search_pairs(coords.keys, coords, offsets.to(coords.device))
-    km = KernelMap.from_triplets(i, o, k, volume, len(coords), len(coords))
+        pieces = search_pieces(coords.keys, coords, offsets.to(dev))
+    km = assemble(pieces, volume, len(coords), len(coords), dev)
     coords.cache[ck] = km
     return km
 
@@ -272,12 +300,16 @@ def down_kernel_map(coords: Coords, kernel: KernelSize, factor: int = 2) -> tupl
     if tuple(kernel[:3]) == (factor,) * 3 and kernel[3] == 1:
         rel = torch.div(coords.coords[:, 1:4] - coarse.coords[inverse, 1:4], s, rounding_mode="floor")
         k = (rel[:, 0] * factor + rel[:, 1]) * factor + rel[:, 2]
-        i = torch.arange(len(coords), device=coords.device)
-        km = KernelMap.from_triplets(i, inverse, k, volume, len(coords), len(coarse))
+        pieces: Pieces = {}
+        for kk in range(volume):
+            sel = torch.nonzero(k == kk)[:, 0]
+            if sel.numel():
+                pieces[kk] = (sel, inverse[sel])
+        km = assemble(pieces, volume, len(coords), len(coarse), coords.device)
     else:
         offsets = kernel_offsets(kernel, s).to(coords.device)
-        i, o, k = search_pairs(coarse.keys, coords, offsets)
-        km = KernelMap.from_triplets(i, o, k, volume, len(coords), len(coarse))
+        pieces = search_pieces(coarse.keys, coords, offsets)
+        km = assemble(pieces, volume, len(coords), len(coarse), coords.device)
     coords.cache[ck] = (coarse, km)
     return coarse, km
 

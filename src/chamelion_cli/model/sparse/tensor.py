@@ -64,7 +64,7 @@ def quantize(coords: torch.Tensor) -> tuple[Coords, torch.Tensor]:
     keys = pack(coords)
     ukeys, inverse = torch.unique(keys, sorted=True, return_inverse=True)
     c = Coords(unpack(ukeys), 1, keys=ukeys)
-    c._sorted = (ukeys, torch.arange(len(ukeys), device=ukeys.device))
+    c.mark_sorted()
     return c, inverse
 
 
