@@ -74,6 +74,11 @@ class TrackingRemoval(HighDynamicRemoval):
         attach_below: float = 0.3,
         fragment_margin: float = 0.3,
         max_object_height: float = 2.3,
+        split_cell: tuple[float, float, float] | None = (0.12, 0.12, 0.5),
+        far_range: float | None = 20.0,
+        far_cell: tuple[float, float, float] = (0.4, 0.4, 1.1),
+        split_max_side: float = 1.2,
+        split_min_height: float = 0.8,
         free_space_check: bool = True,
         evidence_lag: float = 0.5,
         evidence_points: int = 48,
@@ -104,6 +109,11 @@ class TrackingRemoval(HighDynamicRemoval):
         self.attach_below = float(attach_below)
         self.fragment_margin = float(fragment_margin)
         self.max_object_height = float(max_object_height)
+        self.split_cell = split_cell
+        self.far_range = far_range
+        self.far_cell = far_cell
+        self.split_max_side = float(split_max_side)
+        self.split_min_height = float(split_min_height)
         self.free_space_check = bool(free_space_check)
         self.evidence_lag = float(evidence_lag)
         self.evidence_points = int(evidence_points)
@@ -141,7 +151,7 @@ class TrackingRemoval(HighDynamicRemoval):
         # points go straight into the map and cannot bridge people to the walls they pass.
         high = ~ground & np.isfinite(h) & (h > self.max_object_height)
         ng = np.flatnonzero(~ground & ~high)
-        labels = cluster_points(pts[ng], self.cluster_cell, self.min_cluster_points)
+        labels = self._cluster(pts[ng], np.linalg.norm(frame.points_sensor[ng], axis=1))
         clusters = describe_clusters(pts[ng], labels)
         # ... and the low points inside a cluster's box (feet, wheels) go with the cluster, so
         # they leave the map with it. Points right on the ground always stay.
@@ -152,6 +162,7 @@ class TrackingRemoval(HighDynamicRemoval):
         owner[ng[labels >= 0]] = -2  # clustered: decided below
         dets: list[Cluster] = []
         det_idx: list[np.ndarray] = []
+        clusters = self._split_large(pts, ng, clusters)
         for c in clusters:
             idx = ng[c.indices]
             if float(c.size[:2].max()) > self.max_track_side:
@@ -188,6 +199,46 @@ class TrackingRemoval(HighDynamicRemoval):
         self._end(ended)
         self._bound_memory()
         self._flush()
+
+    def _cluster(self, pts: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+        """Cluster ids; beyond ``far_range`` with the coarser ``far_cell`` (rings spread apart)."""
+        if self.far_range is None or not (ranges >= self.far_range).any():
+            return cluster_points(pts, self.cluster_cell, self.min_cluster_points)
+        far = ranges >= self.far_range
+        labels = np.full(len(pts), -1, np.int64)
+        near_l = cluster_points(pts[~far], self.cluster_cell, self.min_cluster_points)
+        far_l = cluster_points(pts[far], self.far_cell, self.min_cluster_points)
+        labels[~far] = near_l
+        offset = int(near_l.max()) + 1 if len(near_l) else 0
+        labels[far] = np.where(far_l >= 0, far_l + offset, -1)
+        return labels
+
+    def _split_large(self, pts: np.ndarray, ng: np.ndarray, clusters: list[Cluster]) -> list[Cluster]:
+        """Look inside clusters too large to track for person-sized things standing off them.
+
+        Someone walking half a metre from a fence joins the fence's cluster at the clustering
+        cell size. Each large cluster is clustered again at ``split_cell``; pieces that are
+        compact and upright (no side over ``split_max_side``, at least ``split_min_height`` tall)
+        become clusters of their own, the rest stays one large cluster (static).
+        """
+        if self.split_cell is None:
+            return clusters
+        out: list[Cluster] = []
+        for c in clusters:
+            if float(c.size[:2].max()) <= self.max_track_side:
+                out.append(c)
+                continue
+            sub = cluster_points(pts[ng[c.indices]], self.split_cell, self.min_cluster_points)
+            rest = np.ones(len(c.indices), bool)
+            for piece in describe_clusters(pts[ng[c.indices]], sub):
+                size = piece.size
+                if float(size[:2].max()) <= self.split_max_side and float(size[2]) >= self.split_min_height:
+                    out.append(Cluster(c.indices[piece.indices], piece.lo, piece.hi))
+                    rest[piece.indices] = False
+            if rest.any():
+                keep = c.indices[rest]
+                out.append(Cluster(keep, pts[ng[keep]].min(axis=0), pts[ng[keep]].max(axis=0)))
+        return out
 
     def _absorb_fragments(self, dets: list[Cluster], track_ids: np.ndarray) -> np.ndarray:
         """Give clusters that just started a track next to a moving object to that object.
