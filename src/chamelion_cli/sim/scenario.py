@@ -519,7 +519,8 @@ def simulate_scenario(
 
 
 def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | None) -> dict:
-    from chamelion_cli.geometry.neighbors import NearestNeighbors
+    from scipy.spatial import cKDTree
+
     from chamelion_cli.io.pcd import write_pcd
 
     world = sc.world
@@ -585,23 +586,24 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
     # -- session B, labelled against the prior map ---------------------------------------------
     if "b" in sc.sessions:
         plan_b = sc.sessions["b"]
-        nn = NearestNeighbors(prior_pts.astype(np.float64))
+        # scipy's tree: exact in float64 (the labels sit on a distance threshold) and
+        # single-threaded, which is faster here than an OpenMP tree for a few thousand queries
+        tree = cKDTree(prior_pts.astype(np.float64)) if len(prior_pts) else None
         tally = np.zeros(256, np.int64)
 
         def labelled() -> Iterator[Frame]:
             nonlocal unseen, n_b, n_static_b
             for fr in simulate_session(sc, "b"):
-                if len(fr.points):
+                if len(fr.points) and tree is not None:
                     pm = fr.points_in_map()
                     cand = np.flatnonzero(fr.label == Label.POSITIVE)
                     # searches stop at 3 voxels (all we need to know), which keeps them fast
-                    dist, _ = nn.query(pm[cand], k=1, max_distance=3 * voxel)
-                    # the tree works in float32: a 0.1 mm margin keeps a float64 check in agreement
-                    fr.label[cand[np.asarray(dist).reshape(-1) <= voxel + 1e-4]] = Label.STATIC
+                    dist, _ = tree.query(pm[cand], k=1, distance_upper_bound=3 * voxel)
+                    fr.label[cand[dist <= voxel]] = Label.STATIC
                     # static points that A never saw, estimated on every 8th static point
                     stat = np.flatnonzero(fr.label == Label.STATIC)[::8]
-                    ds, _ = nn.query(pm[stat], k=1, max_distance=3 * voxel)
-                    unseen += int((np.asarray(ds).reshape(-1) > 3 * voxel).sum())
+                    ds, _ = tree.query(pm[stat], k=1, distance_upper_bound=3 * voxel)
+                    unseen += int((ds > 3 * voxel).sum())
                     n_static_b += len(stat)
                 np.add.at(per_obj_b, fr.instance, 1)
                 tally[:] += np.bincount(fr.label, minlength=256)
