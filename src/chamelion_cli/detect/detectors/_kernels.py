@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 __all__ = ["HIT", "NONE", "OCCLUDED", "SEEN", "map_ray_pass"]
 
@@ -21,12 +21,14 @@ NONE, SEEN, HIT, OCCLUDED = 0, 1, 2, 3
 _DEG = 180.0 / math.pi
 
 
-# no fastmath: its no-inf/no-NaN assumption would turn the "empty pixel" (inf) tests into always-true.
-@njit(cache=True, parallel=True)
+# No fastmath: its no-inf/no-NaN assumption would turn the "empty pixel" (inf) tests into always-true.
+# Serial on purpose: on the shared 2-core machines, a parallel loop measured slower end to end (its
+# threads wait on each other whenever one is descheduled), and it compiles several times slower.
+@njit(cache=True)
 def _map_ray_pass(pts, rot_t, origin, h_res, v_res, v_max, height, width, min_range, max_range,
                   own, wmin, tol_abs, tol_rel, require_own, scan_pts, index, lat_abs, lat_rel, flat, rng, state, margin):  # fmt: skip
     n = pts.shape[0]
-    for i in prange(n):
+    for i in range(n):
         # float32 math after the float64 subtraction: ranges of a 50 m crop need no more (and it is
         # ~2x faster); the subtraction itself stays float64 for maps in large (UTM) coordinates.
         dx = np.float32(np.float64(pts[i, 0]) - origin[0])
