@@ -136,18 +136,20 @@ def main() -> None:
     t_sess = (time.perf_counter() - t0) / n
     cpu_sess = (time.process_time() - c0) / n
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         summary = simulate_scenario(
             Path(tmp) / "s", scene=args.scene, sensor="os1-32", seed=0, frames=args.frames
         )
         t_all = time.perf_counter() - t0
+        cpu_all = time.process_time() - c0
     print(
         f"\nos1-32 session loop (cast + agents + noise + labels): {t_sess * 1e3:.1f} ms/scan, "
         f"{1 / t_sess:.1f} scans/s, CPU {cpu_sess * 1e3:.1f} ms/scan"
     )
     print(
         f"os1-32 end to end ({2 * args.frames} scans, both bags, maps, json): {t_all:.2f} s, "
-        f"{2 * args.frames / t_all:.1f} scans/s (session stages alone: {summary['scans_per_s']} scans/s)"
+        f"{2 * args.frames / t_all:.1f} scans/s, CPU {cpu_all:.2f} s "
+        f"(session stages alone: {summary['scans_per_s']} scans/s)"
     )
 
 
