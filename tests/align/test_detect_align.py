@@ -69,3 +69,30 @@ def test_detect_aligns_by_itself_when_poses_are_in_another_frame(small_scenario,
     assert "aligning" not in capsys.readouterr().err
     assert "align_fitness" not in _frames(out2)[0]
     assert "alignment" not in json.loads((out2 / "run.json").read_text())
+
+
+def test_plan_alignment_decides_from_the_overlap(toy_world, toy_map):
+    from chamelion_cli.align.hook import DetectAlignment, plan_alignment
+    from chamelion_cli.geometry.transforms import matrix_from_xyz_rpy
+
+    truth = toy_world.trajectory(5)
+    offset = matrix_from_xyz_rpy(1.0, -0.4, 0.5, 0.0, 0.0, np.radians(5.0))  # ~50 % overlap
+    far = matrix_from_xyz_rpy(500.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    class Session(list):  # re-iterable, with the attribute detect reads
+        pose_source = "test poses"
+
+    def plan(poses, **kwargs):
+        notes: list[str] = []
+        scans = Session(toy_world.scans(truth, published=poses))
+        return plan_alignment(scans, toy_map, notice=notes.append, **kwargs), notes
+
+    aligner, notes = plan(truth)
+    assert aligner is None and notes == []
+    aligner, notes = plan([offset @ t for t in truth])
+    assert aligner is None and len(notes) == 1 and "rerun with --align" in notes[0]
+    aligner, notes = plan([far @ t for t in truth])
+    assert isinstance(aligner, DetectAlignment) and "not in the map frame" in aligner.reason
+    assert notes == [f"aligning the session to the prior map: {aligner.reason}"]
+    assert plan([far @ t for t in truth], align=False)[0] is None
+    assert isinstance(plan(truth, align=True)[0], DetectAlignment)

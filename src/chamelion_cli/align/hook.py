@@ -142,11 +142,13 @@ def plan_alignment(
     notice: Callable[[str], None] | None = None,
     min_overlap: float = 0.3,
     config: AlignConfig | None = None,
+    hint_overlap: float = 0.8,
 ) -> DetectAlignment | None:
     """A :class:`DetectAlignment` when the session must be aligned to the map, else None.
 
     ``align``: True always aligns, False never, None (auto) aligns when the session has no poses
-    or its poses are clearly not in the map frame. ``session`` must be re-iterable (a :class:`~chamelion_cli.io.session.Session` is): the check
+    or fewer than ``min_overlap`` of the first scans' points land on the map (and only suggests
+    ``--align`` below ``hint_overlap``). ``session`` must be re-iterable (a :class:`~chamelion_cli.io.session.Session` is): the check
     reads its first scans, and detect then iterates it from the start.
     """
     from chamelion_cli.align.pipeline import parse_initial_pose
@@ -161,6 +163,13 @@ def plan_alignment(
     else:
         frac = quick_overlap(iter(session), prior.points)
         if frac is not None and frac >= min_overlap:
+            # Measured: true poses put ~97 % of the first scans' points on the map (simulated
+            # site and office); a ~0.5 m / 5 degree offset 40-70 %. Say so, but do not second-guess.
+            if frac < hint_overlap and notice is not None:
+                notice(
+                    f"only {frac:.0%} of the first scans' points land on the map at the session's poses; "
+                    "if the poses are not exactly in the map frame, rerun with --align"
+                )
             return None
         share = "no" if frac is None else f"only {frac:.0%} of the"
         reason = f"{share} first scans' points land on the map at the session's poses (not in the map frame?)"
