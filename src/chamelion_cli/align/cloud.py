@@ -84,13 +84,16 @@ class MapIndex:
         self.lower = self.points.min(axis=0)
         self.upper = self.points.max(axis=0)
         self.max_target_points = max_target_points
+        self.crop_margin = 10.0
         self._cloud = None
+        self._crop = None
 
     def target(self, center: np.ndarray, radius: float):  # -> open3d.geometry.PointCloud
         """The map (points + normals) as an open3d cloud; a square crop around ``center`` when large.
 
         open3d builds a k-d tree over the ICP target on every call, so a large map is cut down to
-        the part the scan can reach.
+        the part the scan can reach. The crop is cut with a margin and reused while the needed
+        square stays inside it (consecutive scans are close to one another).
         """
         import open3d as o3d
 
@@ -99,9 +102,16 @@ class MapIndex:
                 self._cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points))
                 self._cloud.normals = o3d.utility.Vector3dVector(self.normals)
             return self._cloud
-        near = np.all(np.abs(self.points[:, :2] - np.asarray(center)[:2]) <= radius, axis=1)
+        c = np.asarray(center, dtype=np.float64)[:2]
+        if self._crop is not None:
+            cc, cr, cloud = self._crop
+            if np.all(np.abs(c - cc) + radius <= cr):
+                return cloud
+        half = radius + self.crop_margin
+        near = np.all(np.abs(self.points[:, :2] - c) <= half, axis=1)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points[near]))
         cloud.normals = o3d.utility.Vector3dVector(self.normals[near])
+        self._crop = (c, half, cloud)
         return cloud
 
     def __len__(self) -> int:
