@@ -31,7 +31,12 @@ def register(app: typer.Typer) -> None:
         session: Path = typer.Option(
             ..., "--session", "-s", help="The session the runs were made on (with labels)."
         ),
-        map_path: Path = typer.Option(..., "--map", "-m", help="The ground-truth prior map (`label` field). If the run used another map (e.g. from build-map), labels are carried to its points by nearest neighbour."),
+        map_path: Path = typer.Option(
+            ...,
+            "--map",
+            "-m",
+            help="The ground-truth prior map (`label` field). If the run used another map (e.g. from build-map), labels are carried to its points by nearest neighbour.",
+        ),
         output: Path | None = typer.Option(
             None, "--output", "-o", help="Where to write reports (see above)."
         ),
