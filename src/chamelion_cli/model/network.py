@@ -133,7 +133,12 @@ class _ConvBN(nn.Module):
 
     def forward(self, x: SparseTensor, *args: SparseTensor) -> SparseTensor:
         y = self.bn(self.conv(x, *args))
-        return y.replace(torch.relu(y.feats)) if self.relu else y
+        if not self.relu:
+            return y
+        if torch.is_grad_enabled():
+            return y.replace(torch.relu(y.feats))
+        # Inference: the conv output is a fresh tensor, so ReLU in place saves a memory pass.
+        return y.replace(y.feats.relu_())
 
     def fold(self) -> None:
         if isinstance(self.bn, BatchNorm):
@@ -153,7 +158,9 @@ class BasicBlock(nn.Module):
     def forward(self, x: SparseTensor) -> SparseTensor:
         y = self.conv2(self.conv1(x))
         skip = x if self.proj is None else self.proj(x)
-        return y.replace(torch.relu(y.feats + skip.feats))
+        if torch.is_grad_enabled():
+            return y.replace(torch.relu(y.feats + skip.feats))
+        return y.replace(y.feats.add_(skip.feats).relu_())
 
 
 @dataclass

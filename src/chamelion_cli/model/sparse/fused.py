@@ -74,10 +74,7 @@ def _csr_arrays(km: KernelMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """CSR over output rows: row pointers, input row and offset of each pair (cached on the map)."""
     arrs = km._csr.get(("fused", torch.int64))
     if arrs is None:
-        order = torch.argsort(km.out_idx, stable=True)
-        crow = torch.zeros(km.n_out + 1, dtype=torch.int64)
-        if km.num_pairs:
-            crow[1:] = torch.cumsum(torch.bincount(km.out_idx, minlength=km.n_out), 0)
+        crow, order = km.row_order("out")
         counts = torch.tensor([km.bounds[k + 1] - km.bounds[k] for k in range(km.volume)])
         kid = torch.repeat_interleave(torch.arange(km.volume, dtype=torch.int32), counts)
         arrs = (crow.numpy(), km.in_idx[order].to(torch.int32).numpy(), kid[order].numpy())
@@ -106,9 +103,10 @@ def fused_conv(
     if not available():
         raise RuntimeError("numba is not installed")
     numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
-    out = torch.zeros((kmap.n_out, weight.shape[2]), dtype=torch.float32)
     if bias is not None:
-        out += bias.detach()
+        out = bias.detach().to(torch.float32).expand(kmap.n_out, -1).contiguous()
+    else:
+        out = torch.zeros((kmap.n_out, weight.shape[2]), dtype=torch.float32)
     _run(
         x.detach().contiguous().numpy(),
         weight.detach().contiguous().numpy(),

@@ -104,26 +104,50 @@ class KernelMap:
                 [(p.transposed(), o0, i0) for p, i0, o0 in self.parts], self.n_out, self.n_in
             )
         t = KernelMap(self.out_idx, self.in_idx, self.bounds, self.n_out, self.n_in)
-        for (side, dtype), m in self._csr.items():
-            t._csr[("in" if side == "out" else "out", dtype)] = m
+        for (a, b), m in self._csr.items():
+            if a == "order":
+                t._csr[(a, "in" if b == "out" else "out")] = m
+            elif a in ("in", "out"):
+                t._csr[("in" if a == "out" else "out", b)] = m
         return t
+
+    def row_order(self, side: str = "out") -> tuple[torch.Tensor, torch.Tensor]:
+        """CSR layout over output (or input) rows: row pointers and the pair order (cached).
+
+        Pairs of one row keep their pair order, so sums run in a fixed order. Every offset has at
+        most one pair per row (keys are unique), so a counting pass per offset replaces a sort.
+        """
+        hit = self._csr.get(("order", side))
+        if hit is None:
+            rows, n = (self.out_idx, self.n_out) if side == "out" else (self.in_idx, self.n_in)
+            dev = rows.device
+            crow = torch.zeros(n + 1, dtype=torch.int64, device=dev)
+            if rows.numel():
+                crow[1:] = torch.cumsum(torch.bincount(rows, minlength=n), 0)
+            col = torch.empty(rows.shape[0], dtype=torch.int64, device=dev)
+            fill = crow[:-1].clone()
+            b = self.bounds
+            for k in range(self.volume):
+                s, e = b[k], b[k + 1]
+                if e > s:
+                    r = rows[s:e]
+                    col[fill[r]] = torch.arange(s, e, device=dev)
+                    fill[r] += 1
+            hit = (crow, col)
+            self._csr[("order", side)] = hit  # type: ignore[assignment]
+        return hit  # type: ignore[return-value]
 
     def _matrix(self, side: str, dtype: torch.dtype) -> torch.Tensor:
         m = self._csr.get((side, dtype))
         if m is None:
-            rows, n = (self.out_idx, self.n_out) if side == "out" else (self.in_idx, self.n_in)
-            dev = rows.device
-            # A stable sort keeps pairs of one row in pair order: the sum order is fixed.
-            col = torch.argsort(rows, stable=True)
-            crow = torch.zeros(n + 1, dtype=torch.int64, device=dev)
-            if rows.numel():
-                crow[1:] = torch.cumsum(torch.bincount(rows, minlength=n), 0)
-            vals = torch.ones(rows.shape[0], dtype=dtype, device=dev)
+            crow, col = self.row_order(side)
+            n = crow.shape[0] - 1
+            vals = torch.ones(col.shape[0], dtype=dtype, device=col.device)
             with warnings.catch_warnings():
                 # "Sparse CSR tensor support is in beta state": the CSR @ dense product used here
                 # is the stable, MKL-backed part.
                 warnings.simplefilter("ignore", UserWarning)
-                m = torch.sparse_csr_tensor(crow, col, vals, size=(n, rows.shape[0]), check_invariants=False)
+                m = torch.sparse_csr_tensor(crow, col, vals, size=(n, col.shape[0]), check_invariants=False)
             self._csr[(side, dtype)] = m
         return m
 

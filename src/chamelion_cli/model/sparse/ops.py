@@ -100,10 +100,21 @@ def _gather_mm(x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, name: str
 
 def _conv_forward(x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
     if kmap.parts is not None:
-        out = x.new_zeros((kmap.n_out, weight.shape[2]))
+        out = x.new_empty((kmap.n_out, weight.shape[2]))
+        # Blocks cover equal or disjoint row ranges: the first block on a range writes it,
+        # later ones add (saves a zero fill and an add per block).
+        written: set[tuple[int, int]] = set()
         for part, i0, o0 in kmap.parts:
-            if part.num_pairs:
-                out[o0 : o0 + part.n_out] += _conv_forward(x[i0 : i0 + part.n_in], weight, part)
+            rng = (o0, part.n_out)
+            if rng in written:
+                if part.num_pairs:
+                    out[o0 : o0 + part.n_out] += _conv_forward(x[i0 : i0 + part.n_in], weight, part)
+            else:
+                out[o0 : o0 + part.n_out] = _conv_forward(x[i0 : i0 + part.n_in], weight, part)
+                written.add(rng)
+        covered = sum(n for _, n in written)
+        if covered != kmap.n_out:
+            raise ValueError("composite kernel map: blocks do not tile the output rows")
         return out
     if kmap.num_pairs == 0:
         return x.new_zeros((kmap.n_out, weight.shape[2]))
@@ -222,6 +233,9 @@ def sparse_conv(
         return fused_conv(x, weight, kmap, bias)
     else:
         out = _conv_forward(x, weight, kmap)
+        if bias is not None:
+            return out.add_(bias)  # a fresh tensor: in place is safe and saves a pass
+        return out
     if bias is not None:
         out = out + bias
     return out
