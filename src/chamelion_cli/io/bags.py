@@ -290,6 +290,23 @@ class McapSource(BagSource):
             self._maps[k] = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
         return memoryview(self._maps[k])
 
+    def _release(self, k: int, chunk: Any) -> None:
+        """Let the kernel drop the mapped pages of a chunk read two chunks ago.
+
+        Without this, every page read stays mapped, so RSS grows by the bytes read (~210 MB over a
+        1000-scan session, measured in bench/detect.py). Dropping pages of a read-only file mapping
+        is always safe: a view still pointing there faults them back in from the file.
+        """
+        mm = self._maps[k] if k < len(self._maps) else None
+        if mm is None or not hasattr(mmap, "MADV_DONTNEED"):
+            return
+        page = mmap.PAGESIZE
+        start = -(-chunk.chunk_start_offset // page) * page
+        end = ((chunk.chunk_start_offset + chunk.chunk_length) // page) * page
+        if end > start:
+            with contextlib.suppress(OSError, ValueError):  # advice only: never fail a read over it
+                mm.madvise(mmap.MADV_DONTNEED, start, end - start)
+
     def _chunked(self, k: int, wanted: set[str]) -> Iterator[tuple[int, int, str, Any]]:
         """Walk the chunks of file ``k`` directly (the mcap library copies every record twice).
 
@@ -345,6 +362,8 @@ class McapSource(BagSource):
             cut = len(out) if nxt is None else bisect.bisect_left(out, nxt, key=lambda m: m[0])
             yield from out[:cut]
             pending = out[cut:]
+            if i >= 1:
+                self._release(k, chunks[i - 1])
         yield from pending
 
     def decode(self, topic: str, payload: Any) -> Any:
