@@ -218,3 +218,32 @@ def test_a_registered_method_is_found_by_name(scans, tmp_path):
         )
     finally:
         REMOVAL_METHODS.pop("test-drop-high", None)
+
+
+def test_a_tilted_sensor_gives_the_same_map(scans, tmp_path):
+    """Points in a rotated sensor frame with the matching pose: same map, same removals."""
+    import copy
+
+    from chamelion_cli.geometry.transforms import matrix_from_xyz_rpy
+    from chamelion_cli.score.map_cleaning import kept_mask
+
+    mount = matrix_from_xyz_rpy(0, 0, 0, 0.4, -0.3, 1.2)  # sensor -> level frame
+    level, tilted = [], []
+    for s in scans[:25]:
+        t = copy.copy(s)
+        t.pose = s.pose.copy()
+        t.pose[:3, 3] += 0.0345  # move the world off the voxel boundaries its axis-aligned faces lie on
+        level.append(t)
+        u = copy.copy(t)
+        u.points = (s.points.astype(np.float64) @ mount[:3, :3]).astype(np.float32)  # level -> sensor
+        u.pose = t.pose @ mount
+        tilted.append(u)
+    a = build_map(level, tmp_path / "a.pcd")
+    b = build_map(tilted, tmp_path / "b.pcd")
+    pa = read_pcd(tmp_path / "a.pcd").points
+    pb = read_pcd(tmp_path / "b.pcd").points
+    # Ground, clusters and tracks see the same map-frame geometry; only the free-space test bins
+    # rays in the sensor's own frame, which moves a few verdicts.
+    assert kept_mask(pa, pb).mean() > 0.99 and kept_mask(pb, pa).mean() > 0.99
+    assert abs(len(pa) - len(pb)) < 0.01 * len(pa)
+    assert a.dynamic_tracks > 0 and abs(a.dynamic_tracks - b.dynamic_tracks) <= 2

@@ -141,7 +141,9 @@ class TrackingRemoval(HighDynamicRemoval):
             self._flush()
             return
         pts = frame.points_map
-        seg = self.ground(frame.points_sensor)
+        # The segmenters want the ground below and z up: give them the scan in map-frame axes
+        # centred on the sensor, so tilted mounts (handheld, forward-facing solid-state) work.
+        seg = self.ground((pts - frame.origin).astype(np.float32))
         # Segmenters leave some ground out (and take the bottoms of objects in): points close
         # to the local ground height count as ground for clustering, so that ground left over
         # cannot join objects into one cluster ...
