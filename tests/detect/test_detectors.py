@@ -20,7 +20,7 @@ from chamelion_cli.detect.detectors.base import (
 )
 from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan
 from chamelion_cli.errors import InputError
-from chamelion_cli.types import Label, Scan
+from chamelion_cli.types import Label, PriorMap, Scan
 
 METHODS = ["occupancy", "visibility"]
 
@@ -126,3 +126,20 @@ def test_registry_and_protocol():
 
     assert "test-constant" in available_methods()
     assert isinstance(get_detector("test-constant"), Constant)
+
+
+def test_nan_map_points_are_kept_in_order_and_never_judged(scene):
+    pts = scene.prior.points.copy()
+    nan_rows = np.arange(0, len(pts), 1000)
+    pts[nan_rows] = np.nan
+    prior = PriorMap(pts, dict(scene.prior.fields))
+    for method in METHODS:
+        proc = FrameProcessor(prior, get_detector(method), DetectConfig(method=method))
+        res = [proc.process(s) for s in scene.scans]
+        assert not np.isin(nan_rows, np.concatenate([r.map_indices for r in res])).any()
+        change, post = proc.map_change()
+        assert change.shape == (len(pts),) and post.shape == (len(pts),)
+        assert (change[nan_rows] == 0).all()
+        assert np.allclose(post[nan_rows], proc.map_state.config.prior)
+        removed = (change == 2) & (scene.role == "removed")
+        assert removed.sum() > 0.3 * np.count_nonzero(scene.role == "removed")

@@ -100,6 +100,20 @@ class FrameProcessor:
         self.prior_map = prior_map
         self.detector = detector
         self.config = config
+        # Non-finite map points can never be observed: the detectors and the filter work on the
+        # finite ones ("work map"); map_change() puts the results back in prior order (NaN points kept).
+        finite = np.isfinite(prior_map.points).all(axis=1)
+        self._full_index: np.ndarray | None = None
+        work = prior_map
+        if not finite.all():
+            self._full_index = np.flatnonzero(finite)
+            work = PriorMap(
+                prior_map.points[finite],
+                {k: np.asarray(v)[finite] for k, v in prior_map.fields.items()},
+                prior_map.frame_id,
+            )
+        self.work_map = work
+        prior_map = work
         self.index = LocalMapIndex(prior_map.points, cell=cell)
         # The crop is reused while the sensor stays within crop_slack of where it was taken (taken
         # with radius and height window widened by the slack, so it always covers what is in range);
@@ -166,13 +180,17 @@ class FrameProcessor:
         p_change = np.where(frame.valid, out.p_change, 0.0).astype(np.float32)
         confidence = np.where(frame.valid, out.confidence, 0.0).astype(np.float32)
         t3 = time.perf_counter()
-        observed = self.map_state.update(frame.map_indices, out.p_removed, out.map_confidence)
+        observed = self.map_state.update(
+            frame.map_indices, out.p_removed, out.map_confidence
+        )  # work-map indices
         t4 = time.perf_counter()
         return FrameResult(
             change=change,
             p_change=p_change,
             confidence=confidence,
-            map_indices=frame.map_indices,
+            map_indices=frame.map_indices
+            if self._full_index is None
+            else self._full_index[frame.map_indices],
             output=out,
             num_valid=int(np.count_nonzero(frame.valid)),
             num_observed=observed,
@@ -186,7 +204,16 @@ class FrameProcessor:
         """Per prior point: change code (0 kept, 2 removed) and P(removed)."""
         removed = self.map_state.removed()
         change = np.where(removed, Label.NEGATIVE, Label.STATIC).astype(np.uint8)
-        return change, self.map_state.posterior()
+        post = self.map_state.posterior()
+        if self._full_index is None:
+            return change, post
+        full_change = np.zeros(self.prior_map.num_points, dtype=np.uint8)
+        full_post = np.full(
+            self.prior_map.num_points, np.float32(self.map_state.config.prior), dtype=np.float32
+        )
+        full_change[self._full_index] = change
+        full_post[self._full_index] = post
+        return full_change, full_post
 
 
 @dataclass
@@ -240,12 +267,8 @@ def _load_map(map_path: str | os.PathLike[str], map_frame: str) -> PriorMap:
     from chamelion_cli.io.pcd import read_pcd
 
     prior = read_pcd(map_path, frame_id=map_frame)
-    finite = np.isfinite(prior.points).all(axis=1)
-    if not finite.all():
-        # NaN map points can never be observed; keep them (outputs keep prior order) but park them far away.
-        prior.points = np.where(finite[:, None], prior.points, np.float32(1e9))
-    if prior.num_points == 0:
-        raise InputError(f"{map_path}: the prior map has no points")
+    if not np.isfinite(prior.points).all(axis=1).any():
+        raise InputError(f"{map_path}: the prior map has no (finite) points")
     return prior
 
 
