@@ -188,3 +188,23 @@ def test_loss_options_and_ignored_labels(rng):
     assert ign.cls == pytest.approx(float(ref), rel=1e-5)
     with pytest.raises(ValueError):
         change_loss(out, inp, sl[:-1], ml, d_scan, d_map)
+
+
+def test_training_step_identical_for_1_and_2_threads(rng):
+    scan, mp, _, _ = _scene(rng, 4000, 1500)
+    results = []
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2, 2):
+            torch.set_num_threads(threads)
+            torch.manual_seed(0)
+            net = ChangeNet(SMALL)
+            out = net(build_input(scan, mp, 0.1))
+            (out.logits.square().sum() + out.confidence.sum()).backward()
+            results.append(
+                [out.logits.detach(), out.confidence.detach()] + [p.grad for p in net.parameters()]
+            )
+    finally:
+        torch.set_num_threads(before)
+    for a, b, c in zip(*results, strict=True):
+        assert torch.equal(a, b) and torch.equal(b, c)

@@ -335,3 +335,47 @@ def test_fused_numba_kernel_matches_torch_path(make_coords):
     assert torch.equal(got, again)  # thread count does not change the bits
     with pytest.raises(ValueError):
         set_backend("fast")
+
+
+def test_deterministic_batchnorm_and_linear_match_torch():
+    from chamelion_cli.model.sparse import BatchNorm, Linear
+
+    g = torch.Generator().manual_seed(7)
+    feats = torch.randn(3000, 5, generator=g, dtype=torch.float64) * 3 + 1
+    coords, _ = quantize(
+        torch.cat(
+            [
+                torch.zeros(3000, 1, dtype=torch.int64),
+                torch.arange(3000)[:, None],
+                torch.zeros(3000, 3, dtype=torch.int64),
+            ],
+            1,
+        )
+    )
+    x = SparseTensor(feats.clone().requires_grad_(True), coords)
+    ours = BatchNorm(5).double()
+    ref = torch.nn.BatchNorm1d(5).double()
+    with torch.no_grad():
+        for m in (ours, ref):
+            m.weight.copy_(torch.linspace(0.5, 1.5, 5))
+            m.bias.copy_(torch.linspace(-1, 1, 5))
+    xr = feats.clone().requires_grad_(True)
+    y, yr = ours(x).feats, ref(xr)
+    torch.testing.assert_close(y, yr)
+    w = torch.randn(3000, 5, generator=g, dtype=torch.float64)
+    a = torch.autograd.grad((y * w).sum(), (x.feats, ours.weight, ours.bias))
+    b = torch.autograd.grad((yr * w).sum(), (xr, ref.weight, ref.bias))
+    for u, v in zip(a, b, strict=True):
+        torch.testing.assert_close(u, v)
+    torch.testing.assert_close(ours.running_mean, ref.running_mean)
+    torch.testing.assert_close(ours.running_var, ref.running_var)
+    lin = Linear(5, 3).double()
+    out = lin(x).feats
+    torch.testing.assert_close(out, torch.nn.functional.linear(x.feats, lin.weight, lin.bias))
+    a = torch.autograd.grad(out.square().sum(), (x.feats, lin.weight, lin.bias))
+    b = torch.autograd.grad(
+        torch.nn.functional.linear(x.feats, lin.weight, lin.bias).square().sum(),
+        (x.feats, lin.weight, lin.bias),
+    )
+    for u, v in zip(a, b, strict=True):
+        torch.testing.assert_close(u, v)

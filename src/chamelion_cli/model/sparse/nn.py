@@ -19,6 +19,7 @@ from chamelion_cli.model.sparse.kernel_map import (
     up_kernel_map,
 )
 from chamelion_cli.model.sparse.ops import sparse_conv
+from chamelion_cli.model.sparse.reduce import batch_norm_train, linear
 from chamelion_cli.model.sparse.tensor import SparseTensor
 
 __all__ = [
@@ -124,10 +125,10 @@ class UpConv(_ConvBase):
 
 
 class Linear(nn.Linear):
-    """1x1 convolution: a linear map of each voxel's features."""
+    """1x1 convolution: a linear map of each voxel's features (thread-count-independent backward)."""
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
-        return x.replace(super().forward(x.feats))
+        return x.replace(linear(x.feats, self.weight, self.bias))
 
     @torch.no_grad()
     def fold_bn(self, bn: nn.BatchNorm1d) -> None:
@@ -140,9 +141,12 @@ class Linear(nn.Linear):
 
 
 class BatchNorm(nn.BatchNorm1d):
-    """Batch norm over the voxels' features."""
+    """Batch norm over the voxels' features; training statistics are summed in a fixed order
+    (:mod:`.reduce`), so results do not depend on the thread count."""
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
+        if self.training and x.feats.dtype in (torch.float32, torch.float64):
+            return x.replace(batch_norm_train(x.feats, self))
         return x.replace(super().forward(x.feats))
 
 
