@@ -1,11 +1,20 @@
 """``tracking``: the paper's Sec. III-A high-dynamic removal by multi-object tracking.
 
-Per scan: ground segmentation (sensor frame), clustering of the non-ground points (map frame),
-tracking of the clusters. Ground points, unclustered points and clusters too large to be a
-movable object go straight into the map. A tracked cluster's points are held in its track's
-buffer until the track ends: a dynamic track's points are dropped, a static track's are added
-to the map (and, when it fits, the track becomes an object of the object database). This is how a
-voxel stays removable after the fact without keeping every scan.
+Per scan: ground segmentation (TRAVEL or Patchwork++, in map-frame axes around the sensor), a
+local ground-height grid that also takes in what the segmenter left (so leftover ground cannot
+join objects), clustering of the points between the ground and ``max_object_height`` (map frame;
+coarser cells beyond ``far_range``), tracking of the clusters (Kalman + Hungarian). Ground points,
+unclustered points and clusters too large to be a movable object go straight into the map; low
+points inside a cluster's box (feet, wheels) go with the cluster. A tracked cluster's points are
+held in its track's buffer until the track ends: a dynamic track's points are dropped, a static
+track's are added to the map (and, when it fits, the track becomes an object of the object
+database). This is how a voxel stays removable after the fact without keeping every scan.
+
+"Dynamic" is the paper's rule (moved farther than its own size after at least 3 matches),
+checked against free-space evidence gathered on the way: rays of later scans through where the
+track was. A surface seen "sliding" as the view changes (its old place still occupied) is vetoed;
+a mover merged with a neighbour (box too large for the rule) is confirmed when its old place is
+clearly free.
 """
 
 from __future__ import annotations
