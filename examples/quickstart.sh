@@ -15,4 +15,4 @@ OUT=${OUT:-out/quickstart}
 "$BIN/chamelion" score-map "$OUT/prior.pcd" --raw "$OUT/scenario/prior_map_raw.pcd"
 "$BIN/chamelion" detect "$OUT/scenario/session_b" --map "$OUT/prior.pcd" -o "$OUT/run" --force
 "$BIN/chamelion" score "$OUT/run" --session "$OUT/scenario/session_b" --map "$OUT/scenario/prior_map.pcd"
-echo "done: open $OUT/run/report.md, or $OUT/run/*.mcap in Foxglove"
+echo "done: open $OUT/run/report.md, or $OUT/run/bag/*.mcap in Foxglove (ros2 bag play $OUT/run/bag)"
