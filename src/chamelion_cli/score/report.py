@@ -88,7 +88,9 @@ def _plot_bev(
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 7), dpi=120)
     # background classes first so the interesting ones are drawn on top
-    for code in sorted(names, key=lambda c: (c != 0 and c != 4, c)):
+    # background classes first, then errors, then the true outcomes on top (they overlap the errors
+    # where an object was detected in some frames and missed in others)
+    for code in sorted(names, key=lambda c: (c not in (0, 4), -c)):
         sel = outcome == code
         if not sel.any():
             continue
@@ -96,7 +98,8 @@ def _plot_bev(
         ax.scatter(
             xy[sel, 0],
             xy[sel, 1],
-            s=2.0 if big else 0.3,
+            s=1.5 if big else 0.3,
+            alpha=0.8 if big else 1.0,
             c=colors[code],
             linewidths=0,
             label=f"{names[code]} ({int(sel.sum()):,})",
