@@ -130,6 +130,15 @@ class Coords:
                 self._sorted = (sk, order)
         return self._sorted
 
+    @property
+    def num_t_values(self) -> int:
+        """Number of distinct t coordinates in the set (cached)."""
+        n = self.cache.get("num_t")
+        if n is None:
+            n = int(torch.unique(self.coords[:, 4]).numel()) if len(self) else 0
+            self.cache["num_t"] = n
+        return n
+
     def mark_sorted(self) -> None:
         """Declare the keys sorted ascending (the caller guarantees it; skips a check)."""
         self._sorted = (self.keys, torch.arange(len(self), device=self.device))

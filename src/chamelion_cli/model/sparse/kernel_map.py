@@ -226,26 +226,57 @@ def search_pieces(
             pos = pc[hit]
             pieces[members[0]] = (pos if identity else order[pos], hit)
             continue
-        p_hi = torch.searchsorted(sk, out_keys + (base + hi), right=True)
-        cnt = p_hi - p_lo
-        total = int(cnt.sum())
-        if total == 0:
-            continue
-        qi = torch.repeat_interleave(q_idx, cnt)
-        start = torch.cumsum(cnt, 0) - cnt
-        pos = p_lo[qi] + (torch.arange(total, device=dev) - start[qi])
-        d = sk[pos] - out_keys[qi] - (base + lo)
         table = torch.full((hi - lo + 1,), -1, dtype=torch.int64)
         table[mz - lo] = torch.tensor(members)
-        kk = table.to(dev)[d]
-        hit = torch.nonzero(kk >= 0)[:, 0]
-        qi, pos, kk = qi[hit], pos[hit], kk[hit]
+        table = table.to(dev)
+        # At most this many reference keys fall in one query's range: one per (z, t) present.
+        dz = off_cpu[members, 3]
+        window = (int(dz.max() - dz.min()) // max(ref.stride, 1) + 1) * ref.num_t_values
+        if window <= 8:
+            # Few candidates: read the next `window` sorted keys after the lower bound instead of
+            # a second search and a ragged expansion.
+            qs, ps, kks = [], [], []
+            for j in range(window):
+                pos = p_lo + j
+                posc = pos.clamp(max=n_ref - 1)
+                d = sk[posc] - q_lo
+                ok = (pos < n_ref) & (d >= 0) & (d <= hi - lo)
+                kk = table[d.clamp(0, hi - lo)]
+                hit = torch.nonzero(ok & (kk >= 0))[:, 0]
+                qs.append(hit)
+                ps.append(posc[hit])
+                kks.append(kk[hit])
+            qi, pos, kk = torch.cat(qs), torch.cat(ps), torch.cat(kks)
+            if qi.numel() == 0:
+                continue
+            # Keep each offset's pairs in query order (the CSR layout relies on nothing else,
+            # but a fixed order keeps maps identical to the general path).
+        else:
+            p_hi = torch.searchsorted(sk, out_keys + (base + hi), right=True)
+            cnt = p_hi - p_lo
+            total = int(cnt.sum())
+            if total == 0:
+                continue
+            qi = torch.repeat_interleave(q_idx, cnt)
+            start = torch.cumsum(cnt, 0) - cnt
+            pos = p_lo[qi] + (torch.arange(total, device=dev) - start[qi])
+            d = sk[pos] - out_keys[qi] - (base + lo)
+            kk = table[d]
+            hit = torch.nonzero(kk >= 0)[:, 0]
+            qi, pos, kk = qi[hit], pos[hit], kk[hit]
         if not identity:
             pos = order[pos]
         for m in members:
             sel = torch.nonzero(kk == m)[:, 0]
             if sel.numel():
-                pieces[m] = (pos[sel], qi[sel])
+                # Within one offset every query has at most one partner; window hits arrive
+                # grouped by window slot, so restore query order (cheap: sel is short and
+                # nearly sorted) to match the general path exactly.
+                qm, pm = qi[sel], pos[sel]
+                if window <= 8:
+                    qm, o = torch.sort(qm)
+                    pm = pm[o]
+                pieces[m] = (pm, qm)
     return pieces
 
 
