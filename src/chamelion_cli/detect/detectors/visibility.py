@@ -23,7 +23,9 @@ Both the scan and the local map are projected into the scan's spherical range im
   map explains is never called new. A scan point behind the map surface (the map could not see it)
   or with no map along its ray has nothing to compare with: ``p_change`` 0.5, i.e. not a change.
   A scan point within ``ground_clearance`` of the map's ground height in its column is explained by
-  the map (the far ground of a sparse map is rings, see ``_ground``).
+  the map (the far ground of a sparse map is rings, see ``_ground``). With ``unseen_known``, a scan
+  point with no map surface along its ray at all, far from every map point, in a column where the
+  map has ground, is new (``p_change`` 0.6): the map saw that place, and nothing stood there.
 
 Tolerances grow with range: ``tol(r) = tol_abs + tol_rel * r`` (range noise plus the footprint of a
 pixel at distance r).
@@ -63,6 +65,7 @@ class VisibilityOptions:
     require_ray: bool = True
     lateral_abs: float = 0.05
     support_voxel: float = 0.2
+    unseen_known: bool = True
     # observation probabilities of "gone": a hit weighs as much as the most confident see-through, so
     # a see-through surface hit as often as it is seen through stays
     p_hit: float = 0.1
@@ -224,6 +227,13 @@ class VisibilityDetector:
             # distance to the map beyond static_dist grades how sure "new" is (0..0.5 m -> 0.6..0.95)
             grade = np.clip((dist - o.static_dist) / 0.5, 0.0, 1.0)
             pc = np.where(front, 0.6 + 0.35 * grade, 0.5)
+            if o.unseen_known and self._ground is not None:
+                # no map surface along the ray at all, far from every map point, but in a column
+                # where the map has ground: the map saw that place and nothing stood there
+                with np.errstate(invalid="ignore"):
+                    nomap = ~np.isfinite(m) & (dist > o.static_dist + 2 * o.conf_decay)
+                known = np.isfinite(self._ground.at(frame.points_map[vi]))
+                pc = np.where(nomap & known, np.float32(0.6), pc)
         explained = (dist <= o.static_dist) | on_ground
         pc = np.where(explained, 0.05, pc)
         p_change[vi] = pc
