@@ -27,8 +27,15 @@ state; it returns probabilities and confidences only:
   of the local crop (unique, in no particular order): every prior point within ``max_range``
   (horizontally) and the height window, and possibly some up to the pipeline's crop slack (1.5 m)
   beyond, since the crop is reused while the sensor moves less than that — a detector must apply
-  its own range test; ``map_points`` (K, 3) float32 those map points in the map frame; ``map_points_sensor`` (lazy) the same in the sensor frame; ``fields`` the other per-point
-  input fields (``label`` is removed: inference never sees ground truth).
+  its own range test; ``map_points`` (K, 3) float32 those map points in the map frame;
+  ``map_points_sensor`` (lazy, cached) the same in the sensor frame (a column-major view: call
+  ``np.ascontiguousarray`` if row-major is needed); ``fields`` the other per-point input fields
+  (``label`` is removed: inference never sees ground truth). Indices refer to the map handed to
+  ``prepare`` (the prior map without non-finite points, if it had any; the pipeline maps results
+  back to prior order).
+* ``config`` (:class:`~chamelion_cli.detect.config.DetectConfig`): min/max range, crop height
+  window, thresholds; detector options arrive in ``__init__``. A detector that keeps its options
+  in a dataclass attribute ``options`` gets them recorded in run.json (see ``build_options``).
 * :class:`DetectionOutput` — per scan point ``p_change`` (probability of a positive change) and
   ``confidence``; per local-map point (aligned with ``map_indices``) ``p_removed`` (probability
   that the map point is gone) and ``map_confidence``. All float32 in [0, 1]; values at invalid scan
@@ -42,6 +49,11 @@ What the confidences mean (the paper's cross-visibility, as the pipeline uses it
 * ``map_confidence`` — how far this scan observed the map point's place (a return on it, or rays
   that passed through it). The map update folds ``p_removed`` in only where ``map_confidence >
   tau_map``; occluded or out-of-view map points must get a low confidence.
+
+A learned detector (issue #7) fits as is: voxelize the map and build the map-side kernel maps in
+``prepare`` (keyed by voxel so that a crop is a lookup, not a rebuild), and in ``detect`` voxelize
+the scan, run the network on scan + cropped map voxels, and slice the class/confidence heads back
+to ``points`` and ``map_indices``. Invalid scan points may get any value.
 
 Registry
 --------
