@@ -30,14 +30,14 @@ _BACKENDS = ("auto", "torch", "numba")
 _backend = os.environ.get("CHAMELION_SPARSE_BACKEND", "auto")
 # The fused kernel does the arithmetic with plain vector loops; it wins where the torch path is
 # memory-bound (few channels) and loses to MKL's GEMM at wide layers (see docs/benchmarks.md).
-_FUSED_MAX_WEIGHT = 16 * 16
+_FUSED_MAX_WEIGHT = 24 * 16
 
 
 def set_backend(name: str) -> None:
     """Inference backend for CPU float32 convolutions without autograd.
 
     ``"auto"`` (default): the fused Numba kernel (:mod:`.fused`) where it is faster (up to
-    ``Cin x Cout`` = 256) and Numba is installed, else the torch path; ``"torch"``: always the
+    ``Cin x Cout`` = 384) and Numba is installed, else the torch path; ``"torch"``: always the
     torch path; ``"numba"``: always the fused kernel. Training (autograd) and CUDA always use torch.
     The environment variable ``CHAMELION_SPARSE_BACKEND`` sets the initial value.
     """
