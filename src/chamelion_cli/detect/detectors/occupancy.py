@@ -21,6 +21,7 @@ The prior map and each scan are voxelized on one grid (``voxel`` metres, map sid
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,6 +30,10 @@ from chamelion_cli.detect.detectors._kernels import SEEN, map_ray_pass
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
 from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec
 from chamelion_cli.geometry.voxels import pack_keys, unpack_keys, voxel_coords
+
+if TYPE_CHECKING:
+    from chamelion_cli.detect.config import DetectConfig
+    from chamelion_cli.types import PriorMap
 
 __all__ = ["OccupancyDetector", "OccupancyOptions"]
 
@@ -86,7 +91,7 @@ class OccupancyDetector:
         self._known = np.zeros(0, dtype=np.int64)
         self._ground = None
 
-    def prepare(self, prior_map, config) -> None:  # type: ignore[no-untyped-def]
+    def prepare(self, prior_map: PriorMap, config: DetectConfig) -> None:
         """Voxelize the whole prior map once: sorted voxel keys, each point's voxel, known columns."""
         o = self.options
         self._config = config

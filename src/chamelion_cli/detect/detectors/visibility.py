@@ -34,6 +34,7 @@ pixel at distance r).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -42,6 +43,10 @@ from chamelion_cli.detect.detectors._kernels import map_ray_pass, observation, z
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
 from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec, project
 from chamelion_cli.geometry.voxels import pack_keys, voxel_coords
+
+if TYPE_CHECKING:
+    from chamelion_cli.detect.config import DetectConfig
+    from chamelion_cli.types import PriorMap
 
 __all__ = ["VisibilityDetector", "VisibilityOptions", "nearest_map_distance", "ray_compare_map"]
 
@@ -137,7 +142,7 @@ class VisibilityDetector:
         self._tree = None
         self._config = None
 
-    def prepare(self, prior_map, config) -> None:  # type: ignore[no-untyped-def]
+    def prepare(self, prior_map: PriorMap, config: DetectConfig) -> None:
         """Build the k-d tree over the whole prior map once (map-side work cached across frames)."""
         from pykdtree.kdtree import KDTree
 
