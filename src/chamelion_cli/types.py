@@ -59,8 +59,9 @@ class Scan:
         """The points transformed into the map frame (float64), in input order."""
         if self.pose is None:
             raise ValueError(f"scan {self.index} has no pose")
-        pts = self.points.astype(np.float64)
-        return pts @ self.pose[:3, :3].T + self.pose[:3, 3]
+        from chamelion_cli.geometry.transforms import transform_points
+
+        return transform_points(self.pose, self.points)
 
 
 @dataclass
