@@ -12,7 +12,10 @@ STAGE=${2:-all}
 CH=${CHAMELION:-chamelion}
 FRAMES=${FRAMES:-60}
 SAMPLES=${SAMPLES:-60}
-MINUTES=${MINUTES:-20}
+MINUTES=${MINUTES:-0}
+# The shipped model ran all 12 epochs of 150 samples (1800 steps; 32 min on the shared 2-core CPU).
+# MINUTES / MAX_STEPS cap a run by wall time or steps (0: no cap); `--resume` continues a capped run.
+MAX_STEPS=${MAX_STEPS:-0}
 mkdir -p "$WORK"
 
 # scene sensor seed
@@ -46,6 +49,7 @@ if [[ $STAGE == train || $STAGE == all ]]; then
     dirs+=("$WORK/${scene}_${sensor}_${seed}/train")
   done
   # One torch thread: on 2 shared cores, two threads were measured ~10x slower under load.
-  $CH train "${dirs[@]}" -o "$WORK/model.pt" --epochs "${EPOCHS:-4}" --max-minutes "$MINUTES" \
-    --voxel 0.2 --crop 12 --seed 0 --threads "${THREADS:-1}" --force
+  $CH train "${dirs[@]}" -o "$WORK/model.pt" --epochs "${EPOCHS:-12}" --epoch-size 150 \
+    --max-minutes "$MINUTES" --max-steps "$MAX_STEPS" --voxel 0.2 --crop 12 --seed 0 \
+    --threads "${THREADS:-1}" --force
 fi

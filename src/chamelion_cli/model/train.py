@@ -480,6 +480,8 @@ def train(
 
     t_start = time.perf_counter()
     gen = torch.Generator().manual_seed(cfg.seed + 1)
+    if saved is not None and "loss_rng" in saved:
+        gen.set_state(saved["loss_rng"])
     stop = False
     while epoch < cfg.epochs and not stop:
         # The data order of epoch e depends only on (seed, e): a resumed run sees the same order.
@@ -532,7 +534,7 @@ def train(
             out_of_time = cfg.max_minutes > 0 and (time.perf_counter() - t_start) > cfg.max_minutes * 60
             if (cfg.max_steps > 0 and step >= cfg.max_steps) or out_of_time:
                 stop = True
-                _save_state(state_path, _state(net, opt, sched, step, epoch, j + 1, history, best, cfg))
+                _save_state(state_path, _state(net, opt, sched, step, epoch, j + 1, history, best, cfg, gen))
                 break
         if stop:
             break
@@ -553,7 +555,7 @@ def train(
         if score > best["score"]:
             best = {"score": score, "epoch": epoch - 1, "step": step, **metrics}
             save_checkpoint(output, net, {**summary, "best": best})
-        _save_state(state_path, _state(net, opt, sched, step, epoch, 0, history, best, cfg))
+        _save_state(state_path, _state(net, opt, sched, step, epoch, 0, history, best, cfg, gen))
         if progress is not None:
             progress({"event": "epoch", **entry})
     if not output.is_file():
@@ -584,6 +586,7 @@ def _state(
     history: list,
     best: dict,
     cfg: TrainConfig,
+    gen: Any,
 ) -> dict[str, Any]:
     # Only tensors, numbers, strings and plain containers: loadable with weights_only=True.
     return {
@@ -596,6 +599,7 @@ def _state(
         "history": json.dumps(history),
         "best": json.dumps(best),
         "config": json.dumps(cfg.to_dict()),
+        "loss_rng": gen.get_state(),
     }
 
 

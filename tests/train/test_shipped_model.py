@@ -1,0 +1,45 @@
+"""The shipped default weights: they load, and detect with them beats both classical detectors.
+
+The scenario is the shared ``small_scenario`` (simulated site, os1-32, seed 0): a seed never used
+to train the shipped model (training used seeds 101-108, see docs/model-card.md), with real
+multi-session ground truth that training never saw.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from chamelion_cli.detect.detectors.learned import default_weights_path, recommended_thresholds
+from chamelion_cli.detect.pipeline import detect
+from chamelion_cli.model.checkpoint import load_checkpoint
+from chamelion_cli.score.compare import score_run
+
+pytestmark = pytest.mark.skipif(not default_weights_path().is_file(), reason="shipped weights not built yet")
+
+
+def test_shipped_weights_load():
+    net, meta = load_checkpoint(default_weights_path())
+    assert net.num_parameters() == meta["num_parameters"] > 0
+    assert default_weights_path().stat().st_size < 20 * 1024 * 1024
+    assert meta["training"]["data"]["train_samples"] > 0
+    rec = recommended_thresholds()
+    assert set(rec) == {"tau_scan", "tau_map"}
+    assert all(0.0 < v < 1.0 for v in rec.values())
+
+
+@pytest.mark.slow
+def test_chamelion_beats_classical_detectors(small_scenario: Path, tmp_path):
+    session, prior = small_scenario / "session_b", small_scenario / "prior_map.pcd"
+    rec = recommended_thresholds()
+    scores = {}
+    for method in ("chamelion", "occupancy", "visibility"):
+        cfg = rec if method == "chamelion" else {}
+        run = tmp_path / f"run_{method}"
+        detect(session, prior, run, method=method, force=True, **cfg)
+        scores[method] = score_run(run, session, prior, keep_bev=False)
+    ch = scores["chamelion"]
+    for other in ("occupancy", "visibility"):
+        assert ch.scan.iou > scores[other].scan.iou, (other, ch.scan.iou, scores[other].scan.iou)
+        assert ch.map.f1 > scores[other].map.f1, (other, ch.map.f1, scores[other].map.f1)
