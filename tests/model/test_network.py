@@ -98,6 +98,15 @@ def test_slicing_back_to_points_and_cache_path_match(rng):
     assert cache.num_map_voxels == inp.n_map
 
 
+def test_training_mode_network_refused_for_inference(rng):
+    scan, mp, _, _ = _scene(rng, 300, 100)
+    net = ChangeNet(SMALL)  # training mode: batch norm would use this frame's statistics
+    with pytest.raises(ValueError, match="eval-mode"):
+        predict_points(net, scan, mp)
+    with pytest.raises(ValueError, match="eval-mode"):
+        MapCache(net, mp)
+
+
 def test_empty_scan_against_cache(rng):
     _, mp, _, _ = _scene(rng)
     net = ChangeNet(SMALL).fused()

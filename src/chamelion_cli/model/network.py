@@ -346,6 +346,8 @@ class MapCache:
         origin: np.ndarray | None = None,
         device: torch.device | str | None = None,
     ) -> None:
+        if model.training:
+            raise ValueError("MapCache needs an eval-mode network (call .eval() or .fused() first)")
         cfg = model.config
         self.config = cfg
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
@@ -466,6 +468,8 @@ def predict_points(
 
     Use an eval-mode network (``net.fused()`` is fastest). Points are in the map frame, metres.
     """
+    if model.training:
+        raise ValueError("predict_points needs an eval-mode network (call .eval() or .fused() first)")
     with torch.inference_mode():
         if isinstance(map_points, MapCache):
             inp = map_points.input(scan_points)
