@@ -14,6 +14,7 @@ from chamelion_cli.model.network import (
     ChangeNet,
     ChangeNetConfig,
     MapCache,
+    build_batch,
     build_input,
     predict_points,
 )
@@ -217,3 +218,30 @@ def test_training_step_identical_for_1_and_2_threads(rng):
         torch.set_num_threads(before)
     for a, b, c in zip(*results, strict=True):
         assert torch.equal(a, b) and torch.equal(b, c)
+
+
+def test_batch_of_two_equals_each_sample_alone(rng):
+    a_scan, a_map, _, _ = _scene(rng, 1500, 600)
+    b_scan, b_map, _, _ = _scene(rng, 1200, 500)
+    b_scan, b_map = b_scan + np.float32([100.0, 50.0, 0.0]), b_map + np.float32([100.0, 50.0, 0.0])
+    net = ChangeNet(SMALL).eval()
+    _randomize_bn(net, 1)
+    with torch.no_grad():
+        batch = build_batch([(a_scan, a_map), (b_scan, b_map)])
+        out = net(batch)
+        alone = [build_input(a_scan, a_map), build_input(b_scan, b_map)]
+        outs = [net(i) for i in alone]
+    assert batch.num_voxels == sum(i.num_voxels for i in alone)
+    assert set(batch.tensor.coords.coords[:, 0].tolist()) == {0, 1}
+    ns = len(a_scan)
+    nm = len(a_map)
+    for sl, ml, inp, o in (
+        (slice(0, ns), slice(0, nm), alone[0], outs[0]),
+        (slice(ns, None), slice(nm, None), alone[1], outs[1]),
+    ):
+        torch.testing.assert_close(
+            out.logits[batch.scan_index[sl]], o.logits[inp.scan_index], atol=1e-5, rtol=1e-5
+        )
+        torch.testing.assert_close(
+            out.confidence[batch.map_index[ml]], o.confidence[inp.map_index], atol=1e-5, rtol=1e-5
+        )

@@ -3,7 +3,7 @@
 High-level API (see :mod:`chamelion_cli.model.network` for the full description)::
 
     from chamelion_cli.model import ChangeNet, ChangeNetConfig, MapCache, predict_points
-    from chamelion_cli.model import build_input, change_loss, LossConfig
+    from chamelion_cli.model import build_input, build_batch, change_loss, LossConfig
     from chamelion_cli.model import save_checkpoint, load_checkpoint
 
     net, meta = load_checkpoint("model.pt", map_location="cpu")   # or ChangeNet(ChangeNetConfig())
@@ -29,6 +29,7 @@ __all__ = [
     "MapCache",
     "NetInput",
     "PointPredictions",
+    "build_batch",
     "build_input",
     "change_loss",
     "confidence_target",
@@ -46,6 +47,7 @@ _WHERE = {
     "MapCache": "network",
     "NetInput": "network",
     "PointPredictions": "network",
+    "build_batch": "network",
     "build_input": "network",
     "predict_points": "network",
     "LossConfig": "losses",

@@ -27,6 +27,7 @@ Typical use (inference; issue #7)::
 Training::
 
     inp = build_input(scan_points, map_points, voxel=0.1)   # NetInput
+    # or build_batch([(scan_a, map_a), (scan_b, map_b)]) for a batch of samples
     out = net(inp)                                           # ChangeNetOutput per voxel
     logits_scan = out.logits[inp.scan_index]                 # per scan point (slice back)
 
@@ -70,6 +71,7 @@ __all__ = [
     "MapCache",
     "NetInput",
     "PointPredictions",
+    "build_batch",
     "build_input",
     "predict_points",
 ]
@@ -248,6 +250,50 @@ def build_input(
     coords = Coords(torch.cat([mc.coords, sc.coords]), 1, keys=torch.cat([mc.keys, sc.keys]))
     feats = _domain_feats(len(mc), len(sc), coords.device)
     return NetInput(SparseTensor(feats, coords), len(mc), si + len(mc), mi, origin)
+
+
+def build_batch(
+    samples: list[tuple[np.ndarray | torch.Tensor, np.ndarray | torch.Tensor]],
+    voxel: float = 0.1,
+    device: torch.device | str = "cpu",
+) -> NetInput:
+    """Several (scan, map crop) samples in one input, told apart by the batch coordinate.
+
+    Rows: all samples' map voxels (sample by sample), then all scan voxels. ``scan_index`` /
+    ``map_index`` follow the samples' points concatenated in order, so per-point labels are
+    concatenated the same way. Each sample is re-centred on its own aligned origin
+    (``origin`` of the result is the first sample's). Kernels never cross samples.
+    """
+    if not samples:
+        raise InputError("build_batch needs at least one sample")
+    maps, scans = [], []
+    origins = []
+    for b, (scan_points, map_points) in enumerate(samples):
+        scan = _as_points(scan_points, "scan points")
+        mp = _as_points(map_points, "map points")
+        both = np.concatenate([scan, mp]) if len(scan) + len(mp) else np.zeros((0, 3))
+        origin = _aligned_origin(both, voxel, 16)
+        origins.append(origin)
+        try:
+            maps.append(quantize_points(mp, voxel, t=MAP_T, batch=b, origin=origin, device=device))
+            scans.append(quantize_points(scan, voxel, t=SCAN_T, batch=b, origin=origin, device=device))
+        except ValueError as exc:
+            raise InputError(f"sample {b}: {exc}") from exc
+    n_map = sum(len(c) for c, _ in maps)
+    map_index, scan_index = [], []
+    off = 0
+    for c, inv in maps:
+        map_index.append(inv + off)
+        off += len(c)
+    for c, inv in scans:
+        scan_index.append(inv + off)
+        off += len(c)
+    parts = [c for c, _ in maps] + [c for c, _ in scans]
+    coords = Coords(torch.cat([c.coords for c in parts]), 1, keys=torch.cat([c.keys for c in parts]))
+    feats = _domain_feats(n_map, off - n_map, coords.device)
+    return NetInput(
+        SparseTensor(feats, coords), n_map, torch.cat(scan_index), torch.cat(map_index), origins[0]
+    )
 
 
 class ChangeNet(nn.Module):
