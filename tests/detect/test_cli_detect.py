@@ -236,7 +236,20 @@ def test_score_against_another_map_carries_labels(inputs, scene, tmp_path):
     write_pcd(tmp_path / "sub.pcd", sub)
     rd = tmp_path / "run"
     assert (
-        run(["detect", str(inputs / "session"), "--map", str(tmp_path / "sub.pcd"), "-o", str(rd), "-q"]) == 0
+        run(
+            [
+                "detect",
+                str(inputs / "session"),
+                "--map",
+                str(tmp_path / "sub.pcd"),
+                "-o",
+                str(rd),
+                "-q",
+                "--method",
+                "visibility",
+            ]
+        )
+        == 0
     )
     assert (
         run(["score", str(rd), "--session", str(inputs / "session"), "--map", str(inputs / "prior.pcd")]) == 0

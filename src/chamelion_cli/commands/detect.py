@@ -31,6 +31,16 @@ def _parse_opts(items: list[str]) -> dict[str, str]:
     return out
 
 
+def _default_thresholds(method: str, options: dict[str, str]) -> dict[str, float]:
+    """tau_scan / tau_map when not given: the learned model's recommended pair, else 0.5 each."""
+    taus = {"tau_scan": 0.5, "tau_map": 0.5}
+    if method == "chamelion":
+        from chamelion_cli.detect.detectors.learned import recommended_thresholds
+
+        taus.update(recommended_thresholds(options.get("model") or None))
+    return taus
+
+
 def register(app: typer.Typer) -> None:
     """Add the command to the app."""
 
@@ -50,11 +60,22 @@ def register(app: typer.Typer) -> None:
         min_range: float = typer.Option(
             0.5, "--min-range", help="Scan points nearer than this are not judged (m)."
         ),
-        tau_scan: float = typer.Option(
-            0.5, "--tau-scan", help="Scan point is a change iff p>0.5 and confidence < this."
+        tau_scan: float | None = typer.Option(
+            None,
+            "--tau-scan",
+            help="Scan point is a change iff p>0.5 and confidence < this. Default: the model's "
+            "recommended value for chamelion, 0.5 otherwise.",
+            show_default=False,
         ),
-        tau_map: float = typer.Option(
-            0.5, "--tau-map", help="Map update uses observations with confidence > this."
+        tau_map: float | None = typer.Option(
+            None,
+            "--tau-map",
+            help="Map update uses observations with confidence > this. Default: the model's "
+            "recommended value for chamelion, 0.5 otherwise.",
+            show_default=False,
+        ),
+        model: Path | None = typer.Option(
+            None, "--model", help="Weights for --method chamelion (default: the shipped model)."
         ),
         prior: float = typer.Option(0.4, "--prior", help="Prior P(gone) of a map point, in (0, 0.5]."),
         clamp_min: float = typer.Option(-2.0, "--clamp-min", help="Lower log-odds bound."),
@@ -84,6 +105,10 @@ def register(app: typer.Typer) -> None:
         def notice(text: str) -> None:
             Console(stderr=True, quiet=quiet).print(f"[yellow]notice:[/yellow] {text}")
 
+        options = _parse_opts(opt)
+        if model is not None:
+            options["model"] = str(model)
+        taus = _default_thresholds(method, options)
         summary = detect(
             session,
             map_path,
@@ -95,11 +120,11 @@ def register(app: typer.Typer) -> None:
             map_frame=map_frame,
             force=force,
             progress=not quiet,
-            detector_options=_parse_opts(opt),
+            detector_options=options,
             max_range=max_range,
             min_range=min_range,
-            tau_scan=tau_scan,
-            tau_map=tau_map,
+            tau_scan=taus["tau_scan"] if tau_scan is None else tau_scan,
+            tau_map=taus["tau_map"] if tau_map is None else tau_map,
             prior=prior,
             clamp_min=None if no_clamp else clamp_min,
             clamp_max=None if no_clamp else clamp_max,

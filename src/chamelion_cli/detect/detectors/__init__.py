@@ -3,6 +3,6 @@
 Kept import-light: the CLI reads :data:`DEFAULT_METHOD` from here while building ``--help``.
 """
 
-# The method `chamelion detect` runs when none is named. Issue #7 flips this to "chamelion" when the
-# learned detector (detectors/learned.py) lands.
-DEFAULT_METHOD = "visibility"
+# The method `chamelion detect` runs when none is named: the learned detector
+# (detectors/learned.py) with the shipped weights in chamelion_cli/model/weights/ (issue #7).
+DEFAULT_METHOD = "chamelion"

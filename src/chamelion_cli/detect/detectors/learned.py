@@ -11,6 +11,13 @@ voxelized together and run through the network; voxel outputs are sliced back to
   (trained as "this scan observed the map point's place"); the log-odds update folds a frame in
   only where it exceeds ``tau_map``. Map points outside the scan's reach get confidence 0.
 
+Where the network cannot judge: training maps are built from the very session the scans come
+from, so the network never saw a scan point in a place the map does not cover, and it was trained
+on crops of +-12 m (+-3 m jitter) around the sensor. A scan point whose map column
+(``known_cell`` x ``known_cell`` m) holds no map point at all, or that lies beyond
+``pc_max_range``, therefore gets ``p_change`` 0.5: "no evidence", never a change (the classical
+detectors treat unknown places the same way).
+
 Map-side caching: everything of the network that depends only on the map (voxels at every
 stride, map-to-map kernel maps, the map half of the stem) is built once for a crop of radius
 ``max_range + cache_margin`` around the sensor (:class:`chamelion_cli.model.network.MapCache`)
@@ -72,14 +79,16 @@ class LearnedOptions:
     device: str = "auto"  # auto (CUDA when present), cpu or cuda
     threads: int = 0  # torch CPU threads (0: torch's default)
     cache_margin: float = 5.0  # metres the sensor may move before the map-side cache is rebuilt (0: no cache)
+    known_cell: float = 2.0  # a scan point can be new only where the map has points in its column (m; 0: off)
+    pc_max_range: float = 25.0  # scan points beyond this range are not called new (m; 0: no limit)
 
     def __post_init__(self) -> None:
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if self.threads < 0:
             raise ValueError("threads must be >= 0")
-        if self.cache_margin < 0:
-            raise ValueError("cache_margin must be >= 0")
+        if self.cache_margin < 0 or self.known_cell < 0 or self.pc_max_range < 0:
+            raise ValueError("cache_margin, known_cell and pc_max_range must be >= 0")
 
 
 @register_detector
@@ -127,6 +136,24 @@ class LearnedDetector:
             from chamelion_cli.detect.local_map import LocalMapIndex
 
             self._index = LocalMapIndex(self._prior)
+        self._known: np.ndarray | None = None
+        if opts.known_cell > 0 and len(self._prior):
+            self._known = np.unique(self._cell_keys(self._prior[:, :2]))
+
+    def _cell_keys(self, xy: np.ndarray) -> np.ndarray:
+        ij = np.floor(np.asarray(xy, dtype=np.float64) / self.options.known_cell).astype(np.int64)
+        return ij[:, 0] * np.int64(1 << 32) + ij[:, 1]
+
+    def _judgeable(self, frame: FrameInput, valid: np.ndarray) -> np.ndarray:
+        """Per valid scan point: may the network call it new (see the module docstring)?"""
+        ok = np.ones(len(valid), bool)
+        if self.options.pc_max_range > 0:
+            ok &= np.linalg.norm(frame.points[valid].astype(np.float64), axis=1) <= self.options.pc_max_range
+        if self._known is not None:
+            keys = self._cell_keys(frame.points_map[valid, :2])
+            pos = np.clip(np.searchsorted(self._known, keys), 0, len(self._known) - 1)
+            ok &= self._known[pos] == keys
+        return ok
 
     def _ensure_cache(self, origin: np.ndarray) -> None:
         from chamelion_cli.model.network import MapCache
@@ -192,7 +219,9 @@ class LearnedDetector:
             probs = torch.softmax(out.logits.float(), dim=1)
             c = out.confidence.float()
             t2 = time.perf_counter()
-            p_change[valid] = probs[inp.scan_index, 1].cpu().numpy()
+            p_change[valid] = np.where(
+                self._judgeable(frame, valid), probs[inp.scan_index, 1].cpu().numpy(), 0.5
+            )
             conf[valid] = c[inp.scan_index].cpu().numpy()
             p_removed[:] = probs[map_rows, 2].cpu().numpy()
             map_conf[:] = c[map_rows].cpu().numpy()
