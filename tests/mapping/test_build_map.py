@@ -67,13 +67,14 @@ def _inside(points, box: Box, t0: float, t1: float, margin: float = 0.05, above:
 def test_tracking_keeps_static_and_drops_pedestrians(tracked, raw):
     summary, prior, _ = tracked
     score = score_map_cleaning(prior.points, *raw)
-    # Targets are SA >= 0.98, DA >= 0.95; two of these walkers cross paths and merge for a while,
-    # which costs a few points of DA here.
+    # Targets are SA >= 0.98, DA >= 0.95; two of these walkers cross paths and merge for a while:
+    # the track verdict alone reaches DA 0.94 here, the see-through test of the merged walkers'
+    # points 0.98.
     assert score.sa >= 0.99, score
-    assert score.da >= 0.93, score
+    assert score.da >= 0.97, score
     # Point-level (DynamicMap Benchmark) numbers are lower for DA: feet share the ground voxels.
     point = score_map_cleaning(prior.points, *raw, unit="point")
-    assert point.sa >= 0.98 and point.da >= 0.85, point
+    assert point.sa >= 0.98 and point.da >= 0.9, point
     assert summary.scans == 50
     assert summary.hd_removal == "tracking"
     assert summary.dynamic_tracks >= 4  # three pedestrians and the pushed crate
@@ -150,7 +151,7 @@ def test_none_and_dufomap_beside_tracking(scans, raw, tmp_path):
     sub_raw = np.concatenate([s.points_in_map() for s in sub])
     sub_lab = np.concatenate([s.fields["label"] for s in sub])
     dufo = score_map_cleaning(read_pcd(tmp_path / "dufo.pcd").points, sub_raw, sub_lab)
-    assert dufo.sa >= 0.98 and dufo.da > 0.3, dufo
+    assert dufo.sa >= 0.98 and dufo.da > 0.45, dufo
     assert s_dufo.points_removed > 0 and s_dufo.voxels < s_none.voxels
 
 

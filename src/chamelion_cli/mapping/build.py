@@ -217,6 +217,10 @@ def build_map(
 
     acc = VoxelAccumulator(voxel)
     options = dict(removal_options or {})
+    if hd_removal == "tracking" and crop.max_range is not None:
+        # The see-through test counts a direction with no return as seen free; cropped-off far
+        # returns would look like that.
+        options.setdefault("probe_empty_is_free", False)
     if objects_path is not None:
         from chamelion_cli.mapping.removal import REMOVAL_METHODS, _load_builtin
 

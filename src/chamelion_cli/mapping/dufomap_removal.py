@@ -19,7 +19,11 @@ __all__ = ["DufomapRemoval"]
 
 @register_removal
 class DufomapRemoval(HighDynamicRemoval):
-    """DUFOMap ray casting; parameters as in its paper (d_s = 0.2 m, d_p = 2)."""
+    """DUFOMap ray casting; parameters as in its paper (v = map voxel, d_s = 0.2 m, d_p = 1).
+
+    d_p = 1 is the paper's and its reference code's default; d_p = 2 (this method's first
+    default) leaves far more of the moved space unknown: DA 0.41 -> 0.53 on simulate's scenes.
+    """
 
     name = "dufomap"
 
@@ -28,7 +32,7 @@ class DufomapRemoval(HighDynamicRemoval):
         accumulator: VoxelAccumulator,
         resolution: float | None = None,
         d_s: float = 0.2,
-        d_p: int = 2,
+        d_p: int = 1,
         num_threads: int = 0,
         **options: Any,
     ) -> None:

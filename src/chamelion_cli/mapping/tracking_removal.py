@@ -15,6 +15,14 @@ checked against free-space evidence gathered on the way: rays of later scans thr
 track was. A surface seen "sliding" as the view changes (its old place still occupied) is vetoed;
 a mover merged with a neighbour (box too large for the rule) is confirmed when its old place is
 clearly free.
+
+What the verdict misses (tracks too short to judge, walkers merged with furniture, a walker who
+stops, far walkers with a few returns) is caught point by point: every point of a track and every
+stray non-ground point is looked up in the range images of the ``probe_window`` scans before and
+after it (every ``probe_stride``-th one). A point that most of the scans which voted saw through
+(their nearest return in a small window around its direction lies beyond it) is dropped; the
+window keeps object edges from voting free. Points wait for their last votes before the map.
+Ground, high points and large clusters (walls) are not tested.
 """
 
 from __future__ import annotations
@@ -45,6 +53,14 @@ class _Part:
     intensity: np.ndarray | None
     pose: np.ndarray
     testable: np.ndarray | None = None  # points high enough above the ground for the free-space test
+    # See-through votes per point (only parts that are probed): scans whose ray toward the point
+    # went well beyond it (free) or ended at it (occupied); ``probe_k`` is the scan counter at birth.
+    # (voted per voxel of the part: ``probe_points`` one per voxel, ``probe_inverse`` maps back).
+    free: np.ndarray | None = None
+    occupied: np.ndarray | None = None
+    probe_points: np.ndarray | None = None
+    probe_inverse: np.ndarray | None = None
+    probe_k: int = -1
 
 
 @dataclass
@@ -95,6 +111,17 @@ class TrackingRemoval(HighDynamicRemoval):
         evidence_free_share: float = 0.3,
         evidence_confirm_share: float = 0.7,
         test_min_height: float = 0.3,
+        see_through: bool = True,
+        probe_window: int = 20,
+        probe_stride: int = 2,
+        probe_margin: float = 0.3,
+        probe_margin_per_m: float = 0.02,
+        probe_h_deg: float = 0.4,
+        probe_v_deg: float = 1.0,
+        probe_min_free: int = 2,
+        probe_free_share: float = 0.5,
+        probe_part_share: float = 0.0,
+        probe_empty_is_free: bool = True,
         collect_objects: bool = False,
         object_min_points: int = 1000,
         object_max_side: float = 2.0,
@@ -130,6 +157,22 @@ class TrackingRemoval(HighDynamicRemoval):
         self.evidence_free_share = float(evidence_free_share)
         self.evidence_confirm_share = float(evidence_confirm_share)
         self.test_min_height = float(test_min_height)
+        self.see_through = bool(see_through)
+        self.probe_window = int(probe_window)
+        self.probe_stride = max(1, int(probe_stride))
+        self.probe_margin = float(probe_margin)
+        self.probe_margin_per_m = float(probe_margin_per_m)
+        self.probe_h_deg = float(probe_h_deg)
+        self.probe_v_deg = float(probe_v_deg)
+        self.probe_min_free = int(probe_min_free)
+        self.probe_free_share = float(probe_free_share)
+        self.probe_part_share = float(probe_part_share)
+        self.probe_empty_is_free = bool(probe_empty_is_free)
+        self._k = 0  # scans seen
+        self._images: list[tuple[int, np.ndarray, np.ndarray]] = []  # (k, pose, window-min image)
+        self._active: list[_Part] = []  # parts still collecting see-through votes
+        self._fresh: list[_Part] = []  # this scan's new parts, to be probed against earlier scans
+        self._waiting: list[_Part] = []  # committed parts waiting for their last votes
         self._votes: dict[int, list[int]] = {}
         self._queue: list[_Part] = []
         self._spec = None
@@ -147,6 +190,7 @@ class TrackingRemoval(HighDynamicRemoval):
         n = len(frame.points_map)
         if n == 0:
             self._end(self.tracker.step([], frame.stamp_ns * 1e-9, frame.index)[1])
+            self._k += 1
             self._flush()
             return
         pts = frame.points_map
@@ -171,6 +215,7 @@ class TrackingRemoval(HighDynamicRemoval):
         att_x = pts[att_order, 0]
         owner = np.full(n, -1, np.int64)
         owner[ng[labels >= 0]] = -2  # clustered: decided below
+        owner[ng[labels < 0]] = -3  # stray non-ground points: mapped after the see-through test
         dets: list[Cluster] = []
         det_idx: list[np.ndarray] = []
         clusters = self._split_large(pts, ng, clusters)
@@ -190,9 +235,14 @@ class TrackingRemoval(HighDynamicRemoval):
             owner[idx] = len(dets)
             dets.append(c)
             det_idx.append(idx)
-        d = np.flatnonzero(owner == -1)
-        self._queue.append(
-            _Part(
+        image = self._range_image(frame) if self.see_through or self.free_space_check else None
+        window_min = None
+        if self.see_through and self._k % self.probe_stride == 0:  # every probe_stride-th scan votes
+            window_min = image.min_filter(self.probe_h_deg, self.probe_v_deg)
+            self._probe(self._active, frame.pose, window_min)  # earlier scans' parts, seen from here
+        for code in (-1, -3):
+            d = np.flatnonzero(owner == code)
+            part = _Part(
                 frame.index,
                 frame.stamp_ns,
                 pts[d],
@@ -200,16 +250,115 @@ class TrackingRemoval(HighDynamicRemoval):
                 None,
                 frame.pose,
             )
-        )
+            if code == -3:
+                self._start_probe(part)
+            self._commit([part])
         track_ids, ended = self.tracker.step(dets, frame.stamp_ns * 1e-9, frame.index)
         track_ids = self._absorb_fragments(dets, track_ids)
         if self.free_space_check:
-            self._gather_evidence(frame)
+            self._gather_evidence(frame, image)
         for tid, idx in zip(track_ids.tolist(), det_idx, strict=True):
             self._hold(self.tracker.tracks[tid], frame.subset(idx), h[idx] > self.test_min_height)
         self._end(ended)
         self._bound_memory()
+        self._probe_fresh()
+        if window_min is not None:
+            self._images.append((self._k, frame.pose, window_min))
+        self._images = [im for im in self._images if self._k + 1 - im[0] < self.probe_window]
+        self._k += 1
         self._flush()
+
+    # -- see-through test ------------------------------------------------------------------------
+    def _range_image(self, frame: MapFrame) -> Any:
+        from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec
+
+        if self._spec is None:
+            self._spec = RangeImageSpec.fit(frame.points_sensor, h_res_deg=0.4, v_res_deg=0.5, margin_deg=1.0)
+        return RangeImage.from_points(frame.points_sensor, self._spec)
+
+    def _start_probe(self, part: _Part) -> None:
+        """Give a part see-through votes from the stored earlier scans; later scans add theirs."""
+        if not self.see_through or len(part.points) == 0:
+            return
+        from chamelion_cli.geometry.voxels import pack_keys, voxel_coords
+
+        keys = pack_keys(voxel_coords(part.points, self.acc.voxel))
+        _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+        part.probe_points = part.points[first]
+        part.probe_inverse = inverse.reshape(-1)
+        part.free = np.zeros(len(first), np.int32)
+        part.occupied = np.zeros(len(first), np.int32)
+        part.probe_k = self._k
+        self._fresh.append(part)
+
+    def _probe_fresh(self) -> None:
+        # All of this scan's new parts at once against each stored scan: one projection per scan.
+        if not self._fresh:
+            return
+        for _, pose, window_min in self._images:
+            self._probe(self._fresh, pose, window_min)
+        self._active.extend(self._fresh)
+        self._fresh = []
+
+    def _probe(self, parts: list[_Part], pose: np.ndarray, window_min: np.ndarray) -> None:
+        """Votes of one scan (its pose and window-min range image) for the points of ``parts``.
+
+        Free: the nearest return of the scan within a small window around the point's direction
+        lies well beyond it (the ray went through; the window keeps object edges from voting
+        free). Occupied: that return is at the point.
+        """
+        from chamelion_cli.geometry.range_image import project
+
+        if not parts:
+            return
+        pts = np.concatenate([p.probe_points for p in parts])
+        local = (pts - pose[:3, 3]) @ pose[:3, :3]
+        row, col, rng, inside = project(local, self._spec)
+        seen = window_min[row, col]
+        margin = self.probe_margin + self.probe_margin_per_m * rng
+        free = inside & (seen > rng + margin)
+        if not self.probe_empty_is_free:
+            free &= np.isfinite(seen)
+        occupied = inside & (np.abs(seen - rng) <= margin)
+        start = 0
+        for p in parts:
+            end = start + len(p.free)
+            p.free += free[start:end]
+            p.occupied += occupied[start:end]
+            start = end
+
+    def _probed(self, part: _Part) -> bool:
+        return part.free is None or self._k - part.probe_k >= self.probe_window
+
+    def _seen_through(self, part: _Part) -> _Part:
+        """The part without its points that later or earlier scans saw through."""
+        if part.free is None:
+            return part
+        gone = (part.free >= self.probe_min_free) & (
+            part.free >= self.probe_free_share * (part.free + part.occupied)
+        )
+        if self.probe_part_share > 0:
+            # Points at the edge of a static object (a desk's top edge, between two beams of a
+            # later scan) get some free votes; a walker's old place gets them all over.
+            f, o = int(part.free.sum()), int(part.occupied.sum())
+            if f < self.probe_part_share * (f + o):
+                return part
+        gone = gone[part.probe_inverse]
+        if not gone.any():
+            return part
+        keep = ~gone
+        self.stats.points_removed += int(gone.sum())
+        self.stats.extra["points_seen_through"] = self.stats.extra.get("points_seen_through", 0) + int(
+            gone.sum()
+        )
+        return _Part(
+            part.scan,
+            part.stamp_ns,
+            part.points[keep],
+            None if part.labels is None else part.labels[keep],
+            None if part.intensity is None else part.intensity[keep],
+            part.pose,
+        )
 
     def _cluster(self, pts: np.ndarray, ranges: np.ndarray) -> np.ndarray:
         """Cluster ids; beyond ``far_range`` with the coarser ``far_cell`` (rings spread apart)."""
@@ -280,7 +429,7 @@ class TrackingRemoval(HighDynamicRemoval):
             out[j] = track_ids[movers[mi]]
         return out
 
-    def _gather_evidence(self, frame: MapFrame) -> None:
+    def _gather_evidence(self, frame: MapFrame, image: Any) -> None:
         """Look through this scan at where moving-looking tracks were a while ago.
 
         A track that seems to move could be a mover or the visible piece of a long wall sliding
@@ -288,7 +437,7 @@ class TrackingRemoval(HighDynamicRemoval):
         ``evidence_lag`` seconds ago tells them apart: a return well beyond the point means that
         space is free now (it moved), a return at the point means it is still there (static).
         """
-        from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec, project
+        from chamelion_cli.geometry.range_image import project
 
         candidates = [
             (tid, self._pending[tid])
@@ -300,11 +449,6 @@ class TrackingRemoval(HighDynamicRemoval):
         if not candidates:
             return
         spec = self._spec
-        if spec is None:
-            spec = self._spec = RangeImageSpec.fit(
-                frame.points_sensor, h_res_deg=0.4, v_res_deg=0.5, margin_deg=1.0
-            )
-        image = RangeImage.from_points(frame.points_sensor, spec)
         now = frame.stamp_ns
         lag = int(self.evidence_lag * 1e9)
         chunks, owners = [], []
@@ -365,6 +509,7 @@ class TrackingRemoval(HighDynamicRemoval):
         p = _Part(
             part.index, part.stamp_ns, part.points_map, part.labels, part.intensity, part.pose, testable
         )
+        self._start_probe(p)
         pend.parts.append(p)
         lo, hi = part.points_map.min(axis=0), part.points_map.max(axis=0)
         pend.lo = lo if pend.lo is None else np.minimum(pend.lo, lo)
@@ -384,10 +529,22 @@ class TrackingRemoval(HighDynamicRemoval):
         pend.seen_parts += 1
 
     def _commit(self, parts: list[_Part]) -> None:
-        self._queue.extend(parts)
+        for p in parts:
+            if self._probed(p):
+                self._queue.append(self._seen_through(p))
+            else:
+                self._waiting.append(p)  # into the map once its see-through votes are in
 
-    def _flush(self) -> None:
+    def _flush(self, final: bool = False) -> None:
         """Everything that reached the map during one scan, in one accumulator call."""
+        if final:
+            self._k += self.probe_window  # no more scans: every vote is in
+        if self._active:
+            self._active = [p for p in self._active if not self._probed(p)]
+        if self._waiting:
+            ready = [p for p in self._waiting if self._probed(p)]
+            self._waiting = [p for p in self._waiting if not self._probed(p)]
+            self._queue.extend(self._seen_through(p) for p in ready)
         parts = [p for p in self._queue if len(p.points)]
         self._queue.clear()
         if not parts:
@@ -463,7 +620,7 @@ class TrackingRemoval(HighDynamicRemoval):
 
     def finish(self) -> None:
         self._end(self.tracker.flush())
-        self._flush()
+        self._flush(final=True)
         self.stats.extra["ground"] = self.ground_name
 
     def objects(self) -> list[ObjectRecord]:
