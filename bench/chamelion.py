@@ -134,11 +134,21 @@ def sweep(args: argparse.Namespace) -> None:
                                                "table": {str(k): v for k, v in results.items()}}, indent=1))  # fmt: skip
 
 
+def _taus(method: str, options: dict) -> dict:
+    """The thresholds ``chamelion detect`` uses by default for this method (the CLI's rule)."""
+    if method != "chamelion":
+        return {}
+    from chamelion_cli.detect.detectors.learned import recommended_thresholds
+
+    return recommended_thresholds(options.get("model") or None)
+
+
 def _run_and_score(sc: Path, method: str, options: dict, tag: str = "", **cfg) -> tuple:
+    cfg = {**_taus(method, options), **cfg}
     run = sc / f"run_{method}{tag}"
     summ = detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True,
                   detector_options=options, **cfg)  # fmt: skip
-    s = score_run(run, sc / "session_b", cfg.get("map_path_for_score", sc / "prior_map.pcd"), keep_bev=False)
+    s = score_run(run, sc / "session_b", sc / "prior_map.pcd", keep_bev=False)
     return s, summ
 
 
@@ -196,7 +206,7 @@ def robust(args: argparse.Namespace) -> None:
             write_pcd(vdir / "prior_map.pcd", pts.astype(np.float32), {"label": lab.astype(np.int32)})
             run = vdir / "run_chamelion"
             detect(sc / "session_b", vdir / "prior_map.pcd", run, method="chamelion", force=True,
-                   detector_options=_opts(args))  # fmt: skip
+                   detector_options=_opts(args), **_taus("chamelion", _opts(args)))  # fmt: skip
             s = score_run(run, sc / "session_b", vdir / "prior_map.pcd", keep_bev=False)
             print(f"| {scene} | {sensor} | map voxel {v:g} m | {s.scan.iou:.3f} | {s.map.pr:.3f} | "
                   f"{s.map.rr:.3f} | {s.map.f1:.3f} |", flush=True)  # fmt: skip
