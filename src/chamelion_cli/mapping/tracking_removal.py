@@ -121,6 +121,7 @@ class TrackingRemoval(HighDynamicRemoval):
         probe_min_free: int = 2,
         probe_free_share: float = 0.5,
         probe_part_share: float = 0.0,
+        probe_track_share: float = 0.5,
         probe_empty_is_free: bool = True,
         collect_objects: bool = False,
         object_min_points: int = 1000,
@@ -167,6 +168,7 @@ class TrackingRemoval(HighDynamicRemoval):
         self.probe_min_free = int(probe_min_free)
         self.probe_free_share = float(probe_free_share)
         self.probe_part_share = float(probe_part_share)
+        self.probe_track_share = float(probe_track_share)
         self.probe_empty_is_free = bool(probe_empty_is_free)
         self._k = 0  # scans seen
         self._images: list[tuple[int, np.ndarray, np.ndarray]] = []  # (k, pose, window-min image)
@@ -326,6 +328,19 @@ class TrackingRemoval(HighDynamicRemoval):
             p.free += free[start:end]
             p.occupied += occupied[start:end]
             start = end
+
+    def _mostly_seen_through(self, pend: _Pending) -> bool:
+        """Whether most of a track's voxels (votes so far) were seen through."""
+        if self.probe_track_share <= 0:
+            return False
+        gone = total = 0
+        for p in pend.parts:
+            if p.free is None:
+                continue
+            g = (p.free >= self.probe_min_free) & (p.free >= self.probe_free_share * (p.free + p.occupied))
+            gone += int(g.sum())
+            total += len(g)
+        return total > 0 and gone >= self.probe_track_share * total
 
     def _probed(self, part: _Part) -> bool:
         return part.free is None or self._k - part.probe_k >= self.probe_window
@@ -573,7 +588,7 @@ class TrackingRemoval(HighDynamicRemoval):
     def _end(self, tracks: list[Track]) -> None:
         for t in tracks:
             pend = self._pending.pop(t.id, None)
-            dynamic = self._is_dynamic(t)
+            dynamic = self._is_dynamic(t) or (pend is not None and self._mostly_seen_through(pend))
             self._votes.pop(t.id, None)
             if pend is None:
                 continue
