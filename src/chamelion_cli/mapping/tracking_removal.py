@@ -173,6 +173,7 @@ class TrackingRemoval(HighDynamicRemoval):
         self._k = 0  # scans seen
         self._images: list[tuple[int, np.ndarray, np.ndarray]] = []  # (k, pose, window-min image)
         self._active: list[_Part] = []  # parts still collecting see-through votes
+        self._probe_v: float | None = None  # vertical half window (deg), from the first scan
         self._fresh: list[_Part] = []  # this scan's new parts, to be probed against earlier scans
         self._waiting: list[_Part] = []  # committed parts waiting for their last votes
         self._votes: dict[int, list[int]] = {}
@@ -240,7 +241,9 @@ class TrackingRemoval(HighDynamicRemoval):
         image = self._range_image(frame) if self.see_through or self.free_space_check else None
         window_min = None
         if self.see_through and self._k % self.probe_stride == 0:  # every probe_stride-th scan votes
-            window_min = image.min_filter(self.probe_h_deg, self.probe_v_deg)
+            if self._probe_v is None:
+                self._probe_v = self._vertical_window(image)
+            window_min = image.min_filter(self.probe_h_deg, self._probe_v)
             self._probe(self._active, frame.pose, window_min)  # earlier scans' parts, seen from here
         for code in (-1, -3):
             d = np.flatnonzero(owner == code)
@@ -277,6 +280,18 @@ class TrackingRemoval(HighDynamicRemoval):
         if self._spec is None:
             self._spec = RangeImageSpec.fit(frame.points_sensor, h_res_deg=0.4, v_res_deg=0.5, margin_deg=1.0)
         return RangeImage.from_points(frame.points_sensor, self._spec)
+
+    def _vertical_window(self, image: Any) -> float:
+        """Half height of the vote window: ``probe_v_deg``, or more for sparser beams.
+
+        The window must reach a beam above and below every direction, or the top edge of an
+        object between two beams of another scan looks seen through (16 beams 2 deg apart).
+        """
+        rows = np.flatnonzero(image.occupied.mean(axis=1) > 0.2)
+        if len(rows) < 3:
+            return self.probe_v_deg
+        spacing = float(np.median(np.diff(rows))) * image.spec.v_res_deg
+        return max(self.probe_v_deg, 0.65 * spacing)
 
     def _start_probe(self, part: _Part) -> None:
         """Give a part see-through votes from the stored earlier scans; later scans add theirs."""
