@@ -11,7 +11,7 @@ tau_scan, tau_map in {0.3, ..., 0.9} (the paper's Fig. 9); prints IoU_PC and PR/
 ``compare``: chamelion vs occupancy vs visibility end to end (the CLI's code path), scored with
 ``chamelion score``'s code, on site and office scenarios with 16/32/64-beam and solid-state sensors.
 ``robust``: F1 at ``--pose-noise`` 0 and 1 (same scene and seed), and with the prior map
-re-voxelized at 0.05-0.3 m.
+accumulated at 0.05-0.3 m (site only; the simulator builds the same scenario's map at that voxel).
 ``speed``: a 32-beam site session, 50 m crop: scans/s and ms per stage for chamelion and occupancy
 in the same process, plus the learned detector's own split (voxelize / network / slice).
 """
@@ -33,7 +33,7 @@ from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors.base import get_detector
 from chamelion_cli.detect.map_update import LogOddsMap, MapUpdateConfig
 from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan, detect
-from chamelion_cli.io.pcd import read_pcd, write_pcd
+from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.io.session import open_session
 from chamelion_cli.score.compare import score_run
 from chamelion_cli.score.metrics import MapCounts, ScanCounts, map_counts, scan_counts
@@ -48,11 +48,16 @@ def _machine() -> str:
     return f"{platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} cores"
 
 
-def _scenario(root: Path, scene: str, sensor: str, frames: int, seed: int, pose_noise: float = 0.0) -> Path:
-    out = root / f"{scene}_{sensor}_s{seed}_f{frames}_n{pose_noise:g}"
+def _scenario(
+    root: Path, scene: str, sensor: str, frames: int, seed: int, pose_noise: float = 0.0, voxel: float = 0.1
+) -> Path:
+    tag = "" if voxel == 0.1 else f"_v{voxel:g}"
+    out = root / f"{scene}_{sensor}_s{seed}_f{frames}_n{pose_noise:g}{tag}"
     if not (out / "scenario.json").is_file():
         shutil.rmtree(out, ignore_errors=True)
-        simulate_scenario(out, scene=scene, sensor=sensor, seed=seed, frames=frames, pose_noise=pose_noise)
+        simulate_scenario(
+            out, scene=scene, sensor=sensor, seed=seed, frames=frames, pose_noise=pose_noise, voxel=voxel
+        )
     return out
 
 
@@ -185,29 +190,18 @@ def robust(args: argparse.Namespace) -> None:
     print("\n| scene | sensor | setting | IoU_PC | PR | RR | F1 |")
     print("|---|---|---|---:|---:|---:|---:|")
     for scene, sensor in (("site", "os1-32"), ("office", "os1-32")):
-        for noise in (0.0, 1.0):
+        for noise, align in ((0.0, False), (1.0, False), (1.0, True)):
             sc = _scenario(root, scene, sensor, args.frames, args.seed, pose_noise=noise)
-            s, _ = _run_and_score(sc, "chamelion", _opts(args))
-            print(f"| {scene} | {sensor} | pose noise {noise:g} | {s.scan.iou:.3f} | {s.map.pr:.3f} | "
+            s, _ = _run_and_score(sc, "chamelion", _opts(args), tag="_align" if align else "", align=align)
+            what = f"pose noise {noise:g}" + (" + --align" if align else "")
+            print(f"| {scene} | {sensor} | {what} | {s.scan.iou:.3f} | {s.map.pr:.3f} | "
                   f"{s.map.rr:.3f} | {s.map.f1:.3f} |", flush=True)  # fmt: skip
-        sc = _scenario(root, scene, sensor, args.frames, args.seed)
-        prior = read_pcd(sc / "prior_map.pcd")
+        if scene != "site":
+            continue  # map voxel sizes on one scene: each is a full simulate + detect run
         for v in (0.05, 0.1, 0.2, 0.3):
-            # Re-voxelize the labelled prior map (one point per voxel, the majority label).
-            vdir = sc / f"vox_{v:g}"
-            vdir.mkdir(exist_ok=True)
-            keys = np.floor(prior.points / v).astype(np.int64)
-            _, first, inv = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-            inv = inv.reshape(-1)
-            pts = np.zeros((len(first), 3))
-            np.add.at(pts, inv, prior.points)
-            pts /= np.bincount(inv)[:, None]
-            lab = prior.fields["label"][first]
-            write_pcd(vdir / "prior_map.pcd", pts.astype(np.float32), {"label": lab.astype(np.int32)})
-            run = vdir / "run_chamelion"
-            detect(sc / "session_b", vdir / "prior_map.pcd", run, method="chamelion", force=True,
-                   detector_options=_opts(args), **_taus("chamelion", _opts(args)))  # fmt: skip
-            s = score_run(run, sc / "session_b", vdir / "prior_map.pcd", keep_bev=False)
+            # The same scenario (seed, sessions) with its prior map accumulated at voxel v.
+            sc = _scenario(root, scene, sensor, args.frames, args.seed, voxel=v)
+            s, _ = _run_and_score(sc, "chamelion", _opts(args))
             print(f"| {scene} | {sensor} | map voxel {v:g} m | {s.scan.iou:.3f} | {s.map.pr:.3f} | "
                   f"{s.map.rr:.3f} | {s.map.f1:.3f} |", flush=True)  # fmt: skip
 

@@ -15,8 +15,8 @@ Where the network cannot judge: training maps are built from the very session th
 from, so the network never saw a scan point in a place the map does not cover, and it was trained
 on crops of +-12 m (+-3 m jitter) around the sensor. A scan point whose map column
 (``known_cell`` x ``known_cell`` m) holds no map point at all, or that lies beyond
-``pc_max_range`` (12 m: the half side of the training crops; on the held-out tuning scenarios,
-seed 201, every false change beyond it was one), therefore gets ``p_change`` 0.5: "no evidence", never a change (the classical
+``pc_max_range`` (25 m: about twice the reach of the training crops), therefore gets
+``p_change`` 0.5: "no evidence", never a change (the classical
 detectors treat unknown places the same way).
 
 Map-side caching: everything of the network that depends only on the map (voxels at every
@@ -81,7 +81,7 @@ class LearnedOptions:
     threads: int = 0  # torch CPU threads (0: torch's default)
     cache_margin: float = 5.0  # metres the sensor may move before the map-side cache is rebuilt (0: no cache)
     known_cell: float = 2.0  # a scan point can be new only where the map has points in its column (m; 0: off)
-    pc_max_range: float = 12.0  # scan points beyond this range are not called new (m; 0: no limit)
+    pc_max_range: float = 25.0  # scan points beyond this range are not called new (m; 0: no limit)
 
     def __post_init__(self) -> None:
         if self.device not in ("auto", "cpu", "cuda"):
