@@ -113,7 +113,7 @@ class TrackingRemoval(HighDynamicRemoval):
         test_min_height: float = 0.3,
         see_through: bool = True,
         probe_window: int = 20,
-        probe_stride: int = 2,
+        probe_stride: int = 3,
         probe_margin: float = 0.3,
         probe_margin_per_m: float = 0.02,
         probe_h_deg: float = 0.4,
@@ -122,6 +122,7 @@ class TrackingRemoval(HighDynamicRemoval):
         probe_free_share: float = 0.5,
         probe_part_share: float = 0.0,
         probe_track_share: float = 0.5,
+        probe_large: bool = True,
         probe_empty_is_free: bool = True,
         collect_objects: bool = False,
         object_min_points: int = 1000,
@@ -169,6 +170,7 @@ class TrackingRemoval(HighDynamicRemoval):
         self.probe_free_share = float(probe_free_share)
         self.probe_part_share = float(probe_part_share)
         self.probe_track_share = float(probe_track_share)
+        self.probe_large = bool(probe_large)
         self.probe_empty_is_free = bool(probe_empty_is_free)
         self._k = 0  # scans seen
         self._images: list[tuple[int, np.ndarray, np.ndarray]] = []  # (k, pose, window-min image)
@@ -225,7 +227,7 @@ class TrackingRemoval(HighDynamicRemoval):
         for c in clusters:
             idx = ng[c.indices]
             if float(c.size[:2].max()) > self.max_track_side:
-                owner[idx] = -1  # a building or a wall: static whatever its centroid does
+                owner[idx] = -4 if self.probe_large else -1  # a wall: static whatever its centroid does
                 continue
             m = self.attach_margin
             lo = c.lo - np.array([m, m, self.attach_below])
@@ -245,7 +247,7 @@ class TrackingRemoval(HighDynamicRemoval):
                 self._probe_v = self._vertical_window(image)
             window_min = image.min_filter(self.probe_h_deg, self._probe_v)
             self._probe(self._active, frame.pose, window_min)  # earlier scans' parts, seen from here
-        for code in (-1, -3):
+        for code in (-1, -3, -4):
             d = np.flatnonzero(owner == code)
             part = _Part(
                 frame.index,
@@ -255,7 +257,7 @@ class TrackingRemoval(HighDynamicRemoval):
                 None,
                 frame.pose,
             )
-            if code == -3:
+            if code != -1:
                 self._start_probe(part)
             self._commit([part])
         track_ids, ended = self.tracker.step(dets, frame.stamp_ns * 1e-9, frame.index)
