@@ -7,6 +7,7 @@ its body, so ``chamelion --help`` is instant. Library code raises typed exceptio
 
 from __future__ import annotations
 
+import os
 import sys
 import traceback
 
@@ -98,4 +99,7 @@ def run(argv: list[str] | None = None) -> int:
 
 def main() -> None:
     """Console-script entry point."""
+    # OpenMP threads that spin while waiting made torch 3-10x slower with 2 threads whenever the
+    # other core was busy (measured: 8-scan detect 32 s vs 7 s). Must be set before torch loads.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     sys.exit(run())
