@@ -22,7 +22,8 @@ stray non-ground point is looked up in the range images of the ``probe_window`` 
 after it (every ``probe_stride``-th one). A point that most of the scans which voted saw through
 (their nearest return in a small window around its direction lies beyond it) is dropped; the
 window keeps object edges from voting free. Points wait for their last votes before the map.
-Ground, high points and large clusters (walls) are not tested.
+Points of clusters too large to track (walls, and walkers merged into them) are tested too;
+ground and high points are not.
 """
 
 from __future__ import annotations
