@@ -62,7 +62,8 @@ def _scenario(
 
 
 def _opts(args: argparse.Namespace) -> dict:
-    return {"model": args.model} if args.model else {}
+    # One torch thread: on the shared 2-core machine two threads were measured ~10x slower under load.
+    return {"threads": 1, **({"model": args.model} if args.model else {})}
 
 
 def record_outputs(sc: Path, method: str, options: dict, max_range: float = 50.0) -> dict:
@@ -149,7 +150,8 @@ def _taus(method: str, options: dict) -> dict:
 
 
 def _run_and_score(sc: Path, method: str, options: dict, tag: str = "", **cfg) -> tuple:
-    cfg = {**_taus(method, options), **cfg}
+    # The simulated poses are the true ones: no automatic alignment unless a setting asks for it.
+    cfg = {"align": False, **_taus(method, options), **cfg}
     run = sc / f"run_{method}{tag}"
     summ = detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True,
                   detector_options=options, **cfg)  # fmt: skip
@@ -160,7 +162,8 @@ def _run_and_score(sc: Path, method: str, options: dict, tag: str = "", **cfg) -
 def compare(args: argparse.Namespace) -> None:
     root = Path(args.out)
     rows = []
-    for scene, sensor in FAMILIES:
+    fams = [f for f in FAMILIES if args.scene in ("", f[0]) and args.sensor in ("", f[1])]
+    for scene, sensor in fams:
         sc = _scenario(root, scene, sensor, args.frames, args.seed)
         for method in ("chamelion", "occupancy", "visibility"):
             opts = _opts(args) if method == "chamelion" else {}
@@ -176,7 +179,7 @@ def compare(args: argparse.Namespace) -> None:
     for r in rows:
         print(f"| {r[0]} | {r[1]} | {r[2]} | " + " | ".join(f"{v:.3f}" for v in r[3:7]) + f" | {r[7]:.1f} |")
     wins = []
-    for scene, sensor in FAMILIES:
+    for scene, sensor in fams:
         got = {r[2]: r for r in rows if r[0] == scene and r[1] == sensor}
         c = got["chamelion"]
         wins.append((scene, sensor, all(c[3] > got[m][3] for m in ("occupancy", "visibility")),
@@ -254,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=301)
     p.add_argument("--seeds", default="201")
     p.add_argument("--json", default="")
+    p.add_argument("--scene", default="", help="compare: only this scene family")
+    p.add_argument("--sensor", default="", help="compare: only this sensor")
     args = p.parse_args(argv)
     {"sweep": sweep, "compare": compare, "robust": robust, "speed": speed}[args.what](args)
     return 0
