@@ -245,3 +245,19 @@ def test_batch_of_two_equals_each_sample_alone(rng):
         torch.testing.assert_close(
             out.confidence[batch.map_index[ml]], o.confidence[inp.map_index], atol=1e-5, rtol=1e-5
         )
+
+
+def test_training_after_inference_in_the_same_process(rng):
+    # the engine reuses scratch buffers; one made under inference_mode must not leak into training
+    scan, mp, sl, ml = _scene(rng, 800, 300)
+    d_scan, d_map = cross_domain_distances(scan, mp)
+    net = ChangeNet(SMALL)
+    net.eval()
+    before = predict_points(net, scan, mp)  # runs under torch.inference_mode()
+    net.train()
+    inp = build_input(scan, mp, 0.1)
+    terms = change_loss(net(inp), inp, sl, ml, d_scan, d_map, LossConfig(conf_samples=64))
+    terms.total.backward()
+    grads = [p.grad for p in net.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    assert before.scan_probs.shape == (len(scan), 3)

@@ -72,7 +72,9 @@ def _workspace(name: str, rows: int, cols: int, like: torch.Tensor) -> torch.Ten
     store = getattr(_local, "store", None)
     if store is None:
         store = _local.store = {}
-    key = (name, like.device, like.dtype)
+    # A buffer made under inference_mode is an inference tensor: reusing it outside (training after a
+    # detect run in the same process) raises "Inplace update to inference tensor", so keep them apart.
+    key = (name, like.device, like.dtype, torch.is_inference_mode_enabled())
     buf = store.get(key)
     need = rows * cols
     if buf is None or buf.numel() < need:
