@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from chamelion_cli.errors import InputError
+from chamelion_cli.model.sparse import ops
 from chamelion_cli.model.losses import LossConfig, change_loss, confidence_target, cross_domain_distances
 from chamelion_cli.model.network import (
     ChangeNet,
@@ -253,7 +254,12 @@ def test_training_after_inference_in_the_same_process(rng):
     d_scan, d_map = cross_domain_distances(scan, mp)
     net = ChangeNet(SMALL)
     net.eval()
-    before = predict_points(net, scan, mp)  # runs under torch.inference_mode()
+    previous = ops._backend
+    ops.set_backend("torch")  # the fused numba kernel would bypass the scratch buffers
+    try:
+        before = predict_points(net, scan, mp)  # runs under torch.inference_mode()
+    finally:
+        ops.set_backend(previous)
     net.train()
     inp = build_input(scan, mp, 0.1)
     terms = change_loss(net(inp), inp, sl, ml, d_scan, d_map, LossConfig(conf_samples=64))
