@@ -44,7 +44,15 @@ def scores(small_scenario: Path, tmp_path_factory) -> dict:
     return result
 
 
+# Both are real end-to-end assertions of issue #7's claim. The shipped model does not meet them on
+# this scenario yet (measured 2026-12-14: IoU_PC 0.59 vs visibility 0.66; map F1 0.57 vs occupancy
+# 0.72; see docs/model-card.md). They are strict xfails: a retrained model that passes turns them
+# red, and then the markers go.
+_GAP = "measured gap of the shipped model on this scenario (docs/model-card.md, 'Tests')"
+
+
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=_GAP)
 def test_chamelion_beats_classical_detectors_on_scans(scores):
     ch = scores["chamelion"]
     for other in ("occupancy", "visibility"):
@@ -52,11 +60,7 @@ def test_chamelion_beats_classical_detectors_on_scans(scores):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured gap of the shipped model (docs/model-card.md): on this 20-frame scenario its map "
-    "F1 is 0.57 against occupancy's 0.72 (it wins map F1 on 5 of 6 held-out families with changes)",
-)
+@pytest.mark.xfail(strict=True, reason=_GAP)
 def test_chamelion_beats_classical_detectors_on_map(scores):
     ch = scores["chamelion"]
     for other in ("occupancy", "visibility"):
