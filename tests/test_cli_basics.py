@@ -29,3 +29,12 @@ def test_help_does_not_import_heavy_packages():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().splitlines()[-1] == "[]"
+
+
+def test_help_prose_is_reflowed_but_example_blocks_keep_their_lines():
+    from chamelion_cli.cli import _reflow
+
+    text = "First line\ncontinues here.\n\n[bold]Examples[/bold]\n\n  chamelion a\n  chamelion b"
+    assert (
+        _reflow(text) == "First line continues here.\n\n[bold]Examples[/bold]\n\n  chamelion a\n  chamelion b"
+    )

@@ -59,11 +59,30 @@ def _root(
     _state["debug"] = debug
 
 
+def _reflow(text: str) -> str:
+    """Join the hard-wrapped lines of each prose paragraph so rich wraps them to the terminal.
+
+    Paragraphs are separated by blank lines; a paragraph with an indented line (an example block,
+    a table) keeps its line breaks.
+    """
+    out = []
+    for para in text.split("\n\n"):
+        lines = para.split("\n")
+        if len(lines) > 1 and not any(line[:1].isspace() for line in lines):
+            para = " ".join(line.strip() for line in lines)
+        out.append(para)
+    return "\n\n".join(out)
+
+
 def _register_commands() -> None:
     from chamelion_cli.commands import ALL
 
     for module in ALL:
         module.register(app)
+    for command in app.registered_commands:
+        text = command.help or (command.callback.__doc__ if command.callback else None)
+        if text:
+            command.help = _reflow(text)
 
 
 _register_commands()
