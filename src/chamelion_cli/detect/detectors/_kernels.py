@@ -195,3 +195,29 @@ def map_ray_pass(
             margin,
         )
     return flat, rng, state, margin
+
+
+def frame_ray_pass(
+    map_points: np.ndarray, pose: np.ndarray, scan_points: np.ndarray, scan_img: object, options: object
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`map_ray_pass` of map points against one scan's range image, tolerances from ``options``.
+
+    ``scan_img`` is a :class:`~chamelion_cli.geometry.range_image.RangeImage` of ``scan_points``;
+    ``options`` any detector options with ``window_h_deg``, ``window_v_deg``, ``tol_abs``,
+    ``tol_rel``, ``require_ray``, ``lateral_abs`` and ``lateral_rel`` (occupancy and visibility).
+    """
+    o = options
+    return map_ray_pass(
+        map_points,
+        pose,
+        scan_img.spec,
+        scan_img.ranges,
+        scan_img.min_filter(o.window_h_deg, o.window_v_deg),
+        o.tol_abs,
+        o.tol_rel,
+        o.require_ray,
+        scan_points,
+        scan_img.index,
+        o.lateral_abs,
+        o.lateral_rel,
+    )

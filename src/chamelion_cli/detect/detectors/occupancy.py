@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from chamelion_cli.detect.detectors._ground import MapGround
-from chamelion_cli.detect.detectors._kernels import SEEN, map_ray_pass
+from chamelion_cli.detect.detectors._kernels import SEEN, frame_ray_pass
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
 from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec
 from chamelion_cli.geometry.voxels import pack_keys, unpack_keys, voxel_coords
@@ -151,20 +151,8 @@ class OccupancyDetector:
                 frame.points[vi], o.h_res_deg, o.v_res_deg, min_range=cfg.min_range, max_range=cfg.max_range
             )
             scan_img = RangeImage.from_points(frame.points, spec, frame.valid)
-            wmin = scan_img.min_filter(o.window_h_deg, o.window_v_deg)
-            _flat, _rng, state, _margin = map_ray_pass(
-                frame.map_points,
-                frame.pose,
-                spec,
-                scan_img.ranges,
-                wmin,
-                o.tol_abs,
-                o.tol_rel,
-                o.require_ray,
-                frame.points,
-                scan_img.index,
-                o.lateral_abs,
-                o.lateral_rel,
+            _flat, _rng, state, _margin = frame_ray_pass(
+                frame.map_points, frame.pose, frame.points, scan_img, o
             )
             seen = state == SEEN
             nvox = self._map_keys.size

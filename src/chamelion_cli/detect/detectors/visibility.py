@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from chamelion_cli.detect.detectors._ground import MapGround
-from chamelion_cli.detect.detectors._kernels import map_ray_pass, observation, zbuffer
+from chamelion_cli.detect.detectors._kernels import frame_ray_pass, observation, zbuffer
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
 from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec, project
 from chamelion_cli.geometry.voxels import pack_keys, voxel_coords
@@ -178,20 +178,8 @@ class VisibilityDetector:
         # --- map side: seen through = gone, hit = still there, anything else = no evidence.
         map_img = None
         if k:
-            wmin = scan_img.min_filter(o.window_h_deg, o.window_v_deg)
-            flat, rng_m, state, margin = map_ray_pass(
-                frame.map_points,
-                frame.pose,
-                spec,
-                scan_img.ranges,
-                wmin,
-                o.tol_abs,
-                o.tol_rel,
-                o.require_ray,
-                frame.points,
-                scan_img.index,
-                o.lateral_abs,
-                o.lateral_rel,
+            flat, rng_m, state, margin = frame_ray_pass(
+                frame.map_points, frame.pose, frame.points, scan_img, o
             )
             supported = np.zeros(k, dtype=bool)
             if self._support is not None:
