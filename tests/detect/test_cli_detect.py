@@ -262,3 +262,32 @@ def test_score_against_another_map_carries_labels(inputs, scene, tmp_path):
     assert abs(m["removed_nc"] + m["kept_nc"] - n_nc) <= 0.02 * n_nc
     assert m["kept_static"] + m["removed_static"] + m["removed_nc"] + m["kept_nc"] == len(sub)
     assert m["rr"] > 0.5 and m["pr"] > 0.999
+
+
+@register_detector
+class _Recommends:
+    name = "test-recommends"
+
+    def recommended_thresholds(self):
+        return {"tau_scan": 0.3, "tau_map": 0.8}
+
+    def prepare(self, prior_map, config):
+        pass
+
+    def detect(self, frame):
+        return DetectionOutput(
+            np.zeros(frame.num_points),
+            np.zeros(frame.num_points),
+            np.zeros(frame.num_map_points),
+            np.zeros(frame.num_map_points),
+        )
+
+
+def test_detector_recommended_thresholds_apply_unless_given(inputs, tmp_path):
+    assert _detect(inputs, "-o", str(tmp_path / "r"), "--method", "test-recommends") == 0
+    cfg = json.loads((tmp_path / "r" / "run.json").read_text())["config"]
+    assert (cfg["tau_scan"], cfg["tau_map"]) == (0.3, 0.8)
+    code = _detect(inputs, "-o", str(tmp_path / "g"), "--method", "test-recommends", "--tau-scan", "0.6")
+    assert code == 0
+    cfg = json.loads((tmp_path / "g" / "run.json").read_text())["config"]
+    assert (cfg["tau_scan"], cfg["tau_map"]) == (0.6, 0.8)

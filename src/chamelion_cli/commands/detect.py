@@ -31,16 +31,6 @@ def _parse_opts(items: list[str]) -> dict[str, str]:
     return out
 
 
-def _default_thresholds(method: str, options: dict[str, str]) -> dict[str, float]:
-    """tau_scan / tau_map when not given: the learned model's recommended pair, else 0.5 each."""
-    taus = {"tau_scan": 0.5, "tau_map": 0.5}
-    if method == "chamelion":
-        from chamelion_cli.detect.detectors.learned import recommended_thresholds
-
-        taus.update(recommended_thresholds(options.get("model") or None))
-    return taus
-
-
 def register(app: typer.Typer) -> None:
     """Add the command to the app."""
 
@@ -108,7 +98,6 @@ def register(app: typer.Typer) -> None:
         options = _parse_opts(opt)
         if model is not None:
             options["model"] = str(model)
-        taus = _default_thresholds(method, options)
         summary = detect(
             session,
             map_path,
@@ -123,8 +112,8 @@ def register(app: typer.Typer) -> None:
             detector_options=options,
             max_range=max_range,
             min_range=min_range,
-            tau_scan=taus["tau_scan"] if tau_scan is None else tau_scan,
-            tau_map=taus["tau_map"] if tau_map is None else tau_map,
+            tau_scan=tau_scan,
+            tau_map=tau_map,
             prior=prior,
             clamp_min=None if no_clamp else clamp_min,
             clamp_max=None if no_clamp else clamp_max,

@@ -308,7 +308,8 @@ def detect(
     """Run change detection over a session against a prior map and write the run directory.
 
     ``config`` takes the :class:`DetectConfig` fields (max_range, tau_scan, tau_map, prior,
-    clamp_min, clamp_max, publish_every, ...); any other keyword is a detector option (as are the
+    clamp_min, clamp_max, publish_every, ...); tau_scan / tau_map left out or None take the
+    detector's recommended pair (the learned model's checkpoint), else 0.5; any other keyword is a detector option (as are the
     entries of ``detector_options``). Raises typed errors (:mod:`chamelion_cli.errors`) for bad input.
     """
     from chamelion_cli.io.session import open_session
@@ -316,8 +317,16 @@ def detect(
     out = Path(out_dir)
     pipeline_kwargs, extra = DetectConfig.split_kwargs(config)
     options = {**(detector_options or {}), **extra}
-    cfg = DetectConfig(method=method, options=options, **pipeline_kwargs)
     detector = get_detector(method, **options)  # unknown method / options fail before any work
+    # tau_scan / tau_map not given (or None): the detector's recommended pair when it has one
+    # (the learned model stores it in its checkpoint), else DetectConfig's defaults.
+    recommended = getattr(detector, "recommended_thresholds", dict)()
+    for name in ("tau_scan", "tau_map"):
+        if pipeline_kwargs.get(name) is None:
+            pipeline_kwargs.pop(name, None)
+            if name in recommended:
+                pipeline_kwargs[name] = recommended[name]
+    cfg = DetectConfig(method=method, options=options, **pipeline_kwargs)
     effective = getattr(detector, "options", None)
     if dataclasses.is_dataclass(effective) and not isinstance(effective, type):
         cfg.options = dataclasses.asdict(effective)  # record every option, defaults included

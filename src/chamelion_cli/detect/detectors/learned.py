@@ -105,6 +105,10 @@ class LearnedDetector:
         self.voxel = 0.2
         self.timings: dict[str, float] = {"voxelize": 0.0, "network": 0.0, "slice": 0.0}
 
+    def recommended_thresholds(self) -> dict[str, float]:
+        """The checkpoint's recommended ``tau_scan`` / ``tau_map`` (used where the caller gave none)."""
+        return recommended_thresholds(self.options.model or None)
+
     def prepare(self, prior_map: Any, config: Any) -> None:
         """Load the weights once (fused for inference) and pick the device."""
         import torch
