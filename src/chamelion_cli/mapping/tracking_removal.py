@@ -62,6 +62,8 @@ class _Part:
     probe_points: np.ndarray | None = None
     probe_inverse: np.ndarray | None = None
     probe_k: int = -1
+    lo: np.ndarray | None = None  # box of the points (held track parts)
+    hi: np.ndarray | None = None
 
 
 @dataclass
@@ -98,6 +100,7 @@ class TrackingRemoval(HighDynamicRemoval):
         ground_tolerance: float = 0.03,
         attach_margin: float = 0.15,
         attach_below: float = 0.3,
+        attach_reach: float = 1.0,
         fragment_margin: float = 0.3,
         max_object_height: float = 2.3,
         split_cell: tuple[float, float, float] | None = (0.12, 0.12, 0.5),
@@ -111,6 +114,7 @@ class TrackingRemoval(HighDynamicRemoval):
         evidence_min_votes: int = 8,
         evidence_free_share: float = 0.3,
         evidence_confirm_share: float = 0.7,
+        evidence_box_margin: float = 0.2,
         test_min_height: float = 0.3,
         see_through: bool = True,
         probe_window: int = 20,
@@ -146,6 +150,7 @@ class TrackingRemoval(HighDynamicRemoval):
         self.ground_tolerance = float(ground_tolerance)
         self.attach_margin = float(attach_margin)
         self.attach_below = float(attach_below)
+        self.attach_reach = float(attach_reach)
         self.fragment_margin = float(fragment_margin)
         self.max_object_height = float(max_object_height)
         self.split_cell = split_cell
@@ -159,6 +164,7 @@ class TrackingRemoval(HighDynamicRemoval):
         self.evidence_min_votes = int(evidence_min_votes)
         self.evidence_free_share = float(evidence_free_share)
         self.evidence_confirm_share = float(evidence_confirm_share)
+        self.evidence_box_margin = float(evidence_box_margin)
         self.test_min_height = float(test_min_height)
         self.see_through = bool(see_through)
         self.probe_window = int(probe_window)
@@ -231,7 +237,12 @@ class TrackingRemoval(HighDynamicRemoval):
                 owner[idx] = -4 if self.probe_large else -1  # a wall: static whatever its centroid does
                 continue
             m = self.attach_margin
-            lo = c.lo - np.array([m, m, self.attach_below])
+            # A standing object takes the low points under it down to the ground, however far
+            # below its lowest clustered point they are: beyond 15 m the rings are half a metre
+            # apart, and the feet of a walker are often a ring below the rest of it. An object
+            # floating higher (a table top, a canopy) reaches only ``attach_below`` down.
+            below = np.inf if float(h[idx].min()) <= self.attach_reach else self.attach_below
+            lo = c.lo - np.array([m, m, below])
             hi = c.hi + np.array([m, m, 0.0])
             a, b = np.searchsorted(att_x, [lo[0], hi[0]])
             cand = att_order[a:b]
@@ -485,20 +496,36 @@ class TrackingRemoval(HighDynamicRemoval):
         now = frame.stamp_ns
         lag = int(self.evidence_lag * 1e9)
         chunks, owners = [], []
+        m = self.evidence_box_margin
+        chunks, owners = [], []
         for tid, pend in candidates:
-            old: list[np.ndarray] = []
-            for p in reversed(pend.parts):  # the latest parts at least `lag` old
-                if now - p.stamp_ns >= lag and p.testable is not None and p.testable.any():
-                    old.append(p.points[p.testable])
-                    if len(old) == 3:
+            # Two samples per track: the latest parts at least `lag` old ("near"), and the latest
+            # ones whose box (grown by a margin) misses the track's latest box ("far": where it
+            # was when it was wholly elsewhere). An object longer than the way it goes in `lag`
+            # (a car at walking pace) still covers its near old points, which vote "occupied"
+            # only because it is still there; a surface seen sliding is still there at its far
+            # old places too. The verdict takes the far votes once there are enough of them.
+            track = self.tracker.tracks[tid]
+            t_lo, t_hi = track.lo[:2] - m, track.hi[:2] + m
+            near: list[np.ndarray] = []
+            far: list[np.ndarray] = []
+            for p in reversed(pend.parts):
+                if now - p.stamp_ns < lag or p.testable is None or not p.testable.any():
+                    continue
+                if len(near) < 3:
+                    near.append(p.points[p.testable])
+                if not ((p.lo[:2] <= t_hi).all() and (p.hi[:2] >= t_lo).all()):
+                    far.append(p.points[p.testable])
+                    if len(far) == 3:
                         break
-            if not old:
-                continue
-            pts = np.concatenate(old)
-            if len(pts) > self.evidence_points:
-                pts = pts[np.linspace(0, len(pts) - 1, self.evidence_points).astype(np.int64)]
-            chunks.append(pts)
-            owners.append(np.full(len(pts), tid, np.int64))
+            for kind, old in ((0, near), (2, far)):
+                if not old:
+                    continue
+                pts = np.concatenate(old)
+                if len(pts) > self.evidence_points:
+                    pts = pts[np.linspace(0, len(pts) - 1, self.evidence_points).astype(np.int64)]
+                chunks.append(pts)
+                owners.append(np.full(len(pts), 2 * tid + kind // 2, np.int64))
         if not chunks:
             return
         pts = np.concatenate(chunks)
@@ -510,13 +537,20 @@ class TrackingRemoval(HighDynamicRemoval):
         margin = 0.25 + 0.02 * rng
         free = ok & (seen > rng + margin)
         occupied = ok & (np.abs(seen - rng) <= margin)
-        tids, inv = np.unique(owner, return_inverse=True)
-        n_free = np.bincount(inv, weights=free, minlength=len(tids))
-        n_occ = np.bincount(inv, weights=occupied, minlength=len(tids))
-        for tid, f, o in zip(tids.tolist(), n_free.tolist(), n_occ.tolist(), strict=True):
-            votes = self._votes.setdefault(tid, [0, 0])
-            votes[0] += int(f)
-            votes[1] += int(o)
+        keys, inv = np.unique(owner, return_inverse=True)
+        n_free = np.bincount(inv, weights=free, minlength=len(keys))
+        n_occ = np.bincount(inv, weights=occupied, minlength=len(keys))
+        for key, f, o in zip(keys.tolist(), n_free.tolist(), n_occ.tolist(), strict=True):
+            votes = self._votes.setdefault(key // 2, [0, 0, 0, 0])
+            votes[2 * (key % 2)] += int(f)
+            votes[2 * (key % 2) + 1] += int(o)
+
+    def _evidence(self, track: Track) -> tuple[int, int]:
+        """(free, occupied) votes on a track: the far ones when there are enough, else the near."""
+        v = self._votes.get(track.id, (0, 0, 0, 0))
+        if v[2] + v[3] >= self.evidence_min_votes:
+            return v[2], v[3]
+        return v[0], v[1]
 
     def _is_dynamic(self, track: Track) -> bool:
         """Final verdict from the motion rule and the free-space votes.
@@ -529,7 +563,7 @@ class TrackingRemoval(HighDynamicRemoval):
         cfg = self.tracker.config
         if track.hits < cfg.min_hits or track.max_displacement <= cfg.min_motion:
             return False
-        free, occupied = self._votes.get(track.id, (0, 0))
+        free, occupied = self._evidence(track)
         votes = free + occupied
         if track.dynamic:
             return not (votes >= self.evidence_min_votes and free < self.evidence_free_share * votes)
@@ -545,6 +579,7 @@ class TrackingRemoval(HighDynamicRemoval):
         self._start_probe(p)
         pend.parts.append(p)
         lo, hi = part.points_map.min(axis=0), part.points_map.max(axis=0)
+        p.lo, p.hi = lo, hi
         pend.lo = lo if pend.lo is None else np.minimum(pend.lo, lo)
         pend.hi = hi if pend.hi is None else np.maximum(pend.hi, hi)
         if not self.collect_objects or pend.too_big:
