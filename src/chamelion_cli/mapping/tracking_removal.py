@@ -62,8 +62,25 @@ class _Part:
     probe_points: np.ndarray | None = None
     probe_inverse: np.ndarray | None = None
     probe_k: int = -1
+    n_free: np.ndarray | None = None  # free votes by count (``free`` is weighted by time)
     lo: np.ndarray | None = None  # box of the points (held track parts)
     hi: np.ndarray | None = None
+
+
+@dataclass
+class _Cohort:
+    """The probed points of every part that started its see-through test in one scan.
+
+    Votes are counted here, one array per cohort; each part's ``free``/``occupied``/``n_free``
+    are views into them. One projection per stored scan then serves all cohorts at once, with
+    no Python loop over the (many, small) parts.
+    """
+
+    k: int
+    points: np.ndarray
+    free: np.ndarray
+    occupied: np.ndarray
+    n_free: np.ndarray
 
 
 @dataclass
@@ -119,6 +136,8 @@ class TrackingRemoval(HighDynamicRemoval):
         see_through: bool = True,
         probe_window: int = 20,
         probe_stride: int = 3,
+        probe_long_window: int = 60,
+        probe_long_stride: int = 10,
         probe_margin: float = 0.3,
         probe_margin_per_m: float = 0.02,
         probe_h_deg: float = 0.4,
@@ -169,6 +188,10 @@ class TrackingRemoval(HighDynamicRemoval):
         self.see_through = bool(see_through)
         self.probe_window = int(probe_window)
         self.probe_stride = max(1, int(probe_stride))
+        self.probe_long_stride = max(0, int(probe_long_stride))
+        self.probe_long_window = int(probe_long_window) if self.probe_long_stride else 0
+        # Scans a point waits for its last vote.
+        self._horizon = max(self.probe_window, self.probe_long_window)
         self.probe_margin = float(probe_margin)
         self.probe_margin_per_m = float(probe_margin_per_m)
         self.probe_h_deg = float(probe_h_deg)
@@ -181,10 +204,10 @@ class TrackingRemoval(HighDynamicRemoval):
         self.probe_empty_is_free = bool(probe_empty_is_free)
         self._k = 0  # scans seen
         self._images: list[tuple[int, np.ndarray, np.ndarray]] = []  # (k, pose, window-min image)
-        self._active: list[_Part] = []  # parts still collecting see-through votes
+        self._active: list[_Cohort] = []  # parts still collecting see-through votes
         self._probe_v: float | None = None  # vertical half window (deg), from the first scan
         self._fresh: list[_Part] = []  # this scan's new parts, to be probed against earlier scans
-        self._waiting: list[_Part] = []  # committed parts waiting for their last votes
+        self._waiting: dict[int, list[_Part]] = {}  # committed parts by the scan their votes are in
         self._votes: dict[int, list[int]] = {}
         self._queue: list[_Part] = []
         self._spec = None
@@ -254,11 +277,11 @@ class TrackingRemoval(HighDynamicRemoval):
             det_idx.append(idx)
         image = self._range_image(frame) if self.see_through or self.free_space_check else None
         window_min = None
-        if self.see_through and self._k % self.probe_stride == 0:  # every probe_stride-th scan votes
+        if self.see_through and self._votes_at(self._k):
             if self._probe_v is None:
                 self._probe_v = self._vertical_window(image)
             window_min = image.min_filter(self.probe_h_deg, self._probe_v)
-            self._probe(self._active, frame.pose, window_min)  # earlier scans' parts, seen from here
+            self._probe(self._active, self._k, frame.pose, window_min)  # earlier scans' parts, seen from here
         for code in (-1, -3, -4):
             d = np.flatnonzero(owner == code)
             part = _Part(
@@ -283,7 +306,7 @@ class TrackingRemoval(HighDynamicRemoval):
         self._probe_fresh()
         if window_min is not None:
             self._images.append((self._k, frame.pose, window_min))
-        self._images = [im for im in self._images if self._k + 1 - im[0] < self.probe_window]
+        self._images = [im for im in self._images if self._k + 1 - im[0] < self._horizon]
         self._k += 1
         self._flush()
 
@@ -317,22 +340,54 @@ class TrackingRemoval(HighDynamicRemoval):
         _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
         part.probe_points = part.points[first]
         part.probe_inverse = inverse.reshape(-1)
-        part.free = np.zeros(len(first), np.int32)
-        part.occupied = np.zeros(len(first), np.int32)
         part.probe_k = self._k
         self._fresh.append(part)
 
     def _probe_fresh(self) -> None:
-        # All of this scan's new parts at once against each stored scan: one projection per scan.
+        # All of this scan's new parts in one cohort, against each stored scan.
         if not self._fresh:
             return
-        for _, pose, window_min in self._images:
-            self._probe(self._fresh, pose, window_min)
-        self._active.extend(self._fresh)
+        pts = np.concatenate([p.probe_points for p in self._fresh])
+        n = len(pts)
+        cohort = _Cohort(
+            self._k, pts, np.zeros(n, np.float32), np.zeros(n, np.float32), np.zeros(n, np.int16)
+        )
+        start = 0
+        for p in self._fresh:
+            end = start + len(p.probe_points)
+            p.free, p.occupied, p.n_free = (
+                cohort.free[start:end],
+                cohort.occupied[start:end],
+                cohort.n_free[start:end],
+            )
+            start = end
+        for k, pose, window_min in self._images:
+            self._probe([cohort], k, pose, window_min)
+        self._active.append(cohort)
         self._fresh = []
 
-    def _probe(self, parts: list[_Part], pose: np.ndarray, window_min: np.ndarray) -> None:
-        """Votes of one scan (its pose and window-min range image) for the points of ``parts``.
+    def _votes_at(self, k: int) -> bool:
+        """Whether scan ``k`` votes: every ``probe_stride``-th, and every ``probe_long_stride``-th."""
+        return k % self.probe_stride == 0 or (self.probe_long_stride > 0 and k % self.probe_long_stride == 0)
+
+    def _vote_weight(self, k_image: int, k_part: int) -> float:
+        """How much the vote of scan ``k_image`` on a part of scan ``k_part`` counts (0: none).
+
+        Within ``probe_window`` scans, every ``probe_stride``-th scan votes; beyond it, up to
+        ``probe_long_window``, every ``probe_long_stride``-th one, its vote weighted by the time
+        it stands for, so that the share of free votes is the share of time the point's place
+        was seen free. The long window is what clears a walker who stood still for seconds:
+        where it stood was seen through before it came and after it left.
+        """
+        dt = abs(k_image - k_part)
+        if dt < self.probe_window and k_image % self.probe_stride == 0:
+            return 1.0
+        if self.probe_window <= dt < self.probe_long_window and k_image % self.probe_long_stride == 0:
+            return self.probe_long_stride / self.probe_stride
+        return 0.0
+
+    def _probe(self, cohorts: list[_Cohort], k_image: int, pose: np.ndarray, window_min: np.ndarray) -> None:
+        """Votes of one scan (its pose and window-min range image) for the points of ``cohorts``.
 
         Free: the nearest return of the scan within a small window around the point's direction
         lies well beyond it (the ray went through; the window keeps object edges from voting
@@ -340,9 +395,10 @@ class TrackingRemoval(HighDynamicRemoval):
         """
         from chamelion_cli.geometry.range_image import project
 
-        if not parts:
+        voting = [(c, w) for c in cohorts if (w := self._vote_weight(k_image, c.k)) > 0]
+        if not voting:
             return
-        pts = np.concatenate([p.probe_points for p in parts])
+        pts = np.concatenate([c.points for c, _ in voting]) if len(voting) > 1 else voting[0][0].points
         local = (pts - pose[:3, 3]) @ pose[:3, :3]
         row, col, rng, inside = project(local, self._spec)
         seen = window_min[row, col]
@@ -352,10 +408,11 @@ class TrackingRemoval(HighDynamicRemoval):
             free &= np.isfinite(seen)
         occupied = inside & (np.abs(seen - rng) <= margin)
         start = 0
-        for p in parts:
-            end = start + len(p.free)
-            p.free += free[start:end]
-            p.occupied += occupied[start:end]
+        for c, w in voting:
+            end = start + len(c.points)
+            c.free += w * free[start:end]
+            c.occupied += w * occupied[start:end]
+            c.n_free += free[start:end]
             start = end
 
     def _mostly_seen_through(self, pend: _Pending) -> bool:
@@ -366,19 +423,19 @@ class TrackingRemoval(HighDynamicRemoval):
         for p in pend.parts:
             if p.free is None:
                 continue
-            g = (p.free >= self.probe_min_free) & (p.free >= self.probe_free_share * (p.free + p.occupied))
+            g = (p.n_free >= self.probe_min_free) & (p.free >= self.probe_free_share * (p.free + p.occupied))
             gone += int(g.sum())
             total += len(g)
         return total > 0 and gone >= self.probe_track_share * total
 
     def _probed(self, part: _Part) -> bool:
-        return part.free is None or self._k - part.probe_k >= self.probe_window
+        return part.probe_k < 0 or self._k - part.probe_k >= self._horizon
 
     def _seen_through(self, part: _Part) -> _Part:
         """The part without its points that later or earlier scans saw through."""
         if part.free is None:
             return part
-        gone = (part.free >= self.probe_min_free) & (
+        gone = (part.n_free >= self.probe_min_free) & (
             part.free >= self.probe_free_share * (part.free + part.occupied)
         )
         if self.probe_part_share > 0:
@@ -600,19 +657,17 @@ class TrackingRemoval(HighDynamicRemoval):
         for p in parts:
             if self._probed(p):
                 self._queue.append(self._seen_through(p))
-            else:
-                self._waiting.append(p)  # into the map once its see-through votes are in
+            else:  # into the map once its see-through votes are in
+                self._waiting.setdefault(p.probe_k + self._horizon, []).append(p)
 
     def _flush(self, final: bool = False) -> None:
         """Everything that reached the map during one scan, in one accumulator call."""
         if final:
-            self._k += self.probe_window  # no more scans: every vote is in
+            self._k += self._horizon  # no more scans: every vote is in
         if self._active:
-            self._active = [p for p in self._active if not self._probed(p)]
-        if self._waiting:
-            ready = [p for p in self._waiting if self._probed(p)]
-            self._waiting = [p for p in self._waiting if not self._probed(p)]
-            self._queue.extend(self._seen_through(p) for p in ready)
+            self._active = [c for c in self._active if self._k - c.k < self._horizon]
+        for k in [k for k in self._waiting if k <= self._k]:
+            self._queue.extend(self._seen_through(p) for p in self._waiting.pop(k))
         parts = [p for p in self._queue if len(p.points)]
         self._queue.clear()
         if not parts:
