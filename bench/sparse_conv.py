@@ -20,9 +20,13 @@ import statistics
 import time
 
 import numpy as np
+
+# As the CLI does: spinning OpenMP workers make 2-thread torch several times slower whenever the
+# other core is busy (docs/benchmarks.md); must be set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch
 
-from chamelion_cli.model.network import ChangeNet, MapCache, build_input
+from chamelion_cli.model.network import ChangeNet, ChangeNetConfig, MapCache, build_input
 from chamelion_cli.model.sparse import (
     Coords,
     KernelMap,
@@ -182,38 +186,57 @@ def bench_conv(points: np.ndarray, targets: list[int], repeat: int) -> list[dict
     return rows
 
 
-def bench_network(scan: np.ndarray, map_points: np.ndarray, repeat: int) -> dict:
-    torch.manual_seed(0)
-    net = ChangeNet().eval()
-    fused = net.fused()
+CONFIGS = {
+    "default": {},  # CPU-sized: one conv per decoder stage, a 1x1 at the finest
+    "authors": {"decoder_convs": (2, 2, 2, 2)},  # a residual block in every decoder stage
+}
+
+
+def bench_network(scan: np.ndarray, map_points: np.ndarray, voxel: float, repeat: int) -> dict:
+    """Per-frame costs of the default network and the authors' variant on one input, interleaved."""
     res: dict = {}
-    inp = build_input(scan, map_points, 0.1)
+    nets = {}
+    for name, kw in CONFIGS.items():
+        torch.manual_seed(0)
+        net = ChangeNet(ChangeNetConfig(voxel_size=voxel, **kw)).eval()
+        nets[name] = (net, net.fused())
+    inp = build_input(scan, map_points, voxel)
     res["voxels"] = inp.num_voxels
     res["map_voxels"] = inp.n_map
     res["scan_voxels"] = inp.num_voxels - inp.n_map
     res["scan_points"] = len(scan)
     with torch.inference_mode():
-        res["build_input"] = _time(lambda: build_input(scan, map_points, 0.1), repeat)
+        net, fused = nets["default"]
+        res["build_input"] = _time(lambda: build_input(scan, map_points, voxel), repeat)
         # Uncached: a new input each call, so kernel maps are rebuilt (the whole per-frame cost).
-        res["uncached_eval"] = _time(lambda: net(build_input(scan, map_points, 0.1)), repeat)
-        res["uncached_fused"] = _time(lambda: fused(build_input(scan, map_points, 0.1)), repeat)
-        t0 = time.perf_counter()
-        cache = MapCache(fused, map_points)
-        res["cache_build"] = ((time.perf_counter() - t0) * 1000.0, float("nan"))
-        res["cached_input"] = _time(lambda: cache.input(scan), repeat)
-        res["cached_fused"] = _time(lambda: fused(cache.input(scan)), repeat)
-        # Forward alone on a prepared input (kernel maps already built): the pure network cost.
-        prepared = build_input(scan, map_points, 0.1)
-        fused(prepared)
-        res["forward_only"] = _time(lambda: fused(prepared), repeat)
-        set_backend("torch")
-        try:
-            res["cached_fused_torch_backend"] = _time(lambda: fused(cache.input(scan)), repeat)
-            res["forward_only_torch_backend"] = _time(lambda: fused(prepared), repeat)
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                res["forward_only_bf16_autocast"] = _time(lambda: fused(prepared), max(2, repeat // 2))
-        finally:
-            set_backend("auto")
+        res["uncached_fused"] = _time(lambda: fused(build_input(scan, map_points, voxel)), repeat)
+        caches = {}
+        for name, (_, f) in nets.items():
+            t0 = time.perf_counter()
+            caches[name] = MapCache(f, map_points)
+            res[f"{name}_cache_build"] = ((time.perf_counter() - t0) * 1000.0, float("nan"))
+        # Interleave the variants, so load changes on this shared machine hit them alike.
+        for backend in ("torch", "auto"):
+            set_backend(backend)
+            try:
+                runs: dict[str, list] = {}
+                for _ in range(repeat):
+                    for name, (_, f) in nets.items():
+                        prepared = caches[name].input(scan)
+                        f(prepared)
+                        runs.setdefault(f"{name}_{backend}_input", []).append(
+                            _time(lambda c=caches[name]: c.input(scan), 1)
+                        )
+                        runs.setdefault(f"{name}_{backend}_forward", []).append(
+                            _time(lambda f=f, p=prepared: f(p), 1)
+                        )
+                for key, vals in runs.items():
+                    res[key] = (float(np.median([v[0] for v in vals])), float(min(v[1] for v in vals)))
+            finally:
+                set_backend("auto")
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            prepared = caches["default"].input(scan)
+            res["default_bf16_autocast_forward"] = _time(lambda: fused(prepared), max(2, repeat // 2))
     return res
 
 
@@ -244,28 +267,39 @@ def main() -> None:
             f"({r['fwd_naive'][0] / r['fwd'][0]:.1f}x) | {cell(r['fb'])} | {cell(r['fb_naive'])} "
             f"({r['fb_naive'][0] / r['fb'][0]:.1f}x) |"
         )
-    for name, (s, m) in {
-        "50 m crop": (scan, map_points),
-        "30 m crop": (scan, map_points[np.linalg.norm(map_points[:, :2] - [1.0, 0.5], axis=1) < 30]),
-    }.items():
-        r = bench_network(s, m, args.repeat)
+    crops = {
+        "0.1 m voxels, 50 m crop": (0.1, scan, map_points),
+        "0.1 m voxels, 30 m crop": (
+            0.1,
+            scan,
+            map_points[np.linalg.norm(map_points[:, :2] - [1.0, 0.5], axis=1) < 30],
+        ),
+        "0.2 m voxels (the shipped model's), 50 m crop": (0.2, scan, map_points),
+    }
+    for title, (voxel, s, m) in crops.items():
+        r = bench_network(s, m, voxel, args.repeat)
         print(
-            f"\nnetwork ({name}): {r['scan_points']:,} scan points -> {r['scan_voxels']:,} scan voxels + "
+            f"\nnetwork, {title}: {r['scan_points']:,} scan points -> {r['scan_voxels']:,} scan voxels + "
             f"{r['map_voxels']:,} map voxels = {r['voxels']:,}"
         )
-        for k in (
-            "build_input",
-            "uncached_eval",
-            "uncached_fused",
-            "cache_build",
-            "cached_input",
-            "cached_fused",
-            "forward_only",
-            "cached_fused_torch_backend",
-            "forward_only_torch_backend",
-            "forward_only_bf16_autocast",
-        ):
-            print(f"- {k}: {r[k][0]:.1f} ms wall [{r[k][1]:.0f} ms CPU]")
+        print(
+            f"- default, build_input {cell(r['build_input'])}; uncached (build_input + forward) {cell(r['uncached_fused'])}"
+        )
+        for name in CONFIGS:
+            print(f"- {name}: MapCache build {r[name + '_cache_build'][0]:.0f} ms")
+        print(
+            "\n| network | backend | forward ms | per 100k voxels | scan-side input ms | per frame ms | forward vs authors |"
+        )
+        print("|---|---|---:|---:|---:|---:|---:|")
+        for backend in ("torch", "auto"):
+            base = r[f"authors_{backend}_forward"][0]
+            for name in CONFIGS:
+                fw, inp = r[f"{name}_{backend}_forward"], r[f"{name}_{backend}_input"]
+                print(
+                    f"| {name} | {backend} | {cell(fw)} | {fw[0] * 1e5 / r['voxels']:.1f} | {cell(inp)} | "
+                    f"{fw[0] + inp[0]:.1f} | {fw[0] / base:.2f} |"
+                )
+        print(f"- default, bf16 autocast forward (torch path): {cell(r['default_bf16_autocast_forward'])}")
 
 
 if __name__ == "__main__":

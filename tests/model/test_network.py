@@ -49,7 +49,10 @@ def _randomize_bn(net: torch.nn.Module, seed: int = 0) -> None:
 
 def test_default_size_and_output_shapes(rng):
     net = ChangeNet()
+    assert net.config.decoder_convs == (2, 2, 2, 2)  # a residual block in every decoder stage
     assert 1.80e6 < net.num_parameters() < 1.90e6  # the authors' ~1.85 M
+    light = ChangeNet(ChangeNetConfig(decoder_convs=(1, 1, 1, 0)))
+    assert light.num_parameters() < 0.8 * net.num_parameters()
     scan, mp, _, _ = _scene(rng)
     inp = build_input(scan, mp, 0.1)
     n_scan_vox = len(np.unique(np.floor((scan - inp.origin) / 0.1).astype(int), axis=0))
@@ -98,6 +101,37 @@ def test_slicing_back_to_points_and_cache_path_match(rng):
         atol=1e-5,
     )
     assert cache.num_map_voxels == inp.n_map
+
+
+@pytest.mark.parametrize("convs", [(1, 0), (0, 1), (2, 0)])
+def test_light_decoder_stages_cache_path_matches(rng, convs):
+    # Light stages change which kernel maps MapCache prebuilds (none at the finest stride when the
+    # last stage is a domain-axis conv): the cached path must still equal the plain one.
+    scan, mp, _, _ = _scene(rng)
+    net = ChangeNet(
+        ChangeNetConfig(widths_down=(8, 16), widths_up=(16, 8), stem_width=8, decoder_convs=convs)
+    )
+    net.eval()
+    _randomize_bn(net)
+    plain = predict_points(net, scan, mp)
+    fused = net.fused()
+    cached = predict_points(fused, scan, MapCache(fused, mp))
+    np.testing.assert_allclose(cached.scan_probs, plain.scan_probs, atol=1e-5)
+    np.testing.assert_allclose(cached.map_probs, plain.map_probs, atol=1e-5)
+    # Different stages give a different function (the knob is not ignored).
+    other = ChangeNet(SMALL).eval()
+    assert sum(p.numel() for p in other.parameters()) != sum(p.numel() for p in net.parameters())
+
+
+def test_config_from_old_checkpoint_means_residual_decoder():
+    d = SMALL.to_dict()
+    assert d["decoder_convs"] == [2, 2]
+    del d["decoder_convs"]  # checkpoints written before the option existed
+    assert ChangeNetConfig.from_dict(d).decoder_convs == (2, 2)
+    with pytest.raises(ValueError, match="decoder_convs"):
+        ChangeNetConfig(widths_down=(8, 16), widths_up=(16, 8), decoder_convs=(3, 1))
+    with pytest.raises(ValueError, match="decoder_convs"):
+        ChangeNetConfig(widths_down=(8, 16), widths_up=(16, 8), decoder_convs=(1,))
 
 
 def test_training_mode_network_refused_for_inference(rng):

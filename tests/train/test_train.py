@@ -90,7 +90,7 @@ def test_short_run_lowers_loss_and_writes_loadable_checkpoint(tiny_set, tmp_path
     net, meta = load_checkpoint(out)
     after = _mean_loss(net, data, cfg)
     assert after < 0.7 * before
-    assert meta["config"]["voxel_size"] == 0.25
+    assert meta["config"]["voxel_size"] == 0.25 and meta["config"]["decoder_convs"] == [2, 2, 2]
     assert meta["training"]["data"]["train_samples"] == len(data.train)
     assert len(meta["training"]["history"]) >= 1
     assert set(meta["training"]["best"]) >= {"iou_pc", "pr", "rr", "f1"}
@@ -113,10 +113,13 @@ def test_resume_continues_step_count(tiny_set, tmp_path):
 def test_train_cli(tiny_set, tmp_path, capsys):
     out = tmp_path / "cli.pt"
     args = ["train", str(tiny_set), "-o", str(out), "--epochs", "1", "--voxel", "0.2", "--crop", "8",
-            "--widths", "4,8", "--threads", "1", "--device", "cpu"]  # fmt: skip
+            "--widths", "4,8", "--decoder-convs", "1,2", "--threads", "1", "--device", "cpu"]  # fmt: skip
     assert run(args) == 0
     meta = json.loads(out.with_suffix(".json").read_text())
-    assert meta["config"]["widths_down"] == [4, 8]
+    assert meta["config"]["widths_down"] == [4, 8] and meta["config"]["decoder_convs"] == [1, 2]
+    bad = [("1" if a == "1,2" else a) for a in args] + ["--force"]  # one value for two stages
+    assert run(bad) == 2
+    assert "--decoder-convs needs 2 values" in capsys.readouterr().err
     # An existing model is not overwritten without --force; a bad directory is a one-line error.
     assert run(args) == 2
     assert "exists" in capsys.readouterr().err

@@ -42,6 +42,12 @@ def register(app: typer.Typer) -> None:
             12.0, "--crop", help="Half side of the training crop around the sensor (m)."
         ),
         widths: str = typer.Option("8,16,32,64", "--widths", help="Encoder widths, comma-separated."),
+        decoder_convs: str = typer.Option(
+            "",
+            "--decoder-convs",
+            help="Convolutions per decoder stage, coarse to fine (2 residual block, 1 one conv, 0 a 1x1);"
+            " default 1,..,1,0.",
+        ),
         val_fraction: float = typer.Option(
             0.1, "--val-fraction", help="Share of samples held out for validation."
         ),
@@ -71,6 +77,7 @@ def register(app: typer.Typer) -> None:
             voxel=voxel,
             crop=crop,
             widths=widths,
+            decoder_convs=decoder_convs,
             val_fraction=val_fraction,
             seed=seed,
             device=device,

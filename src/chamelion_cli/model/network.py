@@ -8,9 +8,14 @@ stem learns separate scan and map filters at no extra cost, since the stem's ker
 
 Backbone: a residual sparse UNet. Stem 5x5x5x1; per encoder stage a 2x2x2x1 stride-2 convolution
 (stride in space only) and one BasicBlock of 3x3x3x3 convolutions; per decoder stage a transposed
-2x2x2x1 convolution back onto the finer coordinates, the concatenated skip and one BasicBlock.
-Only the blocks' 3x3x3x3 kernels span t: that is where scan and map features meet. The defaults
-(8-16-32-64 down, 64-32-16-8 up, 1.85 M parameters) are the authors' sizes.
+2x2x2x1 convolution back onto the finer coordinates, the concatenated skip and ``decoder_convs``
+convolutions. Only the 3x3x3x3 kernels span t: that is where scan and map features meet. Widths
+are the authors' (8-16-32-64 down, 64-32-16-8 up). The authors put a BasicBlock in every decoder
+stage (``decoder_convs=(2, 2, 2, 2)``, 1.85 M parameters); the default is sized for CPU inference:
+one 3x3x3x3 convolution per decoder stage and a 1x1 at the finest one, ``(1, 1, 1, 0)``, 1.39 M
+parameters. At the finest stride the decoder then only mixes the up-sampled stride-2 features with
+the stem's, so no stride-1 scan-map kernel map is built at all; forward and per-frame input cost
+drop to ~0.55x and ~0.65x of the authors' variant (docs/benchmarks.md).
 
 Heads: the class head (1x1, 3 classes: 0 static, 1 positive change, 2 negative change) reads the
 last decoder features; the confidence head (1x1 + sigmoid) reads the stride-2 encoder features
@@ -94,10 +99,23 @@ class ChangeNetConfig:
     num_classes: int = 3
     confidence_level: int = 1
     voxel_size: float = 0.1
+    # Convolutions per decoder stage (coarse to fine): 2 a residual block (the authors' design, the
+    # default), 1 one convolution with a 1x1 shortcut, 0 one domain-axis (1x1x1x3) convolution with
+    # the shortcut. None: 2 everywhere. The lighter stages are cheaper (docs/benchmarks.md) but in
+    # the measured runs a network without a 3x3x3x3 block at the finest stride learned no positive
+    # changes in 300 steps; they stay an option for experiments.
+    decoder_convs: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         if len(self.widths_down) != len(self.widths_up) or not self.widths_down:
             raise ValueError("widths_down and widths_up need the same, non-zero number of stages")
+        if self.decoder_convs is None:
+            default = (2,) * len(self.widths_up)
+            object.__setattr__(self, "decoder_convs", default)  # frozen dataclass: resolve once
+        dc = tuple(self.decoder_convs)
+        object.__setattr__(self, "decoder_convs", dc)
+        if len(dc) != len(self.widths_up) or any(c not in (0, 1, 2) for c in dc):
+            raise ValueError("decoder_convs needs one entry per decoder stage, each 0, 1 or 2")
         if not 0 <= self.confidence_level <= len(self.widths_down):
             raise ValueError("confidence_level must be a stage index 0..len(widths_down)")
         if self.in_features != 2:
@@ -116,6 +134,9 @@ class ChangeNetConfig:
         extra = set(d) - names
         if extra:
             raise ValueError(f"unknown config keys: {sorted(extra)}")
+        if "decoder_convs" not in d and "widths_up" in d:
+            # Checkpoints written before the knob existed had a residual block in every stage.
+            d = {**d, "decoder_convs": [2] * len(d["widths_up"])}
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
     @property
@@ -146,6 +167,42 @@ class _ConvBN(nn.Module):
         if isinstance(self.bn, BatchNorm):
             self.conv.fold_bn(self.bn)
             self.bn = nn.Identity()
+
+
+class _Single(nn.Module):
+    """A light residual stage: one convolution plus a 1x1 shortcut, then ReLU.
+
+    The shortcut matters: without it (a plain conv stage) the class head did not learn positive
+    changes at all in 300 training steps, where the residual variants did.
+    """
+
+    def __init__(self, cin: int, cout: int, kernel: tuple[int, int, int, int]) -> None:
+        super().__init__()
+        self.conv1 = _ConvBN(SubmConv(cin, cout, kernel), cout, relu=False)
+        self.proj = _ConvBN(Linear(cin, cout, bias=False), cout, relu=False) if cin != cout else None
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        y = self.conv1(x)
+        skip = x if self.proj is None else self.proj(x)
+        if torch.is_grad_enabled():
+            return y.replace(torch.relu(y.feats + skip.feats))
+        return y.replace(y.feats.add_(skip.feats).relu_())
+
+
+DOMAIN_KERNEL = (1, 1, 1, 3)
+"""Kernel of a ``decoder_convs`` 0 stage: only along t, i.e. a voxel and its twin in the other domain."""
+
+
+def decoder_stage(cin: int, cout: int, kernel: tuple[int, int, int, int], convs: int) -> nn.Module:
+    """A decoder stage: ``convs`` 2 a residual block, 1 one convolution, 0 one domain-axis convolution.
+
+    The domain-axis (1x1x1x3) convolution connects each voxel only to the voxel at the same place in
+    the other domain: it still tells a scan voxel whether the map occupies its very cell (the
+    signal the class head needs most at the finest stride) for a tiny fraction of a 3x3x3x3's pairs.
+    """
+    if convs == 2:
+        return BasicBlock(cin, cout, kernel)
+    return _Single(cin, cout, kernel if convs == 1 else DOMAIN_KERNEL)
 
 
 class BasicBlock(nn.Module):
@@ -319,7 +376,7 @@ class ChangeNet(nn.Module):
         for i, w in enumerate(cfg.widths_up):
             skip = enc_widths[cfg.levels - 1 - i]
             self.up.append(_ConvBN(UpConv(prev, w, cfg.down_kernel), w))
-            self.dec.append(BasicBlock(w + skip, w, cfg.block_kernel))
+            self.dec.append(decoder_stage(w + skip, w, cfg.block_kernel, cfg.decoder_convs[i]))
             prev = w
         self.class_head = Linear(prev, cfg.num_classes)
         self.conf_head = Linear(enc_widths[cfg.confidence_level], 1)
@@ -414,7 +471,10 @@ class MapCache:
         self._cross_select = kernel_offsets(cfg.block_kernel)[:, 4] == (MAP_T - SCAN_T)
         self._mirror = _mirror_index(kernel_offsets(cfg.block_kernel)).tolist()
         self._volume = vol
-        for c in self.levels:
+        # Level 0 (the finest) is convolved with the block kernel only by a last decoder stage
+        # that has convolutions; skipping its map is most of the per-frame input cost.
+        self._sub_levels = [lvl for lvl in range(cfg.levels + 1) if lvl > 0 or cfg.decoder_convs[-1] > 0]
+        for c in (self.levels[lvl] for lvl in self._sub_levels):
             km = submanifold_kernel_map(c, cfg.block_kernel)
             km._matrix("out", torch.float32)
             if model.training:
@@ -443,8 +503,11 @@ class MapCache:
             scan_levels.append(coarse)
             scan_down.append(km)
         unions: list[Coords] = []
-        for m, s in zip(self.levels, scan_levels, strict=True):
+        for lvl, (m, s) in enumerate(zip(self.levels, scan_levels, strict=True)):
             u = Coords(torch.cat([m.coords, s.coords]), m.stride, keys=torch.cat([m.keys, s.keys]))
+            unions.append(u)
+            if lvl not in self._sub_levels:
+                continue
             nm, ns = len(m), len(s)
             mm = submanifold_kernel_map(m, cfg.block_kernel)
             ss = submanifold_kernel_map(s, cfg.block_kernel)
@@ -457,7 +520,6 @@ class MapCache:
             u.cache[("sub", tuple(cfg.block_kernel))] = KernelMap.compose(
                 [(mm, 0, 0), (ms, nm, 0), (ss, nm, nm), (sm, 0, nm)], nm + ns, nm + ns
             )
-            unions.append(u)
         for lvl in range(cfg.levels):
             fine, coarse = unions[lvl], unions[lvl + 1]
             nm_f, nm_c = len(self.levels[lvl]), len(self.levels[lvl + 1])

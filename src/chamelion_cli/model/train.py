@@ -24,6 +24,7 @@ scan and map point dropout, and a small scan-to-map pose perturbation (registrat
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -236,6 +237,7 @@ class TrainConfig:
     device: str = "auto"
     threads: int = 0  # torch CPU threads (0: leave torch's default)
     widths: tuple[int, ...] = (8, 16, 32, 64)
+    decoder_convs: tuple[int, ...] | None = None  # per decoder stage; None: ChangeNetConfig's default
     max_steps: int = 0  # stop after this many optimizer steps in total (0: no limit)
     max_minutes: float = 0.0  # stop this run after this much wall time (0: no limit)
     tau_scan: float = 0.5  # thresholds for the validation metrics
@@ -246,6 +248,7 @@ class TrainConfig:
         """JSON-ready dict."""
         d = asdict(self)
         d["widths"] = list(self.widths)
+        d["decoder_convs"] = None if self.decoder_convs is None else list(self.decoder_convs)
         d["class_weights"] = list(self.class_weights)
         return d
 
@@ -440,7 +443,7 @@ def train(
     """
     import torch
 
-    from chamelion_cli.model.checkpoint import save_checkpoint
+    from chamelion_cli.model.checkpoint import load_checkpoint, save_checkpoint
     from chamelion_cli.model.losses import LossConfig, change_loss
     from chamelion_cli.model.network import ChangeNet, ChangeNetConfig
 
@@ -463,7 +466,13 @@ def train(
     data = TrainData(roots, cfg.val_fraction, cfg.seed)
     torch.manual_seed(cfg.seed)
     w = tuple(cfg.widths)
-    net_cfg = ChangeNetConfig(widths_down=w, widths_up=w[::-1], stem_width=w[0], voxel_size=cfg.example.voxel)
+    net_cfg = ChangeNetConfig(
+        widths_down=w,
+        widths_up=w[::-1],
+        stem_width=w[0],
+        voxel_size=cfg.example.voxel,
+        decoder_convs=cfg.decoder_convs,
+    )
     net = ChangeNet(net_cfg).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=1, gamma=cfg.lr_gamma)
@@ -477,6 +486,9 @@ def train(
         step, epoch = int(saved["step"]), int(saved["epoch"])
         history = json.loads(saved["history"])
         best = json.loads(saved["best"])
+    best_net: ChangeNet | None = None
+    if saved is not None and output.is_file():
+        best_net = load_checkpoint(output)[0]
 
     t_start = time.perf_counter()
     gen = torch.Generator().manual_seed(cfg.seed + 1)
@@ -554,7 +566,10 @@ def train(
         summary = {"config": cfg.to_dict(), "data": data.describe(), "history": history, "steps": step}
         if score > best["score"]:
             best = {"score": score, "epoch": epoch - 1, "step": step, **metrics}
-            save_checkpoint(output, net, {**summary, "best": best})
+            best_net = copy.deepcopy(net).cpu()
+        if best_net is not None:
+            # Rewritten every epoch so the best model's metadata carries the whole history.
+            save_checkpoint(output, best_net, {**summary, "best": best})
         _save_state(state_path, _state(net, opt, sched, step, epoch, 0, history, best, cfg, gen))
         if progress is not None:
             progress({"event": "epoch", **entry})
@@ -608,6 +623,9 @@ def _config_from(text: str, current: TrainConfig) -> TrainConfig:
     d = json.loads(text)
     ex = ExampleConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.pop("example").items()})
     d["widths"] = tuple(d["widths"])
+    # Runs saved before the option existed used residual blocks in every decoder stage.
+    dc = d.get("decoder_convs", [2] * len(d["widths"]))
+    d["decoder_convs"] = None if dc is None else tuple(dc)
     d["class_weights"] = tuple(d["class_weights"])
     cfg = TrainConfig(**d, example=ex)
     import dataclasses
@@ -640,6 +658,7 @@ def run_train(
     max_minutes: float,
     resume: bool,
     force: bool,
+    decoder_convs: str = "",
 ) -> TrainResult:
     """The body of ``chamelion train``: a progress bar with loss and samples/s, a table per epoch."""
     from rich.console import Console
@@ -657,6 +676,16 @@ def run_train(
         raise InputError(f"--widths must be comma-separated integers, got {widths!r}") from None
     if not w or min(w) < 1:
         raise InputError(f"--widths must be positive integers, got {widths!r}")
+    dconvs: tuple[int, ...] | None = None
+    if decoder_convs:
+        try:
+            dconvs = tuple(int(v) for v in decoder_convs.split(","))
+        except ValueError:
+            raise InputError(
+                f"--decoder-convs must be comma-separated integers, got {decoder_convs!r}"
+            ) from None
+        if len(dconvs) != len(w) or any(c not in (0, 1, 2) for c in dconvs):
+            raise InputError(f"--decoder-convs needs {len(w)} values, each 0, 1 or 2, got {decoder_convs!r}")
     if voxel <= 0 or crop <= 0:
         raise InputError("--voxel and --crop must be positive")
     if not 0.0 <= val_fraction < 1.0:
@@ -671,6 +700,7 @@ def run_train(
         device=device,
         threads=threads,
         widths=w,
+        decoder_convs=dconvs,
         max_steps=max_steps,
         max_minutes=max_minutes,
         example=ExampleConfig(voxel=voxel, crop=crop),
