@@ -5,23 +5,28 @@ local ground-height grid that also takes in what the segmenter left (so leftover
 join objects), clustering of the points between the ground and ``max_object_height`` (map frame;
 coarser cells beyond ``far_range``), tracking of the clusters (Kalman + Hungarian). Ground points,
 unclustered points and clusters too large to be a movable object go straight into the map; low
-points inside a cluster's box (feet, wheels) go with the cluster. A tracked cluster's points are
+points under a cluster's box (feet, wheels, down to the ground however far below the lowest
+clustered ring they are) go with the cluster. A tracked cluster's points are
 held in its track's buffer until the track ends: a dynamic track's points are dropped, a static
 track's are added to the map (and, when it fits, the track becomes an object of the object
 database). This is how a voxel stays removable after the fact without keeping every scan.
 
 "Dynamic" is the paper's rule (moved farther than its own size after at least 3 matches),
 checked against free-space evidence gathered on the way: rays of later scans through where the
-track was. A surface seen "sliding" as the view changes (its old place still occupied) is vetoed;
-a mover merged with a neighbour (box too large for the rule) is confirmed when its old place is
-clearly free.
+track was (where it was when wholly elsewhere, once there are such places: a slow car still covers
+its recent old points). A surface seen "sliding" as the view changes (its old place still
+occupied) is vetoed; a mover merged with a neighbour (box too large for the rule) is confirmed
+when its old place is clearly free.
 
 What the verdict misses (tracks too short to judge, walkers merged with furniture, a walker who
 stops, far walkers with a few returns) is caught point by point: every point of a track and every
 stray non-ground point is looked up in the range images of the ``probe_window`` scans before and
-after it (every ``probe_stride``-th one). A point that most of the scans which voted saw through
-(their nearest return in a small window around its direction lies beyond it) is dropped; the
-window keeps object edges from voting free. Points wait for their last votes before the map.
+after it (every ``probe_stride``-th one) and, further out to ``probe_long_window`` scans, of every
+``probe_long_stride``-th one, each vote weighted by the time it stands for. A point whose place
+was seen through (the nearest return in a small window around its direction lies beyond it) for
+most of the time that it was looked at is dropped; the window keeps object edges from voting
+free. The long window clears a walker who stood for seconds: its place was seen through before it
+came and after it left. Points wait for their last votes before the map.
 Points of clusters too large to track (walls, and walkers merged into them) are tested too;
 ground and high points are not.
 """
@@ -138,8 +143,8 @@ class TrackingRemoval(HighDynamicRemoval):
         probe_stride: int = 3,
         probe_long_window: int = 60,
         probe_long_stride: int = 10,
-        probe_margin: float = 0.3,
-        probe_margin_per_m: float = 0.02,
+        probe_margin: float = 0.2,
+        probe_margin_per_m: float = 0.015,
         probe_h_deg: float = 0.4,
         probe_v_deg: float = 1.0,
         probe_min_free: int = 2,
