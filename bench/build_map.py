@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/build_map.py                 # site + office, 100 scans each, all methods
     .venv/bin/python bench/build_map.py --frames 60 --scenes site --methods tracking
+    .venv/bin/python bench/build_map.py --seeds 0 1 2 3 4 5 --no-speed   # six draws of each scene
     .venv/bin/python bench/build_map.py --av2           # also the Argoverse 2 sweeps (needs pyarrow)
 
 Accuracy: simulate's single-session scenarios, scored against their ``prior_map_raw.pcd`` with
@@ -43,35 +44,38 @@ def _scenario(root: Path, scene: str, frames: int, seed: int, sensor: str) -> Pa
 
 
 def accuracy(
-    root: Path, scenes: list[str], methods: list[str], frames: int, seed: int, sensor: str
+    root: Path, scenes: list[str], methods: list[str], frames: int, seeds: list[int], sensor: str
 ) -> list[dict]:
-    """SA / DA / AA per scene and method, with the mapping speed."""
+    """SA / DA / AA per scene, seed and method, with the mapping speed (wall and CPU)."""
     rows = []
-    for scene in scenes:
+    for scene, seed in [(sc, sd) for sd in seeds for sc in scenes]:
         scen = _scenario(root, scene, frames, seed, sensor)
         scans = list(open_session(scen / "session_a", require_poses=True))
         raw = read_pcd(scen / "prior_map_raw.pcd")
         for method in methods:
             out = root / f"{scene}_{method}.pcd"
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             summary = build_map(scans, out, hd_removal=method, force=True)
-            dt = time.perf_counter() - t0
+            dt, cpu = time.perf_counter() - t0, time.process_time() - c0
             built = read_pcd(out).points
             v = score_map_cleaning(built, raw.points, raw.fields["label"])
             p = score_map_cleaning(built, raw.points, raw.fields["label"], unit="point")
             row = {
                 "scene": scene,
+                "seed": seed,
+                "sensor": sensor,
                 "method": method,
                 "scans": len(scans),
                 "scans_per_s": len(scans) / dt,
+                "cpu_ms_per_scan": 1000 * cpu / len(scans),
                 "voxel": v.to_dict(),
                 "point": p.to_dict(),
                 "dynamic_tracks": summary.dynamic_tracks,
             }
             rows.append(row)
             print(
-                f"{scene:7s} {method:9s} SA {v.sa:.4f} DA {v.da:.4f} AA {v.aa:.4f} | points SA {p.sa:.4f} "
-                f"DA {p.da:.4f} | {len(scans) / dt:5.1f} scans/s",
+                f"{sensor} {scene:7s} {seed} {method:9s} SA {v.sa:.4f} DA {v.da:.4f} AA {v.aa:.4f} | points "
+                f"SA {p.sa:.4f} DA {p.da:.4f} | {len(scans) / dt:5.1f} scans/s, {1000 * cpu / len(scans):4.0f} ms CPU/scan",
                 flush=True,
             )
     return rows
@@ -172,7 +176,7 @@ def main() -> None:
     ap.add_argument("--scenes", nargs="+", default=["site", "office"])
     ap.add_argument("--methods", nargs="+", default=["tracking", "dufomap", "none"])
     ap.add_argument("--frames", type=int, default=100)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="simulate seeds (speed uses the first)")
     ap.add_argument("--sensor", default="os1-32")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--no-speed", action="store_true")
@@ -186,10 +190,10 @@ def main() -> None:
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus; {time.strftime('%Y-%m-%d')}"
     )
     result: dict = {
-        "accuracy": accuracy(root, args.scenes, args.methods, args.frames, args.seed, args.sensor)
+        "accuracy": accuracy(root, args.scenes, args.methods, args.frames, args.seeds, args.sensor)
     }
     if not args.no_speed:
-        result["speed"] = speed(root, args.frames, args.seed, args.sensor, args.repeats)
+        result["speed"] = speed(root, args.frames, args.seeds[0], args.sensor, args.repeats)
     if args.av2:
         result["av2"] = av2(root, args.methods)
     if args.json:

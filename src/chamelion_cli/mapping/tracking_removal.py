@@ -148,7 +148,7 @@ class TrackingRemoval(HighDynamicRemoval):
         probe_h_deg: float = 0.4,
         probe_v_deg: float = 1.0,
         probe_min_free: int = 2,
-        probe_free_share: float = 0.5,
+        probe_free_share: float = 0.6,
         probe_part_share: float = 0.0,
         probe_track_share: float = 0.5,
         probe_large: bool = True,
@@ -625,10 +625,15 @@ class TrackingRemoval(HighDynamicRemoval):
         cfg = self.tracker.config
         if track.hits < cfg.min_hits or track.max_displacement <= cfg.min_motion:
             return False
-        free, occupied = self._evidence(track)
-        votes = free + occupied
         if track.dynamic:
+            free, occupied = self._evidence(track)
+            votes = free + occupied
             return not (votes >= self.evidence_min_votes and free < self.evidence_free_share * votes)
+        # Confirming a track the motion rule did not call dynamic takes the near votes only: the
+        # far ones lie on what a porous static thing (a mesh fence) showed of itself earlier,
+        # which later rays pass through as often as not.
+        free, occupied = self._votes.get(track.id, (0, 0, 0, 0))[:2]
+        votes = free + occupied
         return votes >= self.evidence_min_votes and free >= self.evidence_confirm_share * votes
 
     def _hold(self, track: Track, part: MapFrame, testable: np.ndarray | None = None) -> None:
