@@ -311,7 +311,13 @@ class TrackingRemoval(HighDynamicRemoval):
         self._probe_fresh()
         if window_min is not None:
             self._images.append((self._k, frame.pose, window_min))
-        self._images = [im for im in self._images if self._k + 1 - im[0] < self._horizon]
+        # Kept while some future part may still take its vote (see _vote_weight).
+        self._images = [
+            im
+            for im in self._images
+            if self._vote_weight(im[0], self._k + 1) > 0
+            or self._vote_weight(im[0], self._k + self.probe_window) > 0
+        ]
         self._k += 1
         self._flush()
 
