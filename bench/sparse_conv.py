@@ -20,10 +20,6 @@ import statistics
 import time
 
 import numpy as np
-
-# As the CLI does: spinning OpenMP workers make 2-thread torch several times slower whenever the
-# other core is busy (docs/benchmarks.md); must be set before torch loads.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch
 
 from chamelion_cli.model.network import ChangeNet, ChangeNetConfig, MapCache, build_input
@@ -187,13 +183,13 @@ def bench_conv(points: np.ndarray, targets: list[int], repeat: int) -> list[dict
 
 
 CONFIGS = {
-    "default": {},  # CPU-sized: one conv per decoder stage, a 1x1 at the finest
-    "authors": {"decoder_convs": (2, 2, 2, 2)},  # a residual block in every decoder stage
+    "default": {},  # the authors' design: a residual block in every decoder stage
+    "light": {"decoder_convs": (1, 1, 1, 0)},  # one conv per decoder stage, a domain-axis conv at the finest
 }
 
 
 def bench_network(scan: np.ndarray, map_points: np.ndarray, voxel: float, repeat: int) -> dict:
-    """Per-frame costs of the default network and the authors' variant on one input, interleaved."""
+    """Per-frame costs of the default network and the light-decoder variant on one input, interleaved."""
     res: dict = {}
     nets = {}
     for name, kw in CONFIGS.items():
@@ -288,11 +284,11 @@ def main() -> None:
         for name in CONFIGS:
             print(f"- {name}: MapCache build {r[name + '_cache_build'][0]:.0f} ms")
         print(
-            "\n| network | backend | forward ms | per 100k voxels | scan-side input ms | per frame ms | forward vs authors |"
+            "\n| network | backend | forward ms | per 100k voxels | scan-side input ms | per frame ms | forward vs default |"
         )
         print("|---|---|---:|---:|---:|---:|---:|")
         for backend in ("torch", "auto"):
-            base = r[f"authors_{backend}_forward"][0]
+            base = r[f"default_{backend}_forward"][0]
             for name in CONFIGS:
                 fw, inp = r[f"{name}_{backend}_forward"], r[f"{name}_{backend}_input"]
                 print(

@@ -38,3 +38,20 @@ def test_help_prose_is_reflowed_but_example_blocks_keep_their_lines():
     assert (
         _reflow(text) == "First line continues here.\n\n[bold]Examples[/bold]\n\n  chamelion a\n  chamelion b"
     )
+
+
+def test_omp_wait_policy_follows_load(monkeypatch):
+    from chamelion_cli import cli
+
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    monkeypatch.delenv("GOMP_SPINCOUNT", raising=False)
+    monkeypatch.setattr(cli.os, "sched_getaffinity", lambda _pid: {0, 1}, raising=False)
+    monkeypatch.setattr(cli.os, "getloadavg", lambda: (0.4, 0.4, 0.4))
+    cli._omp_wait_policy()
+    assert "OMP_WAIT_POLICY" not in cli.os.environ  # idle: spinning workers are faster
+    monkeypatch.setattr(cli.os, "getloadavg", lambda: (1.9, 1.0, 1.0))
+    cli._omp_wait_policy()
+    assert cli.os.environ["OMP_WAIT_POLICY"] == "PASSIVE"  # busy: sleeping workers are faster
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    cli._omp_wait_policy()
+    assert cli.os.environ["OMP_WAIT_POLICY"] == "ACTIVE"  # the user's choice wins

@@ -118,7 +118,24 @@ def run(argv: list[str] | None = None) -> int:
 
 def main() -> None:
     """Console-script entry point."""
-    # OpenMP threads that spin while waiting made torch 3-10x slower with 2 threads whenever the
-    # other core was busy (measured: 8-scan detect 32 s vs 7 s). Must be set before torch loads.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    _omp_wait_policy()
     sys.exit(run())
+
+
+def _omp_wait_policy() -> None:
+    """Let OpenMP workers sleep instead of spin when other jobs already load the CPU.
+
+    Measured on 2 cores (network forward, 2 torch threads): with the other core busy, spinning
+    workers made it 2.4x slower than sleeping ones (645 vs 272 ms; an 8-scan detect 32 s vs 7 s);
+    on an idle machine sleeping ones were 1.9x slower than spinning ones (450 vs 242 ms). So the
+    policy follows the load at start-up; a value the user set wins. Must run before torch loads.
+    """
+    if "OMP_WAIT_POLICY" in os.environ or "GOMP_SPINCOUNT" in os.environ:
+        return
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # not available on this platform
+        return
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if load >= 0.75 * cores:
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
