@@ -16,6 +16,7 @@ from synth import SENSOR_HEIGHT, box_object, ring_scan
 from chamelion_cli.augment.compose import ComposeConfig
 from chamelion_cli.augment.run import augment_session
 from chamelion_cli.cli import run
+from chamelion_cli.errors import InputError
 from chamelion_cli.model.checkpoint import load_checkpoint
 from chamelion_cli.model.losses import LossConfig, change_loss
 from chamelion_cli.model.network import build_input
@@ -125,3 +126,40 @@ def test_train_cli(tiny_set, tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
     assert run(["train", str(tmp_path / "nope"), "-o", str(tmp_path / "x.pt")]) == 2
     assert "not a training directory" in capsys.readouterr().err
+
+
+def test_init_starts_from_given_weights_and_refuses_other_architectures(tiny_set, tmp_path):
+    first = tmp_path / "a.pt"
+    train([tiny_set], first, _cfg(epochs=1))
+    # lr 0: the weights can only be the init model's (batch-norm running statistics still move).
+    second = tmp_path / "b.pt"
+    train([tiny_set], second, _cfg(epochs=1, lr=0.0, weight_decay=0.0, init=str(first)))
+    a, b = load_checkpoint(first)[0], load_checkpoint(second)[0]
+    for (name, pa), (_, pb) in zip(a.named_parameters(), b.named_parameters(), strict=True):
+        assert torch.equal(pa, pb), name
+    fresh = tmp_path / "c.pt"
+    train([tiny_set], fresh, _cfg(epochs=1, lr=0.0, weight_decay=0.0, seed=11))
+    c = load_checkpoint(fresh)[0]
+    assert not all(torch.equal(pa, pc) for pa, pc in zip(a.parameters(), c.parameters(), strict=True))
+    with pytest.raises(InputError, match="architecture"):
+        train([tiny_set], tmp_path / "d.pt", _cfg(epochs=1, widths=(4, 8), init=str(first)))
+
+
+def test_map_thinning_removes_map_points_in_discs_only(tiny_set):
+    data = TrainData([tiny_set], 0.2, 3)
+    pair = data.train[0]
+    base = ExampleConfig(voxel=0.25, crop=7.0, crop_jitter=0.0, map_keep=(1.0, 1.0), scan_keep=(1.0, 1.0),
+                         pose_sigma_xyz=0.0, scale=(1.0, 1.0))  # fmt: skip
+    plain = data.example(pair, base, np.random.default_rng(0))
+    thin_cfg = ExampleConfig(**{**base.__dict__, "map_thin_regions": 3, "map_thin_keep": (0.0, 0.0),
+                                "map_thin_radius": (3.0, 3.0)})  # fmt: skip
+    thinned = [data.example(pair, thin_cfg, np.random.default_rng(s)) for s in range(6)]
+    assert min(len(plain.map_xyz) - len(t.map_xyz) for t in thinned) >= 0
+    assert max(len(plain.map_xyz) - len(t.map_xyz) for t in thinned) > 0.05 * len(plain.map_xyz)
+    for t in thinned:
+        # The scan and its labels are untouched (thinly mapped static places stay static).
+        assert len(t.scan_xyz) == len(plain.scan_xyz)
+        np.testing.assert_array_equal(np.sort(t.scan_labels), np.sort(plain.scan_labels))
+    # Same seed, same sample.
+    again = data.example(pair, thin_cfg, np.random.default_rng(2))
+    np.testing.assert_array_equal(again.map_xyz, thinned[2].map_xyz)

@@ -42,6 +42,15 @@ def register(app: typer.Typer) -> None:
             12.0, "--crop", help="Half side of the training crop around the sensor (m)."
         ),
         widths: str = typer.Option("8,16,32,64", "--widths", help="Encoder widths, comma-separated."),
+        init: Path = typer.Option(
+            None, "--init", help="Start from this model's weights (fine-tuning; same architecture)."
+        ),
+        map_thin: int = typer.Option(
+            0,
+            "--map-thin",
+            min=0,
+            help="Thin the map in up to N random discs per sample (teaches that thinly mapped is not new).",
+        ),
         decoder_convs: str = typer.Option(
             "",
             "--decoder-convs",
@@ -78,6 +87,8 @@ def register(app: typer.Typer) -> None:
             crop=crop,
             widths=widths,
             decoder_convs=decoder_convs,
+            init=init,
+            map_thin=map_thin,
             val_fraction=val_fraction,
             seed=seed,
             device=device,

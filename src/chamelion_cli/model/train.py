@@ -112,6 +112,13 @@ class ExampleConfig:
     scale: tuple[float, float] = (0.9, 1.1)  # per axis
     scan_keep: tuple[float, float] = (0.6, 1.0)  # fraction of scan points kept
     map_keep: tuple[float, float] = (0.8, 1.0)
+    # Regional map thinning: up to this many discs of the map crop keep only a small share of their
+    # points (labels unchanged). Real prior maps are thin where the mapping session saw a surface
+    # from far or obliquely; composed samples never are (their map comes from the same session), and
+    # the shipped model called such thinly mapped static points new. 0: off.
+    map_thin_regions: int = 0
+    map_thin_radius: tuple[float, float] = (2.0, 6.0)  # disc radius (m)
+    map_thin_keep: tuple[float, float] = (0.05, 0.4)  # share of the disc's map points kept
     pose_sigma_xyz: float = 0.05  # metres: registration noise between scan and map
     pose_sigma_yaw_deg: float = 0.5
     pose_sigma_rp_deg: float = 0.3
@@ -200,6 +207,12 @@ def make_example(
         scan_local, scan_lab = scan_local[keep], scan_lab[keep]
         keep = rng.random(len(map_local)) < rng.uniform(*cfg.map_keep)
         map_local, map_lab = map_local[keep], map_lab[keep]
+        for _ in range(int(rng.integers(0, cfg.map_thin_regions + 1)) if cfg.map_thin_regions > 0 else 0):
+            c = rng.uniform(lo[:2], hi[:2])
+            rad = rng.uniform(*cfg.map_thin_radius)
+            inside = ((map_local[:, :2] - c) ** 2).sum(1) < rad * rad
+            keep = ~inside | (rng.random(len(map_local)) < rng.uniform(*cfg.map_thin_keep))
+            map_local, map_lab = map_local[keep], map_lab[keep]
 
     # Targets are computed before the geometric augmentation (yaw, flips, scale change no distance
     # that matters at voxel scale, and visibility is a property of the real sensor geometry).
@@ -238,6 +251,7 @@ class TrainConfig:
     threads: int = 0  # torch CPU threads (0: leave torch's default)
     widths: tuple[int, ...] = (8, 16, 32, 64)
     decoder_convs: tuple[int, ...] | None = None  # per decoder stage; None: ChangeNetConfig's default
+    init: str = ""  # start from this checkpoint's weights (fine-tuning); same architecture needed
     max_steps: int = 0  # stop after this many optimizer steps in total (0: no limit)
     max_minutes: float = 0.0  # stop this run after this much wall time (0: no limit)
     tau_scan: float = 0.5  # thresholds for the validation metrics
@@ -474,6 +488,14 @@ def train(
         decoder_convs=cfg.decoder_convs,
     )
     net = ChangeNet(net_cfg).to(device)
+    if cfg.init and saved is None:
+        init_net, _ = load_checkpoint(cfg.init)
+        if init_net.config != net_cfg:
+            raise InputError(
+                f"--init {cfg.init}: its architecture ({init_net.config.to_dict()}) differs from this run's"
+                f" ({net_cfg.to_dict()}); give the same --voxel/--widths/--decoder-convs"
+            )
+        net.load_state_dict(init_net.state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=1, gamma=cfg.lr_gamma)
     loss_cfg = LossConfig(alpha=cfg.alpha, class_weights=tuple(cfg.class_weights), tau_vox=cfg.example.voxel)
@@ -659,6 +681,8 @@ def run_train(
     resume: bool,
     force: bool,
     decoder_convs: str = "",
+    init: Path | None = None,
+    map_thin: int = 0,
 ) -> TrainResult:
     """The body of ``chamelion train``: a progress bar with loss and samples/s, a table per epoch."""
     from rich.console import Console
@@ -688,6 +712,10 @@ def run_train(
             raise InputError(f"--decoder-convs needs {len(w)} values, each 0, 1 or 2, got {decoder_convs!r}")
     if voxel <= 0 or crop <= 0:
         raise InputError("--voxel and --crop must be positive")
+    if map_thin < 0:
+        raise InputError("--map-thin must be >= 0")
+    if init is not None and not Path(init).is_file():
+        raise InputError(f"--init: no checkpoint at {init}")
     if not 0.0 <= val_fraction < 1.0:
         raise InputError("--val-fraction must be in [0, 1)")
     cfg = TrainConfig(
@@ -701,9 +729,10 @@ def run_train(
         threads=threads,
         widths=w,
         decoder_convs=dconvs,
+        init=str(init) if init is not None else "",
         max_steps=max_steps,
         max_minutes=max_minutes,
-        example=ExampleConfig(voxel=voxel, crop=crop),
+        example=ExampleConfig(voxel=voxel, crop=crop, map_thin_regions=map_thin),
     )
     console = Console(stderr=True)
     table = Table(title=f"train → {output}")
