@@ -99,6 +99,16 @@ class _Pending:
     lo: np.ndarray | None = None  # box of everything seen
     hi: np.ndarray | None = None
     too_big: bool = False
+    sheet: list[bool] = field(default_factory=list)  # per part: a see-through sheet (see _sheet)
+
+
+def _thickness(points: np.ndarray) -> float:
+    """Standard deviation of the points across their main horizontal axis (m)."""
+    xy = points[:, :2] - points[:, :2].mean(axis=0)
+    a, c = float((xy[:, 0] ** 2).mean()), float((xy[:, 1] ** 2).mean())
+    b = float((xy[:, 0] * xy[:, 1]).mean())
+    minor = (a + c) / 2 - np.sqrt(((a - c) / 2) ** 2 + b * b)
+    return float(np.sqrt(max(minor, 0.0)))
 
 
 @register_removal
@@ -135,9 +145,13 @@ class TrackingRemoval(HighDynamicRemoval):
         evidence_points: int = 48,
         evidence_min_votes: int = 8,
         evidence_free_share: float = 0.3,
+        evidence_far_free_share: float = 0.6,
         evidence_confirm_share: float = 0.7,
         evidence_box_margin: float = 0.2,
         test_min_height: float = 0.3,
+        thin_side: float = 0.025,
+        thin_min_points: int = 6,
+        thin_free_share: float = 0.8,
         see_through: bool = True,
         probe_window: int = 20,
         probe_stride: int = 3,
@@ -187,9 +201,13 @@ class TrackingRemoval(HighDynamicRemoval):
         self.evidence_points = int(evidence_points)
         self.evidence_min_votes = int(evidence_min_votes)
         self.evidence_free_share = float(evidence_free_share)
+        self.evidence_far_free_share = float(evidence_far_free_share)
         self.evidence_confirm_share = float(evidence_confirm_share)
         self.evidence_box_margin = float(evidence_box_margin)
         self.test_min_height = float(test_min_height)
+        self.thin_side = float(thin_side)
+        self.thin_min_points = int(thin_min_points)
+        self.thin_free_share = float(thin_free_share)
         self.see_through = bool(see_through)
         self.probe_window = int(probe_window)
         self.probe_stride = max(1, int(probe_stride))
@@ -305,7 +323,8 @@ class TrackingRemoval(HighDynamicRemoval):
         if self.free_space_check:
             self._gather_evidence(frame, image)
         for tid, idx in zip(track_ids.tolist(), det_idx, strict=True):
-            self._hold(self.tracker.tracks[tid], frame.subset(idx), h[idx] > self.test_min_height)
+            sub = frame.subset(idx)
+            self._hold(self.tracker.tracks[tid], sub, h[idx] > self.test_min_height, self._sheet(sub))
         self._end(ended)
         self._bound_memory()
         self._probe_fresh()
@@ -613,12 +632,17 @@ class TrackingRemoval(HighDynamicRemoval):
             votes[2 * (key % 2)] += int(f)
             votes[2 * (key % 2) + 1] += int(o)
 
-    def _evidence(self, track: Track) -> tuple[int, int]:
-        """(free, occupied) votes on a track: the far ones when there are enough, else the near."""
+    def _evidence(self, track: Track) -> tuple[int, int, float]:
+        """(free, occupied, free share a mover needs): the far votes when there are enough.
+
+        Where a mover was when it was wholly elsewhere is seen free most of the time; a mesh
+        fence piece seen "sliding" passes about half the rays there, so the far votes need a
+        larger free share than the near ones (which a long, slow car still covers).
+        """
         v = self._votes.get(track.id, (0, 0, 0, 0))
         if v[2] + v[3] >= self.evidence_min_votes:
-            return v[2], v[3]
-        return v[0], v[1]
+            return v[2], v[3], self.evidence_far_free_share
+        return v[0], v[1], self.evidence_free_share
 
     def _is_dynamic(self, track: Track) -> bool:
         """Final verdict from the motion rule and the free-space votes.
@@ -632,9 +656,9 @@ class TrackingRemoval(HighDynamicRemoval):
         if track.hits < cfg.min_hits or track.max_displacement <= cfg.min_motion:
             return False
         if track.dynamic:
-            free, occupied = self._evidence(track)
+            free, occupied, share = self._evidence(track)
             votes = free + occupied
-            return not (votes >= self.evidence_min_votes and free < self.evidence_free_share * votes)
+            return not (votes >= self.evidence_min_votes and free < share * votes)
         # Confirming a track the motion rule did not call dynamic takes the near votes only: the
         # far ones lie on what a porous static thing (a mesh fence) showed of itself earlier,
         # which later rays pass through as often as not.
@@ -642,7 +666,19 @@ class TrackingRemoval(HighDynamicRemoval):
         votes = free + occupied
         return votes >= self.evidence_min_votes and free >= self.evidence_confirm_share * votes
 
-    def _hold(self, track: Track, part: MapFrame, testable: np.ndarray | None = None) -> None:
+    def _sheet(self, part: MapFrame) -> bool | None:
+        """Whether a detection's points lie on a vertical sheet (None: too few points to tell).
+
+        A mesh fence piece is a few mm across in plan view; a walker is centimetres across. A flat
+        solid side (a van, a hoarding) is thin too: see ``_thin_verdict`` for how they part.
+        """
+        if self.thin_side <= 0 or len(part.points_map) < self.thin_min_points:
+            return None
+        return _thickness(part.points_map) < self.thin_side
+
+    def _hold(
+        self, track: Track, part: MapFrame, testable: np.ndarray | None = None, sheet: bool | None = None
+    ) -> None:
         pend = self._pending.setdefault(track.id, _Pending())
         n = len(part.points_map)
         pend.points_seen += n
@@ -655,6 +691,8 @@ class TrackingRemoval(HighDynamicRemoval):
         p.lo, p.hi = lo, hi
         pend.lo = lo if pend.lo is None else np.minimum(pend.lo, lo)
         pend.hi = hi if pend.hi is None else np.maximum(pend.hi, hi)
+        if sheet is not None:
+            pend.sheet.append(sheet)
         if not self.collect_objects or pend.too_big:
             return
         if float((pend.hi - pend.lo).max()) > self.object_max_side:
@@ -703,16 +741,38 @@ class TrackingRemoval(HighDynamicRemoval):
             if len(pend.parts) > self.max_buffer_scans:
                 k = len(pend.parts) - self.max_buffer_scans
                 track = self.tracker.tracks.get(tid)
-                if track is not None and self._is_dynamic(track):
+                dynamic = track is not None and self._is_dynamic(track)
+                if dynamic and self._is_thin(pend):
+                    dynamic = self._thin_verdict(track, pend)
+                if dynamic:
                     pend.points_dropped += sum(len(p.points) for p in pend.parts[:k])
                 else:
                     self._commit(pend.parts[:k])
                 del pend.parts[:k]
 
+    def _thin_verdict(self, track: Track, pend: _Pending) -> bool:
+        """Whether a thin track (most parts on a vertical sheet) that looked dynamic really moved.
+
+        A see-through mesh fence is tracked in pieces that "slide" as the view changes, and later
+        rays pass through where they were about half the time, so the motion rule and the usual
+        free-space shares take it for a mover. A thin track is a mover only when where it was is
+        clearly free (``thin_free_share`` of the free-space votes): a van's flat side leaves its
+        place empty, a mesh does not. Its points still go through the see-through test.
+        """
+        free, occupied, _ = self._evidence(track)
+        votes = free + occupied
+        return votes >= self.evidence_min_votes and free >= self.thin_free_share * votes
+
+    @staticmethod
+    def _is_thin(pend: _Pending) -> bool:
+        return len(pend.sheet) >= 3 and 2 * sum(pend.sheet) >= len(pend.sheet)
+
     def _end(self, tracks: list[Track]) -> None:
         for t in tracks:
             pend = self._pending.pop(t.id, None)
             dynamic = self._is_dynamic(t) or (pend is not None and self._mostly_seen_through(pend))
+            if dynamic and pend is not None and self._is_thin(pend):
+                dynamic = self._thin_verdict(t, pend)
             self._votes.pop(t.id, None)
             if pend is None:
                 continue
