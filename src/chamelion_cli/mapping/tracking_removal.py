@@ -152,6 +152,10 @@ class TrackingRemoval(HighDynamicRemoval):
         thin_side: float = 0.025,
         thin_min_points: int = 6,
         thin_free_share: float = 0.8,
+        end_min_speed: float = 0.5,
+        end_min_motion: float = 0.3,
+        end_max_side: float = 2.0,
+        end_max_age: float = 2.0,
         see_through: bool = True,
         probe_window: int = 20,
         probe_stride: int = 3,
@@ -208,6 +212,10 @@ class TrackingRemoval(HighDynamicRemoval):
         self.thin_side = float(thin_side)
         self.thin_min_points = int(thin_min_points)
         self.thin_free_share = float(thin_free_share)
+        self.end_min_speed = float(end_min_speed)
+        self.end_min_motion = float(end_min_motion)
+        self.end_max_side = float(end_max_side)
+        self.end_max_age = float(end_max_age)
         self.see_through = bool(see_through)
         self.probe_window = int(probe_window)
         self.probe_stride = max(1, int(probe_stride))
@@ -767,10 +775,34 @@ class TrackingRemoval(HighDynamicRemoval):
     def _is_thin(pend: _Pending) -> bool:
         return len(pend.sheet) >= 3 and 2 * sum(pend.sheet) >= len(pend.sheet)
 
-    def _end(self, tracks: list[Track]) -> None:
+    def _cut_short(self, track: Track, pend: _Pending) -> bool:
+        """Whether a young track that the session's end cut off was on its way (a mover).
+
+        The motion rule needs a track to go farther than its own size, which takes a walker
+        about 1.5 s; one that came into view in the session's last second cannot pass it, and
+        no later scan looks through where it was. Such a track (at most ``end_max_age`` s old,
+        object-sized, not thin) is a mover when it went at least ``end_min_motion`` at
+        ``end_min_speed`` or more on average, unless its free-space votes say its old place is
+        still occupied.
+        """
+        cfg = self.tracker.config
+        if self.end_min_speed <= 0 or track.hits < cfg.min_hits or len(pend.parts) < 2:
+            return False
+        age = (pend.parts[-1].stamp_ns - pend.parts[0].stamp_ns) * 1e-9
+        if not 0 < age <= self.end_max_age or track.max_side > self.end_max_side or self._is_thin(pend):
+            return False
+        if track.max_displacement < max(self.end_min_motion, self.end_min_speed * age):
+            return False
+        free, occupied, share = self._evidence(track)
+        votes = free + occupied
+        return not (votes >= self.evidence_min_votes and free < share * votes)
+
+    def _end(self, tracks: list[Track], at_end: bool = False) -> None:
         for t in tracks:
             pend = self._pending.pop(t.id, None)
             dynamic = self._is_dynamic(t) or (pend is not None and self._mostly_seen_through(pend))
+            if at_end and not dynamic and pend is not None:
+                dynamic = self._cut_short(t, pend)
             if dynamic and pend is not None and self._is_thin(pend):
                 dynamic = self._thin_verdict(t, pend)
             self._votes.pop(t.id, None)
@@ -818,7 +850,7 @@ class TrackingRemoval(HighDynamicRemoval):
         )
 
     def finish(self) -> None:
-        self._end(self.tracker.flush())
+        self._end(self.tracker.flush(), at_end=True)
         self._flush(final=True)
         self.stats.extra["ground"] = self.ground_name
 
