@@ -16,7 +16,10 @@ checked against free-space evidence gathered on the way: rays of later scans thr
 track was (where it was when wholly elsewhere, once there are such places: a slow car still covers
 its recent old points). A surface seen "sliding" as the view changes (its old place still
 occupied) is vetoed; a mover merged with a neighbour (box too large for the rule) is confirmed
-when its old place is clearly free.
+when its old place is clearly free. Votes on where a track was when wholly elsewhere need a larger
+free share (a see-through mesh fence passes about half the rays there), and a thin track (points
+on a vertical sheet, a mesh fence piece) moved only if its old place is clearly free. A young
+track cut off by the session's end, before it could go its own size, is judged by its pace.
 
 What the verdict misses (tracks too short to judge, walkers merged with furniture, a walker who
 stops, far walkers with a few returns) is caught point by point: every point of a track and every
