@@ -10,12 +10,11 @@ Backbone: a residual sparse UNet. Stem 5x5x5x1; per encoder stage a 2x2x2x1 stri
 (stride in space only) and one BasicBlock of 3x3x3x3 convolutions; per decoder stage a transposed
 2x2x2x1 convolution back onto the finer coordinates, the concatenated skip and ``decoder_convs``
 convolutions. Only the 3x3x3x3 kernels span t: that is where scan and map features meet. Widths
-are the authors' (8-16-32-64 down, 64-32-16-8 up). The authors put a BasicBlock in every decoder
-stage (``decoder_convs=(2, 2, 2, 2)``, 1.85 M parameters); the default is sized for CPU inference:
-one 3x3x3x3 convolution per decoder stage and a 1x1 at the finest one, ``(1, 1, 1, 0)``, 1.39 M
-parameters. At the finest stride the decoder then only mixes the up-sampled stride-2 features with
-the stem's, so no stride-1 scan-map kernel map is built at all; forward and per-frame input cost
-drop to ~0.55x and ~0.65x of the authors' variant (docs/benchmarks.md).
+are the authors' (8-16-32-64 down, 64-32-16-8 up), and so is the default decoder: a BasicBlock
+in every stage (``decoder_convs=(2, 2, 2, 2)``, 1.85 M parameters). Lighter decoders (one
+convolution per stage, a domain-axis convolution at the finest, e.g. ``(1, 1, 1, 0)``: 1.39 M
+parameters, ~0.6-0.7x the forward time) are an option for experiments; trained with the shipped
+recipe they learned no positive changes (docs/benchmarks.md, sparse-engine section).
 
 Heads: the class head (1x1, 3 classes: 0 static, 1 positive change, 2 negative change) reads the
 last decoder features; the confidence head (1x1 + sigmoid) reads the stride-2 encoder features
@@ -172,8 +171,8 @@ class _ConvBN(nn.Module):
 class _Single(nn.Module):
     """A light residual stage: one convolution plus a 1x1 shortcut, then ReLU.
 
-    The shortcut matters: without it (a plain conv stage) the class head did not learn positive
-    changes at all in 300 training steps, where the residual variants did.
+    Measured (docs/benchmarks.md): decoders built from these stages learned no positive changes in
+    300 training steps, with or without the shortcut, where the authors' blocks did.
     """
 
     def __init__(self, cin: int, cout: int, kernel: tuple[int, int, int, int]) -> None:
@@ -197,8 +196,8 @@ def decoder_stage(cin: int, cout: int, kernel: tuple[int, int, int, int], convs:
     """A decoder stage: ``convs`` 2 a residual block, 1 one convolution, 0 one domain-axis convolution.
 
     The domain-axis (1x1x1x3) convolution connects each voxel only to the voxel at the same place in
-    the other domain: it still tells a scan voxel whether the map occupies its very cell (the
-    signal the class head needs most at the finest stride) for a tiny fraction of a 3x3x3x3's pairs.
+    the other domain (whether the map occupies a scan voxel's very cell), for a tiny fraction of a
+    3x3x3x3's pairs and without the finest-stride scan-map kernel map.
     """
     if convs == 2:
         return BasicBlock(cin, cout, kernel)
