@@ -115,12 +115,13 @@ def test_light_decoder_stages_cache_path_matches(rng, convs):
     _randomize_bn(net)
     plain = predict_points(net, scan, mp)
     fused = net.fused()
-    cached = predict_points(fused, scan, MapCache(fused, mp))
+    cache = MapCache(fused, mp)
+    cached = predict_points(fused, scan, cache)
     np.testing.assert_allclose(cached.scan_probs, plain.scan_probs, atol=1e-5)
     np.testing.assert_allclose(cached.map_probs, plain.map_probs, atol=1e-5)
-    # Different stages give a different function (the knob is not ignored).
-    other = ChangeNet(SMALL).eval()
-    assert sum(p.numel() for p in other.parameters()) != sum(p.numel() for p in net.parameters())
+    # The finest-stride block-kernel map is built per frame only when a finest stage convolves with it.
+    finest = cache.input(scan).tensor.coords
+    assert (("sub", net.config.block_kernel) in finest.cache) == (convs[-1] > 0)
 
 
 def test_config_from_old_checkpoint_means_residual_decoder():

@@ -53,15 +53,11 @@ _GAP = "measured gap of the shipped model on this scenario (docs/model-card.md, 
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=_GAP)
-def test_chamelion_beats_classical_detectors_on_scans(scores):
-    ch = scores["chamelion"]
-    for other in ("occupancy", "visibility"):
-        assert ch.scan.iou > scores[other].scan.iou, (other, ch.scan.iou, scores[other].scan.iou)
+@pytest.mark.parametrize("metric", ["scan_iou", "map_f1"])
+def test_chamelion_beats_classical_detectors(scores, metric):
+    def value(s):
+        return s.scan.iou if metric == "scan_iou" else s.map.f1
 
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=_GAP)
-def test_chamelion_beats_classical_detectors_on_map(scores):
-    ch = scores["chamelion"]
+    ch = value(scores["chamelion"])
     for other in ("occupancy", "visibility"):
-        assert ch.map.f1 > scores[other].map.f1, (other, ch.map.f1, scores[other].map.f1)
+        assert ch > value(scores[other]), (other, ch, value(scores[other]))

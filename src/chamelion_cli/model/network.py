@@ -108,11 +108,8 @@ class ChangeNetConfig:
     def __post_init__(self) -> None:
         if len(self.widths_down) != len(self.widths_up) or not self.widths_down:
             raise ValueError("widths_down and widths_up need the same, non-zero number of stages")
-        if self.decoder_convs is None:
-            default = (2,) * len(self.widths_up)
-            object.__setattr__(self, "decoder_convs", default)  # frozen dataclass: resolve once
-        dc = tuple(self.decoder_convs)
-        object.__setattr__(self, "decoder_convs", dc)
+        dc = (2,) * len(self.widths_up) if self.decoder_convs is None else tuple(self.decoder_convs)
+        object.__setattr__(self, "decoder_convs", dc)  # frozen dataclass: resolved once, here
         if len(dc) != len(self.widths_up) or any(c not in (0, 1, 2) for c in dc):
             raise ValueError("decoder_convs needs one entry per decoder stage, each 0, 1 or 2")
         if not 0 <= self.confidence_level <= len(self.widths_down):

@@ -207,7 +207,9 @@ def make_example(
         scan_local, scan_lab = scan_local[keep], scan_lab[keep]
         keep = rng.random(len(map_local)) < rng.uniform(*cfg.map_keep)
         map_local, map_lab = map_local[keep], map_lab[keep]
-        for _ in range(int(rng.integers(0, cfg.map_thin_regions + 1)) if cfg.map_thin_regions > 0 else 0):
+        # No draw at all when off, so runs without thinning keep their random stream.
+        n_thin = int(rng.integers(0, cfg.map_thin_regions + 1)) if cfg.map_thin_regions > 0 else 0
+        for _ in range(n_thin):
             c = rng.uniform(lo[:2], hi[:2])
             rad = rng.uniform(*cfg.map_thin_radius)
             inside = ((map_local[:, :2] - c) ** 2).sum(1) < rad * rad
@@ -662,6 +664,13 @@ def _config_from(text: str, current: TrainConfig) -> TrainConfig:
     )
 
 
+def _int_list(text: str, flag: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"{flag} must be comma-separated integers, got {text!r}") from None
+
+
 def run_train(
     train_dirs: Sequence[Path],
     output: Path,
@@ -694,22 +703,12 @@ def run_train(
     output = Path(output)
     if output.exists() and not (force or resume):
         raise OutputExistsError(f"{output} exists (use --force to overwrite or --resume to continue)")
-    try:
-        w = tuple(int(v) for v in widths.split(","))
-    except ValueError:
-        raise InputError(f"--widths must be comma-separated integers, got {widths!r}") from None
+    w = _int_list(widths, "--widths")
     if not w or min(w) < 1:
         raise InputError(f"--widths must be positive integers, got {widths!r}")
-    dconvs: tuple[int, ...] | None = None
-    if decoder_convs:
-        try:
-            dconvs = tuple(int(v) for v in decoder_convs.split(","))
-        except ValueError:
-            raise InputError(
-                f"--decoder-convs must be comma-separated integers, got {decoder_convs!r}"
-            ) from None
-        if len(dconvs) != len(w) or any(c not in (0, 1, 2) for c in dconvs):
-            raise InputError(f"--decoder-convs needs {len(w)} values, each 0, 1 or 2, got {decoder_convs!r}")
+    dconvs = _int_list(decoder_convs, "--decoder-convs") if decoder_convs else None
+    if dconvs is not None and (len(dconvs) != len(w) or any(c not in (0, 1, 2) for c in dconvs)):
+        raise InputError(f"--decoder-convs needs {len(w)} values, each 0, 1 or 2, got {decoder_convs!r}")
     if voxel <= 0 or crop <= 0:
         raise InputError("--voxel and --crop must be positive")
     if map_thin < 0:
