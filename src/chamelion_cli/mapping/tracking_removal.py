@@ -6,7 +6,9 @@ join objects), clustering of the points between the ground and ``max_object_heig
 coarser cells beyond ``far_range``), tracking of the clusters (Kalman + Hungarian). Ground points,
 unclustered points and clusters too large to be a movable object go straight into the map; low
 points under a cluster's box (feet, wheels, down to the ground however far below the lowest
-clustered ring they are) go with the cluster. A tracked cluster's points are
+clustered ring they are) go with the cluster, and so do the floor-level points right under a
+standing walker-sized one (far out the floor rings are metres apart: a foot's points are all the
+floor there is where it stands). A tracked cluster's points are
 held in its track's buffer until the track ends: a dynamic track's points are dropped, a static
 track's are added to the map (and, when it fits, the track becomes an object of the object
 database). This is how a voxel stays removable after the fact without keeping every scan.
@@ -136,6 +138,8 @@ class TrackingRemoval(HighDynamicRemoval):
         attach_margin: float = 0.15,
         attach_below: float = 0.3,
         attach_reach: float = 1.0,
+        floor_margin: float = 0.05,
+        floor_max_side: float = 1.2,
         fragment_margin: float = 0.3,
         max_object_height: float = 2.3,
         split_cell: tuple[float, float, float] | None = (0.12, 0.12, 0.5),
@@ -196,6 +200,8 @@ class TrackingRemoval(HighDynamicRemoval):
         self.attach_margin = float(attach_margin)
         self.attach_below = float(attach_below)
         self.attach_reach = float(attach_reach)
+        self.floor_margin = float(floor_margin)
+        self.floor_max_side = float(floor_max_side)
         self.fragment_margin = float(fragment_margin)
         self.max_object_height = float(max_object_height)
         self.split_cell = split_cell
@@ -278,15 +284,24 @@ class TrackingRemoval(HighDynamicRemoval):
         labels = self._cluster(pts[ng], np.linalg.norm(frame.points_sensor[ng], axis=1))
         clusters = describe_clusters(pts[ng], labels)
         # ... and the low points inside a cluster's box (feet, wheels) go with the cluster, so
-        # they leave the map with it. Points right on the ground always stay.
+        # they leave the map with it. Points right on the ground stay, but for those right under
+        # a standing walker-sized object (its feet: see ``floor_margin``).
         attachable = np.flatnonzero(ground & (h > self.ground_tolerance) & np.isfinite(h))
         att_order = attachable[np.argsort(pts[attachable, 0])]
         att_x = pts[att_order, 0]
+        floor = (
+            np.flatnonzero(ground & (h <= self.ground_tolerance))
+            if self.floor_margin >= 0
+            else attachable[:0]
+        )
+        floor_order = floor[np.argsort(pts[floor, 0])]
+        floor_x = pts[floor_order, 0]
         owner = np.full(n, -1, np.int64)
         owner[ng[labels >= 0]] = -2  # clustered: decided below
         owner[ng[labels < 0]] = -3  # stray non-ground points: mapped after the see-through test
         dets: list[Cluster] = []
         det_idx: list[np.ndarray] = []
+        det_body: list[int] = []  # points of each detection above the floor (the first ones)
         clusters = self._split_large(pts, ng, clusters)
         for c in clusters:
             idx = ng[c.indices]
@@ -306,9 +321,25 @@ class TrackingRemoval(HighDynamicRemoval):
             cand = cand[(owner[cand] == -1) & (pts[cand] >= lo).all(axis=1) & (pts[cand] <= hi).all(axis=1)]
             if len(cand):
                 idx = np.concatenate([idx, cand])
+            n_body = len(idx)
+            if below == np.inf and len(floor_x) and float(c.size[:2].max()) <= self.floor_max_side:
+                # Feet flush with the floor (within ground_tolerance: far out, where the rings
+                # are metres apart on the floor, a foot's points are all the floor there is)
+                # go with a standing object too, from right under its box. Only walker-sized
+                # ones: the axis-aligned box of a car going at an angle covers open floor.
+                fm = self.floor_margin
+                a, b = np.searchsorted(floor_x, [c.lo[0] - fm, c.hi[0] + fm])
+                fc = floor_order[a:b]
+                fp = pts[fc, :2]
+                fc = fc[
+                    (owner[fc] == -1) & (fp >= c.lo[:2] - fm).all(axis=1) & (fp <= c.hi[:2] + fm).all(axis=1)
+                ]
+                if len(fc):
+                    idx = np.concatenate([idx, fc])
             owner[idx] = len(dets)
             dets.append(c)
             det_idx.append(idx)
+            det_body.append(n_body)
         image = self._range_image(frame) if self.see_through or self.free_space_check else None
         window_min = None
         if self.see_through and self._votes_at(self._k):
@@ -333,9 +364,11 @@ class TrackingRemoval(HighDynamicRemoval):
         track_ids = self._absorb_fragments(dets, track_ids)
         if self.free_space_check:
             self._gather_evidence(frame, image)
-        for tid, idx in zip(track_ids.tolist(), det_idx, strict=True):
+        for tid, idx, nb in zip(track_ids.tolist(), det_idx, det_body, strict=True):
             sub = frame.subset(idx)
-            self._hold(self.tracker.tracks[tid], sub, h[idx] > self.test_min_height, self._sheet(sub))
+            self._hold(
+                self.tracker.tracks[tid], sub, h[idx] > self.test_min_height, self._sheet(sub.points_map[:nb])
+            )
         self._end(ended)
         self._bound_memory()
         self._probe_fresh()
@@ -677,15 +710,15 @@ class TrackingRemoval(HighDynamicRemoval):
         votes = free + occupied
         return votes >= self.evidence_min_votes and free >= self.evidence_confirm_share * votes
 
-    def _sheet(self, part: MapFrame) -> bool | None:
+    def _sheet(self, points: np.ndarray) -> bool | None:
         """Whether a detection's points lie on a vertical sheet (None: too few points to tell).
 
         A mesh fence piece is a few mm across in plan view; a walker is centimetres across. A flat
         solid side (a van, a hoarding) is thin too: see ``_thin_verdict`` for how they part.
         """
-        if self.thin_side <= 0 or len(part.points_map) < self.thin_min_points:
+        if self.thin_side <= 0 or len(points) < self.thin_min_points:
             return None
-        return _thickness(part.points_map) < self.thin_side
+        return _thickness(points) < self.thin_side
 
     def _hold(
         self, track: Track, part: MapFrame, testable: np.ndarray | None = None, sheet: bool | None = None
