@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -14,9 +15,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "augment"))
 from synth import SENSOR_HEIGHT, box_object, ring_scan
 
 from chamelion_cli.augment.compose import ComposeConfig
+from chamelion_cli.augment.dataset import TrainingSet
 from chamelion_cli.augment.run import augment_session
 from chamelion_cli.cli import run
 from chamelion_cli.errors import InputError
+from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.model.checkpoint import load_checkpoint
 from chamelion_cli.model.losses import LossConfig, change_loss
 from chamelion_cli.model.network import build_input
@@ -114,10 +117,12 @@ def test_resume_continues_step_count(tiny_set, tmp_path):
 def test_train_cli(tiny_set, tmp_path, capsys):
     out = tmp_path / "cli.pt"
     args = ["train", str(tiny_set), "-o", str(out), "--epochs", "1", "--voxel", "0.2", "--crop", "8",
-            "--widths", "4,8", "--decoder-convs", "1,2", "--threads", "1", "--device", "cpu"]  # fmt: skip
+            "--widths", "4,8", "--decoder-convs", "1,2", "--threads", "1", "--device", "cpu",
+            "--map-holdout", "1"]  # fmt: skip
     assert run(args) == 0
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["config"]["widths_down"] == [4, 8] and meta["config"]["decoder_convs"] == [1, 2]
+    assert meta["training"]["config"]["example"]["map_holdout"] == 1
     bad = [("1" if a == "1,2" else a) for a in args] + ["--force"]  # one value for two stages
     assert run(bad) == 2
     assert "--decoder-convs needs 2 values" in capsys.readouterr().err
@@ -163,3 +168,43 @@ def test_map_thinning_removes_map_points_in_discs_only(tiny_set):
     # Same seed, same sample.
     again = data.example(pair, thin_cfg, np.random.default_rng(2))
     np.testing.assert_array_equal(again.map_xyz, thinned[2].map_xyz)
+
+
+def test_augment_records_which_scans_saw_each_map_point(tiny_set):
+    ts = TrainingSet(tiny_set)
+    first, last = ts.map_span
+    n = len(ts.map_points) // 3
+    # The tiny map is the three scans' points side by side: block i was seen by scan i alone.
+    for i in range(3):
+        assert np.mean((first[i * n : (i + 1) * n] == i) & (last[i * n : (i + 1) * n] == i)) > 0.99
+
+
+def test_map_holdout_drops_only_what_the_samples_own_scans_saw(tiny_set, tmp_path):
+    data = TrainData([tiny_set], 0.2, 3)
+    pair = data.train[0]
+    sample = data.sets[0][pair[1]]
+    base = ExampleConfig(voxel=0.25, crop=7.0, augment=False)
+    plain = data.example(pair, base, np.random.default_rng(0))
+    held = data.example(pair, ExampleConfig(**{**base.__dict__, "map_holdout": 0}), np.random.default_rng(0))
+    assert len(held.map_xyz) == len(plain.map_xyz)  # 0: off
+    held = data.example(pair, ExampleConfig(**{**base.__dict__, "map_holdout": 1}), np.random.default_rng(0))
+    # Expected: map points in the crop whose observing scans all lie within one of the sample's.
+    first, last = data.sets[0].map_span
+    k = sample.scan_index
+    origin = sample.pose[:3, 3]
+    local = data.sets[0].map_points - origin
+    in_box = np.all((local >= [-7.0, -7.0, base.z_min]) & (local <= [7.0, 7.0, base.z_max]), axis=1)
+    gone = in_box & (first >= k - 1) & (last <= k + 1) & (first >= 0)
+    assert gone.sum() > 0
+    assert len(plain.map_xyz) - len(held.map_xyz) == gone.sum()
+    kept = NearestNeighbors(held.map_xyz).query(local[gone].astype(np.float32))[0]
+    assert np.all(kept > 1e-4)  # none of the held-out points is left
+    # A set written without the spans cannot be held out: a clear error, not a silent no-op.
+    old = tmp_path / "old"
+    shutil.copytree(tiny_set, old)
+    with np.load(old / "map.npz") as z:
+        pts = z["points"]
+    np.savez(old / "map.npz", points=pts)
+    old_data = TrainData([old], 0.2, 3)
+    with pytest.raises(InputError, match="map-holdout"):
+        old_data.example(pair, ExampleConfig(**{**base.__dict__, "map_holdout": 1}), np.random.default_rng(0))

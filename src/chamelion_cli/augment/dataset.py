@@ -3,7 +3,10 @@
 A training directory holds::
 
     manifest.json        format, seed, configuration, source session, counts, one entry per sample
-    map.npz              points (M, 3) float32: the session's prior map (map frame), label 0
+    map.npz              points (M, 3) float32: the session's prior map (map frame), label 0;
+                         optional first_scan, last_scan (M,) int32: the first and last scan (by
+                         position in the session) that observed each map point, -1 for none
+                         (``chamelion train --map-holdout`` needs them; older sets lack them)
     shards/000000.npz    up to ``SHARD_SIZE`` samples each, arrays concatenated with offsets:
                            scan_points  (sum N, 3) float32  sensor frame
                            scan_labels  (sum N,)   uint8    0 static, 1 PC, 255 ignored
@@ -81,15 +84,23 @@ def write_training_set(
     map_points: np.ndarray,
     samples: list[Sample],
     meta: dict[str, Any],
+    map_fields: dict[str, np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Write ``samples`` and the shared map under ``out_dir``; returns the manifest written.
 
-    ``meta`` (seed, source, configuration) is stored in the manifest as given. The manifest is
-    written last, so a directory without one is an interrupted run.
+    ``meta`` (seed, source, configuration) is stored in the manifest as given. ``map_fields`` are
+    per-map-point arrays stored beside the points in ``map.npz`` (``first_scan``, ``last_scan``).
+    The manifest is written last, so a directory without one is an interrupted run.
     """
     out_dir = Path(out_dir)
     (out_dir / "shards").mkdir(parents=True, exist_ok=True)
-    write_npz_atomic(out_dir / "map.npz", points=np.asarray(map_points, dtype=np.float32))
+    extra = {}
+    for name, arr in (map_fields or {}).items():
+        arr = np.asarray(arr)
+        if len(arr) != len(map_points):
+            raise ValueError(f"map field {name!r} has {len(arr)} rows, the map {len(map_points)}")
+        extra[name] = arr
+    write_npz_atomic(out_dir / "map.npz", points=np.asarray(map_points, dtype=np.float32), **extra)
     entries = []
     for first in range(0, len(samples), SHARD_SIZE):
         chunk = samples[first : first + SHARD_SIZE]
@@ -140,6 +151,7 @@ class StoredSample:
     nc_points: np.ndarray
     source: str
     index: int
+    scan_index: int = -1  # the scan's position in its session (-1: unknown)
 
 
 class TrainingSet:
@@ -160,6 +172,7 @@ class TrainingSet:
             raise InputError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
         self.entries = self.manifest["samples"]
         self._map: np.ndarray | None = None
+        self._map_span: tuple[np.ndarray, np.ndarray] | None = None
         self._shards: dict[str, dict[str, np.ndarray]] = {}
 
     def __len__(self) -> int:
@@ -175,6 +188,22 @@ class TrainingSet:
             except (OSError, KeyError, ValueError) as exc:
                 raise InputError(f"{self.root / 'map.npz'}: unreadable ({exc})") from exc
         return self._map
+
+    @property
+    def map_span(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per map point, the first and last observing scan (``None`` for sets written before them)."""
+        if self._map_span is None:
+            try:
+                with np.load(self.root / "map.npz") as z:
+                    if "first_scan" not in z.files or "last_scan" not in z.files:
+                        return None
+                    span = (z["first_scan"].astype(np.int32), z["last_scan"].astype(np.int32))
+            except (OSError, KeyError, ValueError) as exc:
+                raise InputError(f"{self.root / 'map.npz'}: unreadable ({exc})") from exc
+            if len(span[0]) != len(self.map_points) or len(span[1]) != len(self.map_points):
+                raise InputError(f"{self.root / 'map.npz'}: first_scan/last_scan do not match the points")
+            self._map_span = span
+        return self._map_span
 
     def _shard(self, name: str) -> dict[str, np.ndarray]:
         if name not in self._shards:
@@ -198,4 +227,5 @@ class TrainingSet:
             sh["nc_points"][c:d],
             str(self.root),
             i,
+            int(e.get("scan_index", -1)),
         )

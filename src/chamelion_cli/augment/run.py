@@ -23,7 +23,7 @@ from chamelion_cli.errors import InputError, PoseError
 from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.types import Scan
 
-__all__ = ["AugmentResult", "augment_session", "choose_scans", "templates_from_db"]
+__all__ = ["AugmentResult", "augment_session", "choose_scans", "map_provenance", "templates_from_db"]
 
 
 @dataclass
@@ -72,6 +72,38 @@ def choose_scans(num_scans: int, samples: int, rng: np.random.Generator) -> np.n
     reps = int(np.ceil(samples / num_scans))
     picks = np.concatenate([rng.permutation(num_scans) for _ in range(reps)])[:samples]
     return picks
+
+
+def map_provenance(
+    scans: Sequence[Scan],
+    map_index: NearestNeighbors,
+    num_map_points: int,
+    max_range: float = 50.0,
+    radius: float = 0.2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The first and last scan (list position) that observed each map point; -1 where none did.
+
+    A scan observes a map point when one of its points (map frame, within ``max_range``) has that
+    map point as its nearest neighbour within ``radius``. Training uses the range to take a
+    sample's own neighbourhood in time out of its map (``chamelion train --map-holdout``): in a
+    real revisit the prior map was never built from the scan being checked.
+    """
+    first = np.full(num_map_points, -1, np.int32)
+    last = np.full(num_map_points, -1, np.int32)
+    for j, scan in enumerate(scans):
+        if scan.pose is None:
+            continue
+        pts = np.asarray(scan.points, np.float32)
+        ok = np.asarray(scan.valid, bool) & (np.linalg.norm(pts, axis=1) <= max_range)
+        pose = np.asarray(scan.pose, np.float64)
+        world = pts[ok] @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
+        _, idx = map_index.query(world, k=1, max_distance=radius)
+        hit = np.unique(idx[idx < num_map_points])
+        # Scans come in order, so the first write is the earliest scan and the latest write the last.
+        unseen = hit[first[hit] < 0]
+        first[unseen] = j
+        last[hit] = j
+    return first, last
 
 
 def augment_session(
@@ -128,6 +160,7 @@ def augment_session(
         out.append(compose_sample(pts, pose, gmask, map_index, objects, child, cfg, scan_index=k))
         if progress is not None:
             progress(n + 1, len(picks))
+    first, last = map_provenance(scans, map_index, len(map_points), max_range=max_range)
     meta = {
         "seed": int(seed),
         "source": source or {},
@@ -135,5 +168,7 @@ def augment_session(
         "objects_available": len(objects),
         "created_with": {"python": platform.python_version()},
     }
-    manifest = write_training_set(Path(out_dir), map_points, out, meta)
+    manifest = write_training_set(
+        Path(out_dir), map_points, out, meta, map_fields={"first_scan": first, "last_scan": last}
+    )
     return AugmentResult(manifest, time.perf_counter() - t0)

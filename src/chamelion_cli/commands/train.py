@@ -51,11 +51,17 @@ def register(app: typer.Typer) -> None:
             min=0,
             help="Thin the map in up to N random discs per sample (teaches that thinly mapped is not new).",
         ),
+        map_holdout: int = typer.Option(
+            0,
+            "--map-holdout",
+            min=0,
+            help="Drop from each sample's map what only scans within K (0..N, random) of its own scan saw.",
+        ),
         decoder_convs: str = typer.Option(
             "",
             "--decoder-convs",
             help="Convolutions per decoder stage, coarse to fine (2 residual block, 1 one conv, 0 a 1x1);"
-            " default 1,..,1,0.",
+            " default 2 everywhere (the authors' design).",
         ),
         val_fraction: float = typer.Option(
             0.1, "--val-fraction", help="Share of samples held out for validation."
@@ -89,6 +95,7 @@ def register(app: typer.Typer) -> None:
             decoder_convs=decoder_convs,
             init=init,
             map_thin=map_thin,
+            map_holdout=map_holdout,
             val_fraction=val_fraction,
             seed=seed,
             device=device,

@@ -119,6 +119,11 @@ class ExampleConfig:
     map_thin_regions: int = 0
     map_thin_radius: tuple[float, float] = (2.0, 6.0)  # disc radius (m)
     map_thin_keep: tuple[float, float] = (0.05, 0.4)  # share of the disc's map points kept
+    # Map hold-out: map points seen only by scans within K positions of the sample's own scan leave
+    # its map, K drawn from 0..map_holdout per example (validation: always map_holdout). A composed
+    # sample's map otherwise contains the very scan being checked, with the same rays and noise; a
+    # real prior map was built from other viewpoints. Needs augment's first_scan/last_scan. 0: off.
+    map_holdout: int = 0
     pose_sigma_xyz: float = 0.05  # metres: registration noise between scan and map
     pose_sigma_yaw_deg: float = 0.5
     pose_sigma_rp_deg: float = 0.3
@@ -148,17 +153,27 @@ def _rot_z(a: float) -> np.ndarray:
 
 
 class _SortedMap:
-    """A map sorted by x for fast box crops (one searchsorted, then a y/z mask)."""
+    """A map sorted by x for fast box crops (one searchsorted, then a y/z mask).
 
-    def __init__(self, points: np.ndarray) -> None:
+    ``span`` (optional): per point the first and last scan that observed it, for the hold-out.
+    """
+
+    def __init__(self, points: np.ndarray, span: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         order = np.argsort(points[:, 0], kind="stable")
         self.points = np.ascontiguousarray(points[order])
         self.x = self.points[:, 0]
+        self.span = None if span is None else (span[0][order], span[1][order])
 
-    def box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    def box(self, lo: np.ndarray, hi: np.ndarray, holdout: tuple[int, int] | None = None) -> np.ndarray:
+        """Points inside [lo, hi]; ``holdout=(k, K)`` drops those seen only by scans k-K..k+K."""
         a, b = np.searchsorted(self.x, [lo[0], hi[0]])
         p = self.points[a:b]
         m = (p[:, 1] >= lo[1]) & (p[:, 1] <= hi[1]) & (p[:, 2] >= lo[2]) & (p[:, 2] <= hi[2])
+        if holdout is not None and self.span is not None:
+            k, half = holdout
+            first, last = self.span[0][a:b], self.span[1][a:b]
+            # Never-observed points (-1) stay: nothing says they came from the held-out scans.
+            m &= ~((first >= k - half) & (last <= k + half) & (first >= 0))
         return p[m]
 
 
@@ -194,7 +209,16 @@ def make_example(
         centre[:2] = rng.uniform(-cfg.crop_jitter, cfg.crop_jitter, 2)
     lo = centre + np.array([-cfg.crop, -cfg.crop, cfg.z_min])
     hi = centre + np.array([cfg.crop, cfg.crop, cfg.z_max])
-    mp = base_map.box(lo + origin, hi + origin)
+    holdout = None
+    if cfg.map_holdout > 0:
+        if base_map.span is None or sample.scan_index < 0:
+            raise InputError(
+                f"{sample.source}: --map-holdout needs a training set written with first_scan/last_scan "
+                "(rerun `chamelion augment`)"
+            )
+        half = int(rng.integers(0, cfg.map_holdout + 1)) if cfg.augment else cfg.map_holdout
+        holdout = (sample.scan_index, half)
+    mp = base_map.box(lo + origin, hi + origin, holdout)
     nc = np.asarray(sample.nc_points, np.float64)
     nc = nc[np.all((nc >= lo + origin) & (nc <= hi + origin), axis=1)] if len(nc) else nc.reshape(0, 3)
     map_local = np.concatenate([mp - origin, nc - origin]).astype(np.float32)
@@ -290,7 +314,8 @@ class TrainData:
     def _map(self, s: int) -> _SortedMap:
         m = self.maps[s]
         if m is None:
-            m = self.maps[s] = _SortedMap(self.sets[s].map_points)
+            ts = self.sets[s]
+            m = self.maps[s] = _SortedMap(ts.map_points, ts.map_span)
         return m
 
     def example(self, pair: tuple[int, int], cfg: ExampleConfig, rng: np.random.Generator) -> Example:
@@ -692,6 +717,7 @@ def run_train(
     decoder_convs: str = "",
     init: Path | None = None,
     map_thin: int = 0,
+    map_holdout: int = 0,
 ) -> TrainResult:
     """The body of ``chamelion train``: a progress bar with loss and samples/s, a table per epoch."""
     from rich.console import Console
@@ -713,6 +739,8 @@ def run_train(
         raise InputError("--voxel and --crop must be positive")
     if map_thin < 0:
         raise InputError("--map-thin must be >= 0")
+    if map_holdout < 0:
+        raise InputError("--map-holdout must be >= 0")
     if init is not None and not Path(init).is_file():
         raise InputError(f"--init: no checkpoint at {init}")
     if not 0.0 <= val_fraction < 1.0:
@@ -731,7 +759,7 @@ def run_train(
         init=str(init) if init is not None else "",
         max_steps=max_steps,
         max_minutes=max_minutes,
-        example=ExampleConfig(voxel=voxel, crop=crop, map_thin_regions=map_thin),
+        example=ExampleConfig(voxel=voxel, crop=crop, map_thin_regions=map_thin, map_holdout=map_holdout),
     )
     console = Console(stderr=True)
     table = Table(title=f"train → {output}")
