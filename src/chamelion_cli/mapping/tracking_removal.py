@@ -21,7 +21,9 @@ occupied) is vetoed; a mover merged with a neighbour (box too large for the rule
 when its old place is clearly free. Votes on where a track was when wholly elsewhere need a larger
 free share (a see-through mesh fence passes about half the rays there), and a thin track (points
 on a vertical sheet, a mesh fence piece) moved only if its old place is clearly free. A young
-track cut off by the session's end, before it could go its own size, is judged by its pace.
+track cut off by the session's end, before it could go its own size, is judged by its pace. A
+walker riding a furniture track for seconds leaves as a passer-by: a walker-sized blob in voxels
+that track filled in only a few of its many scans (see ``_without_transient``).
 
 What the verdict misses (tracks too short to judge, walkers merged with furniture, a walker who
 stops, far walkers with a few returns) is caught point by point: every point of a track and every
@@ -75,6 +77,7 @@ class _Part:
     n_free: np.ndarray | None = None  # free votes by count (``free`` is weighted by time)
     lo: np.ndarray | None = None  # box of the points (held track parts)
     hi: np.ndarray | None = None
+    transient: np.ndarray | None = None  # points that only passed through a static track
 
 
 @dataclass
@@ -163,6 +166,12 @@ class TrackingRemoval(HighDynamicRemoval):
         end_min_motion: float = 0.3,
         end_max_side: float = 2.0,
         end_max_age: float = 2.0,
+        transient_min_parts: int = 20,
+        transient_min_median: float = 20.0,
+        transient_share: float = 0.2,
+        transient_max_hits: int = 4,
+        transient_min_points: int = 10,
+        transient_min_height: float = 0.5,
         see_through: bool = True,
         probe_window: int = 20,
         probe_stride: int = 3,
@@ -225,6 +234,12 @@ class TrackingRemoval(HighDynamicRemoval):
         self.end_min_motion = float(end_min_motion)
         self.end_max_side = float(end_max_side)
         self.end_max_age = float(end_max_age)
+        self.transient_min_parts = int(transient_min_parts)
+        self.transient_min_median = float(transient_min_median)
+        self.transient_share = float(transient_share)
+        self.transient_max_hits = int(transient_max_hits)
+        self.transient_min_points = int(transient_min_points)
+        self.transient_min_height = float(transient_min_height)
         self.see_through = bool(see_through)
         self.probe_window = int(probe_window)
         self.probe_stride = max(1, int(probe_stride))
@@ -506,26 +521,34 @@ class TrackingRemoval(HighDynamicRemoval):
         return part.probe_k < 0 or self._k - part.probe_k >= self._horizon
 
     def _seen_through(self, part: _Part) -> _Part:
-        """The part without its points that later or earlier scans saw through."""
-        if part.free is None:
-            return part
-        gone = (part.n_free >= self.probe_min_free) & (
-            part.free >= self.probe_free_share * (part.free + part.occupied)
-        )
-        if self.probe_part_share > 0:
-            # Points at the edge of a static object (a desk's top edge, between two beams of a
-            # later scan) get some free votes; a walker's old place gets them all over.
-            f, o = int(part.free.sum()), int(part.occupied.sum())
-            if f < self.probe_part_share * (f + o):
-                return part
-        gone = gone[part.probe_inverse]
+        """The part without its points that later or earlier scans saw through (or transient)."""
+        gone = np.zeros(len(part.points), bool)
+        if part.free is not None:
+            seen = (part.n_free >= self.probe_min_free) & (
+                part.free >= self.probe_free_share * (part.free + part.occupied)
+            )
+            if self.probe_part_share > 0:
+                # Points at the edge of a static object (a desk's top edge, between two beams of a
+                # later scan) get some free votes; a walker's old place gets them all over.
+                f, o = int(part.free.sum()), int(part.occupied.sum())
+                if f < self.probe_part_share * (f + o):
+                    seen[:] = False
+            gone = seen[part.probe_inverse]
+        if part.transient is not None:
+            gone = gone & ~part.transient
+            n = int(part.transient.sum())
+            self.stats.points_removed += n
+            self.stats.extra["points_transient"] = self.stats.extra.get("points_transient", 0) + n
+        if gone.any():
+            self.stats.points_removed += int(gone.sum())
+            self.stats.extra["points_seen_through"] = self.stats.extra.get("points_seen_through", 0) + int(
+                gone.sum()
+            )
+        if part.transient is not None:
+            gone = gone | part.transient
         if not gone.any():
             return part
         keep = ~gone
-        self.stats.points_removed += int(gone.sum())
-        self.stats.extra["points_seen_through"] = self.stats.extra.get("points_seen_through", 0) + int(
-            gone.sum()
-        )
         return _Part(
             part.scan,
             part.stamp_ns,
@@ -850,11 +873,71 @@ class TrackingRemoval(HighDynamicRemoval):
                 self.dynamic_track_ids.append(t.id)
                 continue
             self.stats.static_tracks += 1
-            self._commit(pend.parts)
+            self._commit(self._without_transient(pend.parts))
             if self.collect_objects and not pend.too_big:
                 rec = self._object(t, pend)
                 if rec is not None:
                     self._objects.append(rec)
+
+    def _without_transient(self, parts: list[_Part]) -> list[_Part]:
+        """A long-lived static track's parts, their passers-by marked to leave (``transient``).
+
+        A walker merged for seconds with a desk or a shelf rides that object's track, and rays
+        toward where it was end on the furniture right behind it, so the see-through test keeps
+        it. The object fills the same voxels scan after scan; a passer-by fills each of its
+        voxels (and their neighbours) in a few scans only. In a track of at least
+        ``transient_min_parts`` scans whose points typically (median) sit in voxel
+        neighbourhoods occupied in ``transient_min_median`` of its scans or more, points in
+        neighbourhoods occupied in at most ``transient_share`` of that and at most
+        ``transient_max_hits`` scans are candidates (the cap: a static thing that came into view
+        late fills its voxels in every scan since). In each scan, a blob of them leaves when it
+        is walker-like: ``transient_min_points`` or more but at most half the scan's part, at
+        most ``split_max_side`` across, ``transient_min_height`` tall, and not a sheet (a wall
+        piece seen sliding).
+        """
+        if self.transient_share <= 0 or len(parts) < self.transient_min_parts:
+            return parts
+        from chamelion_cli.geometry.voxels import pack_keys, unpack_keys, voxel_coords
+
+        coords = [voxel_coords(p.points, self.acc.voxel) for p in parts]
+        per_part = [np.unique(pack_keys(c)) for c in coords]
+        keys, hits = np.unique(np.concatenate(per_part), return_counts=True)
+        # Most hits over each voxel's 27-neighbourhood: the rings sweep over a surface as the
+        # sensor moves, so a static voxel's own count varies more than its neighbourhood's.
+        centre = unpack_keys(keys)
+        best = hits.copy()
+        offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * 3, indexing="ij"), -1).reshape(-1, 3)
+        for off in offsets:
+            if not off.any():
+                continue
+            nk = pack_keys(centre + off)
+            i = np.minimum(np.searchsorted(keys, nk), len(keys) - 1)
+            best = np.maximum(best, np.where(keys[i] == nk, hits[i], 0))
+        per_point = [best[np.searchsorted(keys, pack_keys(c))] for c in coords]
+        median = float(np.median(np.concatenate(per_point)))
+        if median < self.transient_min_median:
+            return parts
+        most = min(self.transient_share * median, self.transient_max_hits)
+        for p, n in zip(parts, per_point, strict=True):
+            cand = np.flatnonzero(n <= most)
+            if len(cand) < self.transient_min_points:
+                continue
+            # Only a walker-sized blob of them is a passer-by; scattered ones are the edges of
+            # the object that a few scans caught.
+            gone = np.zeros(len(p.points), bool)
+            sub = cluster_points(p.points[cand], self.cluster_cell, self.min_cluster_points)
+            for blob in describe_clusters(p.points[cand], sub):
+                size = blob.size
+                if (
+                    self.transient_min_points <= len(blob.indices) <= len(p.points) / 2
+                    and float(size[:2].max()) <= self.split_max_side
+                    and float(size[2]) >= self.transient_min_height
+                    and _thickness(p.points[cand[blob.indices]]) >= self.thin_side
+                ):
+                    gone[cand[blob.indices]] = True
+            if gone.any():
+                p.transient = gone  # leaves when the part reaches the map (see _seen_through)
+        return parts
 
     def _object(self, track: Track, pend: _Pending) -> ObjectRecord | None:
         if pend.points_seen < self.object_min_points or len(pend.snapshots) < self.object_min_snapshots:
