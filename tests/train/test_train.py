@@ -101,6 +101,16 @@ def test_short_run_lowers_loss_and_writes_loadable_checkpoint(tiny_set, tmp_path
     assert last_path(out).is_file()
 
 
+def test_select_last_keeps_the_final_weights(tiny_set, tmp_path):
+    out = tmp_path / "last.pt"
+    train([tiny_set], out, _cfg(epochs=2, select="last"))
+    net, meta = load_checkpoint(out)
+    final = torch.load(last_path(out), weights_only=True)["model"]
+    for k, v in net.state_dict().items():
+        torch.testing.assert_close(v, final[k], rtol=0, atol=0)
+    assert meta["training"]["best"]["epoch"] == 1  # the second (last) epoch, whatever its score
+
+
 def test_resume_continues_step_count(tiny_set, tmp_path):
     out = tmp_path / "m.pt"
     n_train = len(TrainData([tiny_set], 0.2, 3).train)
@@ -118,11 +128,12 @@ def test_train_cli(tiny_set, tmp_path, capsys):
     out = tmp_path / "cli.pt"
     args = ["train", str(tiny_set), "-o", str(out), "--epochs", "1", "--voxel", "0.2", "--crop", "8",
             "--widths", "4,8", "--decoder-convs", "1,2", "--threads", "1", "--device", "cpu",
-            "--map-holdout", "1"]  # fmt: skip
+            "--map-holdout", "1", "--select", "last"]  # fmt: skip
     assert run(args) == 0
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["config"]["widths_down"] == [4, 8] and meta["config"]["decoder_convs"] == [1, 2]
     assert meta["training"]["config"]["example"]["map_holdout"] == 1
+    assert meta["training"]["config"]["select"] == "last"
     bad = [("1" if a == "1,2" else a) for a in args] + ["--force"]  # one value for two stages
     assert run(bad) == 2
     assert "--decoder-convs needs 2 values" in capsys.readouterr().err

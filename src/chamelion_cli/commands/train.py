@@ -63,6 +63,9 @@ def register(app: typer.Typer) -> None:
             help="Convolutions per decoder stage, coarse to fine (2 residual block, 1 one conv, 0 a 1x1);"
             " default 2 everywhere (the authors' design).",
         ),
+        select: str = typer.Option(
+            "best", "--select", help="Model file holds the best validation epoch (best) or the last (last)."
+        ),
         val_fraction: float = typer.Option(
             0.1, "--val-fraction", help="Share of samples held out for validation."
         ),
@@ -96,6 +99,7 @@ def register(app: typer.Typer) -> None:
             init=init,
             map_thin=map_thin,
             map_holdout=map_holdout,
+            select=select,
             val_fraction=val_fraction,
             seed=seed,
             device=device,

@@ -280,6 +280,7 @@ class TrainConfig:
     init: str = ""  # start from this checkpoint's weights (fine-tuning); same architecture needed
     max_steps: int = 0  # stop after this many optimizer steps in total (0: no limit)
     max_minutes: float = 0.0  # stop this run after this much wall time (0: no limit)
+    select: str = "best"  # which epoch's weights the model file holds: "best" validation score, or "last"
     tau_scan: float = 0.5  # thresholds for the validation metrics
     tau_map: float = 0.5
     example: ExampleConfig = field(default_factory=ExampleConfig)
@@ -613,7 +614,9 @@ def train(
         history.append(entry)
         epoch += 1
         summary = {"config": cfg.to_dict(), "data": data.describe(), "history": history, "steps": step}
-        if score > best["score"]:
+        # "last": every epoch replaces the model (validation sets of a few composed samples are too
+        # small to pick an epoch reliably; measured: the last epoch beat the "best" on held-out seeds).
+        if score > best["score"] or cfg.select == "last":
             best = {"score": score, "epoch": epoch - 1, "step": step, **metrics}
             best_net = copy.deepcopy(net).cpu()
         if best_net is not None:
@@ -718,6 +721,7 @@ def run_train(
     init: Path | None = None,
     map_thin: int = 0,
     map_holdout: int = 0,
+    select: str = "best",
 ) -> TrainResult:
     """The body of ``chamelion train``: a progress bar with loss and samples/s, a table per epoch."""
     from rich.console import Console
@@ -741,6 +745,8 @@ def run_train(
         raise InputError("--map-thin must be >= 0")
     if map_holdout < 0:
         raise InputError("--map-holdout must be >= 0")
+    if select not in ("best", "last"):
+        raise InputError(f"--select must be best or last, got {select!r}")
     if init is not None and not Path(init).is_file():
         raise InputError(f"--init: no checkpoint at {init}")
     if not 0.0 <= val_fraction < 1.0:
@@ -759,6 +765,7 @@ def run_train(
         init=str(init) if init is not None else "",
         max_steps=max_steps,
         max_minutes=max_minutes,
+        select=select,
         example=ExampleConfig(voxel=voxel, crop=crop, map_thin_regions=map_thin, map_holdout=map_holdout),
     )
     console = Console(stderr=True)
