@@ -23,7 +23,10 @@ free share (a see-through mesh fence passes about half the rays there), and a th
 on a vertical sheet, a mesh fence piece) moved only if its old place is clearly free. A young
 track cut off by the session's end, before it could go its own size, is judged by its pace. A
 walker riding a furniture track for seconds leaves as a passer-by: a walker-sized blob in voxels
-that track filled in only a few of its many scans (see ``_without_transient``).
+that track filled in only a few of its many scans (see ``_without_transient``). And a walker
+who stood still inside a static-looking track leaves once its track has ended, when the votes
+cast after that (the see-through test below) are ``after_free_share`` free: its place is seen
+through from then on (only person-sized, non-sheet parts: a mesh fence passes many rays).
 
 What the verdict misses (tracks too short to judge, walkers merged with furniture, a walker who
 stops, far walkers with a few returns) is caught point by point: every point of a track and every
@@ -78,6 +81,7 @@ class _Part:
     lo: np.ndarray | None = None  # box of the points (held track parts)
     hi: np.ndarray | None = None
     transient: np.ndarray | None = None  # points that only passed through a static track
+    votes_at_end: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (free, occupied, n_free)
 
 
 @dataclass
@@ -169,6 +173,8 @@ class TrackingRemoval(HighDynamicRemoval):
         transient_min_parts: int = 20,
         transient_min_median: float = 20.0,
         transient_share: float = 0.2,
+        after_min_free: int = 1,
+        after_free_share: float = 0.8,
         transient_max_hits: int = 4,
         transient_min_points: int = 10,
         transient_min_height: float = 0.5,
@@ -237,6 +243,8 @@ class TrackingRemoval(HighDynamicRemoval):
         self.transient_min_parts = int(transient_min_parts)
         self.transient_min_median = float(transient_min_median)
         self.transient_share = float(transient_share)
+        self.after_min_free = int(after_min_free)
+        self.after_free_share = float(after_free_share)
         self.transient_max_hits = int(transient_max_hits)
         self.transient_min_points = int(transient_min_points)
         self.transient_min_height = float(transient_min_height)
@@ -533,6 +541,12 @@ class TrackingRemoval(HighDynamicRemoval):
                 f, o = int(part.free.sum()), int(part.occupied.sum())
                 if f < self.probe_part_share * (f + o):
                     seen[:] = False
+            if part.votes_at_end is not None:
+                # Votes cast after the point's track ended: a walker who stood still inside a
+                # static-looking track left, and its place is seen through from then on.
+                f0, o0, n0 = part.votes_at_end
+                fa, oa = part.free - f0, part.occupied - o0
+                seen |= (part.n_free - n0 >= self.after_min_free) & (fa >= self.after_free_share * (fa + oa))
             gone = seen[part.probe_inverse]
         if part.transient is not None:
             gone = gone & ~part.transient
@@ -873,6 +887,16 @@ class TrackingRemoval(HighDynamicRemoval):
                 self.dynamic_track_ids.append(t.id)
                 continue
             self.stats.static_tracks += 1
+            if self.after_min_free > 0 and not self._is_thin(pend):  # a mesh fence: see _thin_verdict
+                like = [self._walker_like(p.points) for p in pend.parts]
+                sized = [
+                    w for w, p in zip(like, pend.parts, strict=True) if len(p.points) >= self.thin_min_points
+                ]
+                # Parts too small to tell are judged by the rest of their track.
+                small_ok = len(sized) > 0 and 2 * sum(sized) >= len(sized)
+                for p, w in zip(pend.parts, like, strict=True):
+                    if p.free is not None and w and (len(p.points) >= self.thin_min_points or small_ok):
+                        p.votes_at_end = (p.free.copy(), p.occupied.copy(), p.n_free.copy())
             self._commit(self._without_transient(pend.parts))
             if self.collect_objects and not pend.too_big:
                 rec = self._object(t, pend)
@@ -938,6 +962,15 @@ class TrackingRemoval(HighDynamicRemoval):
             if gone.any():
                 p.transient = gone  # leaves when the part reaches the map (see _seen_through)
         return parts
+
+    def _walker_like(self, points: np.ndarray) -> bool:
+        """Person-sized in plan view (at most ``split_max_side``) and not a sheet."""
+        if len(points) == 0:
+            return False
+        side = float((points[:, :2].max(axis=0) - points[:, :2].min(axis=0)).max())
+        if side > self.split_max_side:
+            return False
+        return len(points) < self.thin_min_points or _thickness(points) >= self.thin_side
 
     def _object(self, track: Track, pend: _Pending) -> ObjectRecord | None:
         if pend.points_seen < self.object_min_points or len(pend.snapshots) < self.object_min_snapshots:

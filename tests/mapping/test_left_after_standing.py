@@ -1,0 +1,49 @@
+"""A walker who stood still from the session's start and then left leaves the map.
+
+It never moves while tracked, so its track is static, and for most of the time that its points
+are looked at they are looked at while it still stands there (occupied). What tells it from a
+static object is what the scans after its track ended saw: its place, seen through.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from chamelion_cli.io.pcd import read_pcd
+from chamelion_cli.mapping.build import build_map
+
+from .scene import Box, Scene, session
+
+KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
+LEAVES = 2.5  # s: stands until then, then it is gone (out of range)
+SPOT_LO = np.array([9.7, 3.7, 0.3])
+SPOT_HI = np.array([10.3, 4.3, 1.8])
+
+
+class _Stander(Box):
+    def bounds(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        x = 10.0 if t < LEAVES else 500.0
+        lo = np.array([x - 0.25, 3.75, 0.0])
+        return lo, lo + np.array([0.5, 0.5, 1.7])
+
+
+def _count(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
+    return int(((points >= lo) & (points <= hi)).all(axis=1).sum())
+
+
+def test_walker_who_stood_then_left_leaves_and_the_crate_stays(tmp_path):
+    walker = _Stander((0.0, 0.0, 0.0), (0.5, 0.5, 1.7), label=251)
+    crate = Box((4.0, 4.0, 0.0), (0.6, 0.6, 1.0))  # stands as still, and stays
+    wall = Box((0.0, 14.0, 0.0), (40.0, 1.0, 3.0))
+    path = np.stack([np.linspace(0.0, 2.0, 50), np.zeros(50)], axis=1)
+    scans = session(Scene([walker, crate, wall]), path, **KW)
+    build_map(scans, tmp_path / "none.pcd", hd_removal="none")
+    build_map(scans, tmp_path / "on.pcd")
+    build_map(scans, tmp_path / "off.pcd", removal_options={"after_min_free": 0})
+    none, on, no_rule = (read_pcd(tmp_path / f"{n}.pcd").points for n in ("none", "on", "off"))
+    assert _count(none, SPOT_LO, SPOT_HI) > 100
+    assert _count(no_rule, SPOT_LO, SPOT_HI) >= 0.8 * _count(none, SPOT_LO, SPOT_HI)  # 110 of 110 here
+    assert _count(on, SPOT_LO, SPOT_HI) <= 0.1 * _count(none, SPOT_LO, SPOT_HI)  # 0 here
+    c_lo, c_hi = crate.bounds(0.0)
+    assert _count(on, c_lo - 0.05, c_hi + 0.05) >= 0.97 * _count(none, c_lo - 0.05, c_hi + 0.05) > 100
+    assert _count(on, *wall.bounds(0.0)) >= 0.99 * _count(none, *wall.bounds(0.0))
