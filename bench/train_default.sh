@@ -13,7 +13,8 @@ CH=${CHAMELION:-chamelion}
 FRAMES=${FRAMES:-60}
 SAMPLES=${SAMPLES:-60}
 MINUTES=${MINUTES:-0}
-# The shipped model ran all 12 epochs of 150 samples (1800 steps; 32 min on the shared 2-core CPU).
+# The shipped model ran all 12 epochs of 150 samples (1800 steps; 17 min on the shared 2-core CPU)
+# and keeps the last epoch's weights (--select last) with the map hold-out on (--map-holdout 12).
 # MINUTES / MAX_STEPS cap a run by wall time or steps (0: no cap); `--resume` continues a capped run.
 MAX_STEPS=${MAX_STEPS:-0}
 mkdir -p "$WORK"
@@ -51,5 +52,5 @@ if [[ $STAGE == train || $STAGE == all ]]; then
   # One torch thread: on 2 shared cores, two threads were measured ~10x slower under load.
   $CH train "${dirs[@]}" -o "$WORK/model.pt" --epochs "${EPOCHS:-12}" --epoch-size 150 \
     --max-minutes "$MINUTES" --max-steps "$MAX_STEPS" --voxel 0.2 --crop 12 --seed 0 \
-    --threads "${THREADS:-1}" --force
+    --map-holdout 12 --select last --threads "${THREADS:-1}" --force
 fi

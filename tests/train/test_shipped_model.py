@@ -44,20 +44,23 @@ def scores(small_scenario: Path, tmp_path_factory) -> dict:
     return result
 
 
-# Both are real end-to-end assertions of issue #7's claim. The shipped model does not meet them on
-# this scenario yet (measured 2026-12-14: IoU_PC 0.59 vs visibility 0.66; map F1 0.57 vs occupancy
-# 0.72; see docs/model-card.md). They are strict xfails: a retrained model that passes turns them
-# red, and then the markers go.
-_GAP = "measured gap of the shipped model on this scenario (docs/model-card.md, 'Tests')"
+def _value(s, metric: str) -> float:
+    return s.scan.iou if metric == "scan_iou" else s.map.f1
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=_GAP)
-@pytest.mark.parametrize("metric", ["scan_iou", "map_f1"])
-def test_chamelion_beats_classical_detectors(scores, metric):
-    def value(s):
-        return s.scan.iou if metric == "scan_iou" else s.map.f1
-
-    ch = value(scores["chamelion"])
+def test_chamelion_beats_classical_detectors_on_scan_iou(scores):
+    ch = _value(scores["chamelion"], "scan_iou")
     for other in ("occupancy", "visibility"):
-        assert ch > value(scores[other]), (other, ch, value(scores[other]))
+        assert ch > _value(scores[other], "scan_iou"), (other, ch, _value(scores[other], "scan_iou"))
+
+
+# The map side of issue #7's claim is a real end-to-end assertion too, and the shipped model does
+# not meet it on this scenario yet (see docs/model-card.md, 'Tests', for the measured numbers). A
+# strict xfail: a retrained model that passes turns it red, and then the marker goes.
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured gap of the shipped model on this scenario (docs/model-card.md)")
+def test_chamelion_beats_classical_detectors_on_map_f1(scores):
+    ch = _value(scores["chamelion"], "map_f1")
+    for other in ("occupancy", "visibility"):
+        assert ch > _value(scores[other], "map_f1"), (other, ch, _value(scores[other], "map_f1"))
