@@ -59,7 +59,9 @@ def test_chamelion_beats_classical_detectors_on_scan_iou(scores):
 # not meet it on this scenario yet (see docs/model-card.md, 'Tests', for the measured numbers). A
 # strict xfail: a retrained model that passes turns it red, and then the marker goes.
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured gap of the shipped model on this scenario (docs/model-card.md)")
+@pytest.mark.xfail(
+    strict=True, reason="measured gap of the shipped model on this scenario (docs/model-card.md)"
+)
 def test_chamelion_beats_classical_detectors_on_map_f1(scores):
     ch = _value(scores["chamelion"], "map_f1")
     for other in ("occupancy", "visibility"):
