@@ -112,3 +112,8 @@ def session(
             )
         )
     return scans
+
+
+def count_in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
+    """How many of ``points`` lie inside the axis-aligned box [lo, hi] (bounds included)."""
+    return int(((points >= lo) & (points <= hi)).all(axis=1).sum())

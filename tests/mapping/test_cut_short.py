@@ -13,7 +13,7 @@ import numpy as np
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.mapping.build import build_map
 
-from .scene import Box, Scene, session
+from .scene import Box, Scene, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 APPEARS = 4.45  # s; the session has 50 scans at 10 Hz, so the walker is in its last 5 scans
@@ -29,10 +29,6 @@ class _LateWalker(Box):
         return lo, lo + np.array([0.5, 0.5, 1.7])
 
 
-def _count(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
-    return int(((points >= lo) & (points <= hi)).all(axis=1).sum())
-
-
 def test_walker_seen_only_in_the_last_scans_leaves(tmp_path):
     walker = _LateWalker((0.0, 0.0, 0.0), (0.5, 0.5, 1.7), label=251)
     crate = Box((-5.0, -4.0, 0.0), (1.0, 0.8, 1.0))
@@ -45,9 +41,11 @@ def test_walker_seen_only_in_the_last_scans_leaves(tmp_path):
     build_map(scans, tmp_path / "off.pcd", removal_options={**off, "end_min_speed": 0})
     none, on, no_rule = (read_pcd(tmp_path / f"{n}.pcd").points for n in ("none", "on", "off"))
     w_lo, w_hi = np.array([5.5, 5.6, 0.3]), np.array([7.5, 6.4, 1.8])
-    assert _count(none, w_lo, w_hi) > 50
-    assert _count(no_rule, w_lo, w_hi) >= 0.8 * _count(none, w_lo, w_hi)  # too young to judge
-    assert _count(on, w_lo, w_hi) <= 0.1 * _count(none, w_lo, w_hi)
+    assert count_in_box(none, w_lo, w_hi) > 50
+    assert count_in_box(no_rule, w_lo, w_hi) >= 0.8 * count_in_box(none, w_lo, w_hi)  # too young to judge
+    assert count_in_box(on, w_lo, w_hi) <= 0.1 * count_in_box(none, w_lo, w_hi)
     c_lo, c_hi = crate.bounds(0.0)
-    assert _count(on, c_lo - 0.05, c_hi + 0.05) >= 0.99 * _count(none, c_lo - 0.05, c_hi + 0.05) > 50
-    assert _count(on, *wall.bounds(0.0)) >= 0.99 * _count(none, *wall.bounds(0.0))
+    assert (
+        count_in_box(on, c_lo - 0.05, c_hi + 0.05) >= 0.99 * count_in_box(none, c_lo - 0.05, c_hi + 0.05) > 50
+    )
+    assert count_in_box(on, *wall.bounds(0.0)) >= 0.99 * count_in_box(none, *wall.bounds(0.0))

@@ -12,7 +12,7 @@ import numpy as np
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.mapping.build import build_map
 
-from .scene import Box, Scene, session
+from .scene import Box, Scene, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 LEAVES = 2.5  # s: stands until then, then it is gone (out of range)
@@ -27,10 +27,6 @@ class _Stander(Box):
         return lo, lo + np.array([0.5, 0.5, 1.7])
 
 
-def _count(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
-    return int(((points >= lo) & (points <= hi)).all(axis=1).sum())
-
-
 def test_walker_who_stood_then_left_leaves_and_the_crate_stays(tmp_path):
     walker = _Stander((0.0, 0.0, 0.0), (0.5, 0.5, 1.7), label=251)
     crate = Box((4.0, 4.0, 0.0), (0.6, 0.6, 1.0))  # stands as still, and stays
@@ -41,9 +37,15 @@ def test_walker_who_stood_then_left_leaves_and_the_crate_stays(tmp_path):
     build_map(scans, tmp_path / "on.pcd")
     build_map(scans, tmp_path / "off.pcd", removal_options={"after_min_free": 0})
     none, on, no_rule = (read_pcd(tmp_path / f"{n}.pcd").points for n in ("none", "on", "off"))
-    assert _count(none, SPOT_LO, SPOT_HI) > 100
-    assert _count(no_rule, SPOT_LO, SPOT_HI) >= 0.8 * _count(none, SPOT_LO, SPOT_HI)  # 110 of 110 here
-    assert _count(on, SPOT_LO, SPOT_HI) <= 0.1 * _count(none, SPOT_LO, SPOT_HI)  # 0 here
+    assert count_in_box(none, SPOT_LO, SPOT_HI) > 100
+    assert count_in_box(no_rule, SPOT_LO, SPOT_HI) >= 0.8 * count_in_box(
+        none, SPOT_LO, SPOT_HI
+    )  # 110 of 110 here
+    assert count_in_box(on, SPOT_LO, SPOT_HI) <= 0.1 * count_in_box(none, SPOT_LO, SPOT_HI)  # 0 here
     c_lo, c_hi = crate.bounds(0.0)
-    assert _count(on, c_lo - 0.05, c_hi + 0.05) >= 0.97 * _count(none, c_lo - 0.05, c_hi + 0.05) > 100
-    assert _count(on, *wall.bounds(0.0)) >= 0.99 * _count(none, *wall.bounds(0.0))
+    assert (
+        count_in_box(on, c_lo - 0.05, c_hi + 0.05)
+        >= 0.97 * count_in_box(none, c_lo - 0.05, c_hi + 0.05)
+        > 100
+    )
+    assert count_in_box(on, *wall.bounds(0.0)) >= 0.99 * count_in_box(none, *wall.bounds(0.0))

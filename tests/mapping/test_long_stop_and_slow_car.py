@@ -9,7 +9,7 @@ from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.mapping.build import build_map
 from chamelion_cli.score.map_cleaning import score_map_cleaning
 
-from .scene import Box, Scene, session
+from .scene import Box, Scene, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 DESK = Box((10.0, 0.9, 0.0), (1.6, 1.0, 0.75))
@@ -32,10 +32,6 @@ class _StoppingWalker(Box):
         return lo, lo + np.array([0.5, 0.5, 1.7])
 
 
-def _count(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
-    return int(((points >= lo) & (points <= hi)).all(axis=1).sum())
-
-
 def test_walker_standing_at_a_desk_for_seconds_leaves_and_the_desk_stays(tmp_path):
     walker = _StoppingWalker((0.0, 0.0, 0.0), (0.5, 0.5, 1.7), label=251)
     path = np.stack([np.linspace(0.0, 3.0, 100), np.zeros(100)], axis=1)
@@ -46,16 +42,16 @@ def test_walker_standing_at_a_desk_for_seconds_leaves_and_the_desk_stays(tmp_pat
     on, short, none = (read_pcd(tmp_path / f"{n}.pcd").points for n in ("on", "short", "none"))
     # The walker joins the desk's cluster while it stands there (5 cm apart), and the rays of
     # the scans within 2 s all end on it: with the short window alone it mostly stays ...
-    assert _count(none, SPOT_LO, SPOT_HI) > 150
-    assert _count(short, SPOT_LO, SPOT_HI) > 30
+    assert count_in_box(none, SPOT_LO, SPOT_HI) > 150
+    assert count_in_box(short, SPOT_LO, SPOT_HI) > 30
     # ... the long window sees through its place before it came and after it left.
-    assert _count(on, SPOT_LO, SPOT_HI) <= 0.25 * _count(short, SPOT_LO, SPOT_HI)
+    assert count_in_box(on, SPOT_LO, SPOT_HI) <= 0.25 * count_in_box(short, SPOT_LO, SPOT_HI)
     d_lo, d_hi = DESK.bounds(0.0)
     d_lo, d_hi = d_lo - 0.05, d_hi + np.array([0.05, 0.02, 0.05])  # not the walker 5 cm off its side
     # The desk stays; the few of its voxels seen only in the scans where it shared a cluster
     # with the walker leave with the walker's track (28 of 410 here, with or without the test).
-    assert _count(on, d_lo, d_hi) >= 0.9 * _count(none, d_lo, d_hi) > 200
-    assert _count(on, *WALL.bounds(0.0)) >= 0.99 * _count(none, *WALL.bounds(0.0))
+    assert count_in_box(on, d_lo, d_hi) >= 0.9 * count_in_box(none, d_lo, d_hi) > 200
+    assert count_in_box(on, *WALL.bounds(0.0)) >= 0.99 * count_in_box(none, *WALL.bounds(0.0))
 
 
 def test_slow_car_longer_than_its_half_second_way_leaves(tmp_path):
@@ -75,4 +71,4 @@ def test_slow_car_longer_than_its_half_second_way_leaves(tmp_path):
     assert score.da >= 0.9, score
     assert score.sa >= 0.99, score
     c_lo, c_hi = crate.bounds(0.0)
-    assert _count(built, c_lo - 0.05, c_hi + 0.05) > 100
+    assert count_in_box(built, c_lo - 0.05, c_hi + 0.05) > 100

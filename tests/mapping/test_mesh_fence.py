@@ -13,7 +13,7 @@ import numpy as np
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.mapping.build import build_map
 
-from .scene import Box, Scene, session
+from .scene import Box, Scene, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 FENCE_LO = np.array([-6.1, 5.9, 0.3])
@@ -29,10 +29,6 @@ def _fence(x0: float, y: float, length: float) -> list[Box]:
     return [*wires, Box((x0 + length / 2, y, 2.1), (length, 0.04, 0.04))]
 
 
-def _count(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
-    return int(((points >= lo) & (points <= hi)).all(axis=1).sum())
-
-
 def test_mesh_fence_stays_and_walker_leaves(tmp_path):
     walker = Box((-2.0, -4.0, 0.0), (0.5, 0.5, 1.7), (1.3, 0.0, 0.0), 251)
     wall = Box((0.0, 12.0, 0.0), (40.0, 1.0, 3.0))
@@ -44,12 +40,12 @@ def test_mesh_fence_stays_and_walker_leaves(tmp_path):
     old = {"thin_side": 0, "evidence_far_free_share": 0.3}  # the rules before the fence fix
     build_map(scans, tmp_path / "old.pcd", removal_options=old)
     new_map, old_map, raw = (read_pcd(tmp_path / f"{n}.pcd").points for n in ("new", "old", "none"))
-    fence_raw = _count(raw, FENCE_LO, FENCE_HI)
+    fence_raw = count_in_box(raw, FENCE_LO, FENCE_HI)
     assert fence_raw > 1000
     # Without the rules the fence's pieces are judged movers and leave (60 of 2,396 map points
     # kept when this was written); with them 937 stay (the rest are mostly points that later
     # rays saw through, as they do through a mesh).
-    assert _count(old_map, FENCE_LO, FENCE_HI) < 0.1 * fence_raw
-    assert _count(new_map, FENCE_LO, FENCE_HI) > 0.3 * fence_raw
-    assert _count(raw, WALK_LO, WALK_HI) > 300
-    assert _count(new_map, WALK_LO, WALK_HI) <= 0.02 * _count(raw, WALK_LO, WALK_HI)
+    assert count_in_box(old_map, FENCE_LO, FENCE_HI) < 0.1 * fence_raw
+    assert count_in_box(new_map, FENCE_LO, FENCE_HI) > 0.3 * fence_raw
+    assert count_in_box(raw, WALK_LO, WALK_HI) > 300
+    assert count_in_box(new_map, WALK_LO, WALK_HI) <= 0.02 * count_in_box(raw, WALK_LO, WALK_HI)

@@ -14,13 +14,9 @@ import numpy as np
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.mapping.build import build_map
 
-from .scene import Box, Scene, session
+from .scene import Box, Scene, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
-
-
-def _count(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
-    return int(((points >= lo) & (points <= hi)).all(axis=1).sum())
 
 
 def test_walker_along_a_shelf_leaves_and_the_shelf_stays(tmp_path):
@@ -37,9 +33,13 @@ def test_walker_along_a_shelf_leaves_and_the_shelf_stays(tmp_path):
     build_map(scans, tmp_path / "off.pcd", removal_options={**off, "transient_share": 0.0})
     none, on, no_rule = (read_pcd(tmp_path / f"{n}.pcd").points for n in ("none", "on", "off"))
     w_lo, w_hi = np.array([0.3, 5.55, 0.3]), np.array([6.5, 5.95, 1.75])  # the walker's way
-    assert _count(none, w_lo, w_hi) > 100
-    assert _count(no_rule, w_lo, w_hi) >= 0.8 * _count(none, w_lo, w_hi)  # rides a static track
-    assert _count(on, w_lo, w_hi) <= 0.3 * _count(none, w_lo, w_hi)  # 21 % here
+    assert count_in_box(none, w_lo, w_hi) > 100
+    assert count_in_box(no_rule, w_lo, w_hi) >= 0.8 * count_in_box(none, w_lo, w_hi)  # rides a static track
+    assert count_in_box(on, w_lo, w_hi) <= 0.3 * count_in_box(none, w_lo, w_hi)  # 21 % here
     s_lo, s_hi = shelf.bounds(0.0)
-    assert _count(on, s_lo - 0.05, s_hi + 0.05) >= 0.97 * _count(none, s_lo - 0.05, s_hi + 0.05) > 200
-    assert _count(on, *wall.bounds(0.0)) >= 0.99 * _count(none, *wall.bounds(0.0))
+    assert (
+        count_in_box(on, s_lo - 0.05, s_hi + 0.05)
+        >= 0.97 * count_in_box(none, s_lo - 0.05, s_hi + 0.05)
+        > 200
+    )
+    assert count_in_box(on, *wall.bounds(0.0)) >= 0.99 * count_in_box(none, *wall.bounds(0.0))
