@@ -548,18 +548,11 @@ class TrackingRemoval(HighDynamicRemoval):
                 fa, oa = part.free - f0, part.occupied - o0
                 seen |= (part.n_free - n0 >= self.after_min_free) & (fa >= self.after_free_share * (fa + oa))
             gone = seen[part.probe_inverse]
-        if part.transient is not None:
-            gone = gone & ~part.transient
-            n = int(part.transient.sum())
-            self.stats.points_removed += n
-            self.stats.extra["points_transient"] = self.stats.extra.get("points_transient", 0) + n
-        if gone.any():
-            self.stats.points_removed += int(gone.sum())
-            self.stats.extra["points_seen_through"] = self.stats.extra.get("points_seen_through", 0) + int(
-                gone.sum()
-            )
-        if part.transient is not None:
-            gone = gone | part.transient
+        transient = part.transient if part.transient is not None else np.zeros_like(gone)
+        # Each removed point is counted under one reason: passer-by first, then seen through.
+        self._count_removed("points_transient", int(transient.sum()))
+        self._count_removed("points_seen_through", int((gone & ~transient).sum()))
+        gone |= transient
         if not gone.any():
             return part
         keep = ~gone
@@ -571,6 +564,11 @@ class TrackingRemoval(HighDynamicRemoval):
             None if part.intensity is None else part.intensity[keep],
             part.pose,
         )
+
+    def _count_removed(self, reason: str, n: int) -> None:
+        if n:
+            self.stats.points_removed += n
+            self.stats.extra[reason] = self.stats.extra.get(reason, 0) + n
 
     def _cluster(self, pts: np.ndarray, ranges: np.ndarray) -> np.ndarray:
         """Cluster ids; beyond ``far_range`` with the coarser ``far_cell`` (rings spread apart)."""
@@ -663,7 +661,6 @@ class TrackingRemoval(HighDynamicRemoval):
         spec = self._spec
         now = frame.stamp_ns
         lag = int(self.evidence_lag * 1e9)
-        chunks, owners = [], []
         m = self.evidence_box_margin
         chunks, owners = [], []
         for tid, pend in candidates:
@@ -686,14 +683,14 @@ class TrackingRemoval(HighDynamicRemoval):
                     far.append(p.points[p.testable])
                     if len(far) == 3:
                         break
-            for kind, old in ((0, near), (2, far)):
+            for is_far, old in ((0, near), (1, far)):
                 if not old:
                     continue
                 pts = np.concatenate(old)
                 if len(pts) > self.evidence_points:
                     pts = pts[np.linspace(0, len(pts) - 1, self.evidence_points).astype(np.int64)]
                 chunks.append(pts)
-                owners.append(np.full(len(pts), 2 * tid + kind // 2, np.int64))
+                owners.append(np.full(len(pts), 2 * tid + is_far, np.int64))  # votes[2 * is_far: ...]
         if not chunks:
             return
         pts = np.concatenate(chunks)
@@ -725,6 +722,12 @@ class TrackingRemoval(HighDynamicRemoval):
             return v[2], v[3], self.evidence_far_free_share
         return v[0], v[1], self.evidence_free_share
 
+    def _old_place_occupied(self, track: Track) -> bool:
+        """Whether enough free-space votes say where the track was is still occupied (no mover)."""
+        free, occupied, share = self._evidence(track)
+        votes = free + occupied
+        return votes >= self.evidence_min_votes and free < share * votes
+
     def _is_dynamic(self, track: Track) -> bool:
         """Final verdict from the motion rule and the free-space votes.
 
@@ -737,9 +740,7 @@ class TrackingRemoval(HighDynamicRemoval):
         if track.hits < cfg.min_hits or track.max_displacement <= cfg.min_motion:
             return False
         if track.dynamic:
-            free, occupied, share = self._evidence(track)
-            votes = free + occupied
-            return not (votes >= self.evidence_min_votes and free < share * votes)
+            return not self._old_place_occupied(track)
         # Confirming a track the motion rule did not call dynamic takes the near votes only: the
         # far ones lie on what a porous static thing (a mesh fence) showed of itself earlier,
         # which later rays pass through as often as not.
@@ -866,9 +867,7 @@ class TrackingRemoval(HighDynamicRemoval):
             return False
         if track.max_displacement < max(self.end_min_motion, self.end_min_speed * age):
             return False
-        free, occupied, share = self._evidence(track)
-        votes = free + occupied
-        return not (votes >= self.evidence_min_votes and free < share * votes)
+        return not self._old_place_occupied(track)
 
     def _end(self, tracks: list[Track], at_end: bool = False) -> None:
         for t in tracks:
@@ -887,21 +886,28 @@ class TrackingRemoval(HighDynamicRemoval):
                 self.dynamic_track_ids.append(t.id)
                 continue
             self.stats.static_tracks += 1
-            if self.after_min_free > 0 and not self._is_thin(pend):  # a mesh fence: see _thin_verdict
-                like = [self._walker_like(p.points) for p in pend.parts]
-                sized = [
-                    w for w, p in zip(like, pend.parts, strict=True) if len(p.points) >= self.thin_min_points
-                ]
-                # Parts too small to tell are judged by the rest of their track.
-                small_ok = len(sized) > 0 and 2 * sum(sized) >= len(sized)
-                for p, w in zip(pend.parts, like, strict=True):
-                    if p.free is not None and w and (len(p.points) >= self.thin_min_points or small_ok):
-                        p.votes_at_end = (p.free.copy(), p.occupied.copy(), p.n_free.copy())
+            self._mark_votes_at_end(pend)
             self._commit(self._without_transient(pend.parts))
             if self.collect_objects and not pend.too_big:
                 rec = self._object(t, pend)
                 if rec is not None:
                     self._objects.append(rec)
+
+    def _mark_votes_at_end(self, pend: _Pending) -> None:
+        """Snapshot the see-through votes of a static track's walker-like parts as it ends.
+
+        Votes cast after this (``_seen_through``) judge whether a walker who stood still inside
+        the track has left. Not for thin tracks (a mesh fence: see ``_thin_verdict``).
+        """
+        if self.after_min_free <= 0 or self._is_thin(pend):
+            return
+        like = [self._walker_like(p.points) for p in pend.parts]
+        sized = [w for w, p in zip(like, pend.parts, strict=True) if len(p.points) >= self.thin_min_points]
+        # Parts too small to tell are judged by the rest of their track.
+        small_ok = len(sized) > 0 and 2 * sum(sized) >= len(sized)
+        for p, w in zip(pend.parts, like, strict=True):
+            if p.free is not None and w and (len(p.points) >= self.thin_min_points or small_ok):
+                p.votes_at_end = (p.free.copy(), p.occupied.copy(), p.n_free.copy())
 
     def _without_transient(self, parts: list[_Part]) -> list[_Part]:
         """A long-lived static track's parts, their passers-by marked to leave (``transient``).
@@ -951,14 +957,13 @@ class TrackingRemoval(HighDynamicRemoval):
             gone = np.zeros(len(p.points), bool)
             sub = cluster_points(p.points[cand], self.cluster_cell, self.min_cluster_points)
             for blob in describe_clusters(p.points[cand], sub):
-                size = blob.size
+                idx = cand[blob.indices]
                 if (
-                    self.transient_min_points <= len(blob.indices) <= len(p.points) / 2
-                    and float(size[:2].max()) <= self.split_max_side
-                    and float(size[2]) >= self.transient_min_height
-                    and _thickness(p.points[cand[blob.indices]]) >= self.thin_side
+                    self.transient_min_points <= len(idx) <= len(p.points) / 2
+                    and float(blob.size[2]) >= self.transient_min_height
+                    and self._walker_like(p.points[idx])
                 ):
-                    gone[cand[blob.indices]] = True
+                    gone[idx] = True
             if gone.any():
                 p.transient = gone  # leaves when the part reaches the map (see _seen_through)
         return parts
