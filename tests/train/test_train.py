@@ -192,24 +192,27 @@ def test_augment_records_which_scans_saw_each_map_point(tiny_set):
 
 def test_map_holdout_drops_only_what_the_samples_own_scans_saw(tiny_set, tmp_path):
     data = TrainData([tiny_set], 0.2, 3)
-    pair = data.train[0]
+    # A sample of the first or last of the three scans: a +-1 hold-out then leaves one block.
+    pair = next(p for p in data.train if data.sets[0][p[1]].scan_index != 1)
     sample = data.sets[0][pair[1]]
     base = ExampleConfig(voxel=0.25, crop=7.0, augment=False)
     plain = data.example(pair, base, np.random.default_rng(0))
     held = data.example(pair, ExampleConfig(**{**base.__dict__, "map_holdout": 0}), np.random.default_rng(0))
     assert len(held.map_xyz) == len(plain.map_xyz)  # 0: off
     held = data.example(pair, ExampleConfig(**{**base.__dict__, "map_holdout": 1}), np.random.default_rng(0))
-    # Expected: map points in the crop whose observing scans all lie within one of the sample's.
-    first, last = data.sets[0].map_span
+    # Expected, from how the tiny map was made (block i = scan i's points): the crop's points of
+    # the blocks of scans k-1..k+1 leave, the rest stays.
     k = sample.scan_index
     origin = sample.pose[:3, 3]
     local = data.sets[0].map_points - origin
+    block = np.arange(len(local)) // (len(local) // 3)
     in_box = np.all((local >= [-7.0, -7.0, base.z_min]) & (local <= [7.0, 7.0, base.z_max]), axis=1)
-    gone = in_box & (first >= k - 1) & (last <= k + 1) & (first >= 0)
-    assert gone.sum() > 0
-    assert len(plain.map_xyz) - len(held.map_xyz) == gone.sum()
-    kept = NearestNeighbors(held.map_xyz).query(local[gone].astype(np.float32))[0]
-    assert np.all(kept > 1e-4)  # none of the held-out points is left
+    gone = in_box & (np.abs(block - k) <= 1)
+    assert 0 < gone.sum() < in_box.sum()  # something leaves, something stays
+    removed = len(plain.map_xyz) - len(held.map_xyz)
+    assert abs(removed - gone.sum()) <= 0.01 * gone.sum()
+    left = NearestNeighbors(held.map_xyz).query(local[gone].astype(np.float32))[0]
+    assert np.mean(left > 1e-4) > 0.99  # the held-out blocks are (all but ties) gone
     # A set written without the spans cannot be held out: a clear error, not a silent no-op.
     old = tmp_path / "old"
     shutil.copytree(tiny_set, old)

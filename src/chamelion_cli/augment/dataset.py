@@ -178,31 +178,32 @@ class TrainingSet:
     def __len__(self) -> int:
         return len(self.entries)
 
+    def _load_map(self) -> None:
+        path = self.root / "map.npz"
+        try:
+            with np.load(path) as z:
+                points = z["points"].astype(np.float32)
+                span = None
+                if "first_scan" in z.files and "last_scan" in z.files:
+                    span = (z["first_scan"].astype(np.int32), z["last_scan"].astype(np.int32))
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"{path}: unreadable ({exc})") from exc
+        if span is not None and not len(span[0]) == len(span[1]) == len(points):
+            raise InputError(f"{path}: first_scan/last_scan do not match the points")
+        self._map, self._map_span = points, span
+
     @property
     def map_points(self) -> np.ndarray:
         """The shared prior map (M, 3) float32, loaded once."""
         if self._map is None:
-            try:
-                with np.load(self.root / "map.npz") as z:
-                    self._map = z["points"].astype(np.float32)
-            except (OSError, KeyError, ValueError) as exc:
-                raise InputError(f"{self.root / 'map.npz'}: unreadable ({exc})") from exc
-        return self._map
+            self._load_map()
+        return self._map  # type: ignore[return-value]
 
     @property
     def map_span(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Per map point, the first and last observing scan (``None`` for sets written before them)."""
-        if self._map_span is None:
-            try:
-                with np.load(self.root / "map.npz") as z:
-                    if "first_scan" not in z.files or "last_scan" not in z.files:
-                        return None
-                    span = (z["first_scan"].astype(np.int32), z["last_scan"].astype(np.int32))
-            except (OSError, KeyError, ValueError) as exc:
-                raise InputError(f"{self.root / 'map.npz'}: unreadable ({exc})") from exc
-            if len(span[0]) != len(self.map_points) or len(span[1]) != len(self.map_points):
-                raise InputError(f"{self.root / 'map.npz'}: first_scan/last_scan do not match the points")
-            self._map_span = span
+        if self._map is None:
+            self._load_map()
         return self._map_span
 
     def _shard(self, name: str) -> dict[str, np.ndarray]:

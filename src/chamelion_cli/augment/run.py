@@ -74,6 +74,12 @@ def choose_scans(num_scans: int, samples: int, rng: np.random.Generator) -> np.n
     return picks
 
 
+def _usable_points(scan: Scan, max_range: float) -> np.ndarray:
+    """A scan's valid points within ``max_range`` (sensor frame, float32): what augmentation uses."""
+    pts = np.asarray(scan.points, np.float32)
+    return pts[np.asarray(scan.valid, bool) & (np.linalg.norm(pts, axis=1) <= max_range)]
+
+
 def map_provenance(
     scans: Sequence[Scan],
     map_index: NearestNeighbors,
@@ -93,10 +99,12 @@ def map_provenance(
     for j, scan in enumerate(scans):
         if scan.pose is None:
             continue
-        pts = np.asarray(scan.points, np.float32)
-        ok = np.asarray(scan.valid, bool) & (np.linalg.norm(pts, axis=1) <= max_range)
         pose = np.asarray(scan.pose, np.float64)
-        world = pts[ok] @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
+        # float32 on purpose, not transform_points' float64: the shipped model's training sets were
+        # written with this arithmetic, and float64 moves 0-5 points a session across ``radius``.
+        world = _usable_points(scan, max_range) @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(
+            np.float32
+        )
         _, idx = map_index.query(world, k=1, max_distance=radius)
         hit = np.unique(idx[idx < num_map_points])
         # Scans come in order, so the first write is the earliest scan and the latest write the last.
@@ -150,9 +158,7 @@ def augment_session(
             scan = scans[k]
             if scan.pose is None:
                 raise PoseError(f"scan {scan.index} has no pose; augmentation needs posed scans")
-            pts = np.asarray(scan.points, np.float32)
-            ok = np.asarray(scan.valid, bool) & (np.linalg.norm(pts, axis=1) <= max_range)
-            pts = pts[ok]
+            pts = _usable_points(scan, max_range)
             ground_cache[k] = (pts, np.asarray(scan.pose, np.float64), np.asarray(ground(pts), bool))
         pts, pose, gmask = ground_cache[k]
         # One child generator per sample: a sample does not depend on how many draws earlier ones took.

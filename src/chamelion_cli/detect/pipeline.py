@@ -309,8 +309,9 @@ def detect(
 
     ``config`` takes the :class:`DetectConfig` fields (max_range, tau_scan, tau_map, prior,
     clamp_min, clamp_max, publish_every, ...); tau_scan / tau_map left out or None take the
-    detector's recommended pair (the learned model's checkpoint), else 0.5; any other keyword is a detector option (as are the
-    entries of ``detector_options``). Raises typed errors (:mod:`chamelion_cli.errors`) for bad input.
+    detector's recommended pair (the learned model's checkpoint), else 0.5. Any other keyword is a
+    detector option (as are the entries of ``detector_options``). Raises typed errors
+    (:mod:`chamelion_cli.errors`) for bad input.
     """
     from chamelion_cli.io.session import open_session
 

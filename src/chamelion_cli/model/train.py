@@ -115,7 +115,7 @@ class ExampleConfig:
     # Regional map thinning: up to this many discs of the map crop keep only a small share of their
     # points (labels unchanged). Real prior maps are thin where the mapping session saw a surface
     # from far or obliquely; composed samples never are (their map comes from the same session), and
-    # the shipped model called such thinly mapped static points new. 0: off.
+    # the first shipped model called such thinly mapped static points new. 0: off.
     map_thin_regions: int = 0
     map_thin_radius: tuple[float, float] = (2.0, 6.0)  # disc radius (m)
     map_thin_keep: tuple[float, float] = (0.05, 0.4)  # share of the disc's map points kept
@@ -169,7 +169,9 @@ class _SortedMap:
         a, b = np.searchsorted(self.x, [lo[0], hi[0]])
         p = self.points[a:b]
         m = (p[:, 1] >= lo[1]) & (p[:, 1] <= hi[1]) & (p[:, 2] >= lo[2]) & (p[:, 2] <= hi[2])
-        if holdout is not None and self.span is not None:
+        if holdout is not None:
+            if self.span is None:
+                raise ValueError("a hold-out needs the map's first/last observing scans")
             k, half = holdout
             first, last = self.span[0][a:b], self.span[1][a:b]
             # Never-observed points (-1) stay: nothing says they came from the held-out scans.
