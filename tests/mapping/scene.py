@@ -117,3 +117,27 @@ def session(
 def count_in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
     """How many of ``points`` lie inside the axis-aligned box [lo, hi] (bounds included)."""
     return int(((points >= lo) & (points <= hi)).all(axis=1).sum())
+
+
+NO_REMOVAL = None
+"""A :func:`built_maps` variant: the map with ``hd_removal="none"``."""
+
+
+def built_maps(scans: list[Scan], out_dir, **variants: dict | None) -> dict[str, np.ndarray]:
+    """The map points ``build_map`` makes of ``scans`` per named variant.
+
+    A variant's value is the tracking removal's ``removal_options`` ({} for its defaults), or
+    :data:`NO_REMOVAL` for a map that keeps everything. The PCDs are written under ``out_dir``.
+    """
+    from chamelion_cli.io.pcd import read_pcd
+    from chamelion_cli.mapping.build import build_map
+
+    maps = {}
+    for name, opts in variants.items():
+        path = out_dir / f"{name}.pcd"
+        if opts is NO_REMOVAL:
+            build_map(scans, path, hd_removal="none")
+        else:
+            build_map(scans, path, removal_options=opts or None)
+        maps[name] = read_pcd(path).points
+    return maps

@@ -10,10 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from chamelion_cli.io.pcd import read_pcd
-from chamelion_cli.mapping.build import build_map
-
-from .scene import Box, Scene, count_in_box, session
+from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 APPEARS = 4.45  # s; the session has 50 scans at 10 Hz, so the walker is in its last 5 scans
@@ -36,10 +33,8 @@ def test_walker_seen_only_in_the_last_scans_leaves(tmp_path):
     path = np.stack([np.linspace(0.0, 2.0, 50), np.zeros(50)], axis=1)
     scans = session(Scene([walker, crate, wall]), path, **KW)
     off = {"see_through": False}
-    build_map(scans, tmp_path / "none.pcd", hd_removal="none")
-    build_map(scans, tmp_path / "on.pcd", removal_options=off)
-    build_map(scans, tmp_path / "off.pcd", removal_options={**off, "end_min_speed": 0})
-    none, on, no_rule = (read_pcd(tmp_path / f"{n}.pcd").points for n in ("none", "on", "off"))
+    m = built_maps(scans, tmp_path, none=NO_REMOVAL, on=off, off={**off, "end_min_speed": 0})
+    none, on, no_rule = m["none"], m["on"], m["off"]
     w_lo, w_hi = np.array([5.5, 5.6, 0.3]), np.array([7.5, 6.4, 1.8])
     assert count_in_box(none, w_lo, w_hi) > 50
     assert count_in_box(no_rule, w_lo, w_hi) >= 0.8 * count_in_box(none, w_lo, w_hi)  # too young to judge

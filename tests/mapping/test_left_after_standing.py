@@ -9,10 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from chamelion_cli.io.pcd import read_pcd
-from chamelion_cli.mapping.build import build_map
-
-from .scene import Box, Scene, count_in_box, session
+from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 LEAVES = 2.5  # s: stands until then, then it is gone (out of range)
@@ -33,10 +30,8 @@ def test_walker_who_stood_then_left_leaves_and_the_crate_stays(tmp_path):
     wall = Box((0.0, 14.0, 0.0), (40.0, 1.0, 3.0))
     path = np.stack([np.linspace(0.0, 2.0, 50), np.zeros(50)], axis=1)
     scans = session(Scene([walker, crate, wall]), path, **KW)
-    build_map(scans, tmp_path / "none.pcd", hd_removal="none")
-    build_map(scans, tmp_path / "on.pcd")
-    build_map(scans, tmp_path / "off.pcd", removal_options={"after_min_free": 0})
-    none, on, no_rule = (read_pcd(tmp_path / f"{n}.pcd").points for n in ("none", "on", "off"))
+    m = built_maps(scans, tmp_path, none=NO_REMOVAL, on={}, off={"after_min_free": 0})
+    none, on, no_rule = m["none"], m["on"], m["off"]
     assert count_in_box(none, SPOT_LO, SPOT_HI) > 100
     assert count_in_box(no_rule, SPOT_LO, SPOT_HI) >= 0.8 * count_in_box(
         none, SPOT_LO, SPOT_HI

@@ -10,10 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from chamelion_cli.io.pcd import read_pcd
-from chamelion_cli.mapping.build import build_map
-
-from .scene import Box, Scene, count_in_box, session
+from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 FENCE_LO = np.array([-6.1, 5.9, 0.3])
@@ -35,11 +32,9 @@ def test_mesh_fence_stays_and_walker_leaves(tmp_path):
     boxes = [*_fence(-6.0, 6.0, 4.0), *_fence(-1.9, 6.0, 4.0), *_fence(2.2, 6.0, 4.0), wall, walker]
     path = np.stack([np.linspace(-3.0, 3.0, 60), np.zeros(60)], axis=1)
     scans = session(Scene(boxes), path, **KW)
-    build_map(scans, tmp_path / "none.pcd", hd_removal="none")
-    build_map(scans, tmp_path / "new.pcd")
     old = {"thin_side": 0, "evidence_far_free_share": 0.3}  # the rules before the fence fix
-    build_map(scans, tmp_path / "old.pcd", removal_options=old)
-    new_map, old_map, raw = (read_pcd(tmp_path / f"{n}.pcd").points for n in ("new", "old", "none"))
+    m = built_maps(scans, tmp_path, none=NO_REMOVAL, new={}, old=old)
+    new_map, old_map, raw = m["new"], m["old"], m["none"]
     fence_raw = count_in_box(raw, FENCE_LO, FENCE_HI)
     assert fence_raw > 1000
     # Without the rules the fence's pieces are judged movers and leave (60 of 2,396 map points

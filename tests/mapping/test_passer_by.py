@@ -11,10 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from chamelion_cli.io.pcd import read_pcd
-from chamelion_cli.mapping.build import build_map
-
-from .scene import Box, Scene, count_in_box, session
+from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 
@@ -28,10 +25,8 @@ def test_walker_along_a_shelf_leaves_and_the_shelf_stays(tmp_path):
     path = np.stack([np.linspace(0.0, 2.0, 36), np.zeros(36)], axis=1)
     scans = session(Scene([shelf, walker, crate, wall]), path, **KW)
     off = {"see_through": False}
-    build_map(scans, tmp_path / "none.pcd", hd_removal="none")
-    build_map(scans, tmp_path / "on.pcd", removal_options=off)
-    build_map(scans, tmp_path / "off.pcd", removal_options={**off, "transient_share": 0.0})
-    none, on, no_rule = (read_pcd(tmp_path / f"{n}.pcd").points for n in ("none", "on", "off"))
+    m = built_maps(scans, tmp_path, none=NO_REMOVAL, on=off, off={**off, "transient_share": 0.0})
+    none, on, no_rule = m["none"], m["on"], m["off"]
     w_lo, w_hi = np.array([0.3, 5.55, 0.3]), np.array([6.5, 5.95, 1.75])  # the walker's way
     assert count_in_box(none, w_lo, w_hi) > 100
     assert count_in_box(no_rule, w_lo, w_hi) >= 0.8 * count_in_box(none, w_lo, w_hi)  # rides a static track

@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from chamelion_cli.io.pcd import read_pcd
-from chamelion_cli.mapping.build import build_map
-
-from .scene import Box, Scene, session
+from .scene import Box, Scene, built_maps, session
 
 # A walker who stops in the open for three scans (too short a track to be judged dynamic) and a
 # crate that stays the whole time, both in front of a wall.
@@ -34,9 +31,8 @@ def _inside(points: np.ndarray, box: Box) -> int:
 
 def test_short_stop_is_seen_through_and_crate_stays(tmp_path):
     scans = _scans()
-    build_map(scans, tmp_path / "on.pcd")
-    build_map(scans, tmp_path / "off.pcd", removal_options={"see_through": False})
-    on, off = read_pcd(tmp_path / "on.pcd").points, read_pcd(tmp_path / "off.pcd").points
+    m = built_maps(scans, tmp_path, on={}, off={"see_through": False})
+    on, off = m["on"], m["off"]
     # Without the test the stop stays (three scans, no motion); with it, the rays of the scans
     # before and after pass through where the walker stood.
     assert _inside(off, STOPPED) > 50
