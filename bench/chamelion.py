@@ -1,13 +1,15 @@
 """Benchmarks of the learned detector (``detect --method chamelion``): thresholds, accuracy, robustness, speed.
 
-    .venv/bin/python bench/chamelion.py sweep    [--model M] [--seeds 201,202] [--frames 30]
+    .venv/bin/python bench/chamelion.py sweep    [--model M] [--seeds 201,202,203,204] [--frames 40] [--apply]
     .venv/bin/python bench/chamelion.py compare  [--model M] [--seed 301] [--frames 40]
     .venv/bin/python bench/chamelion.py robust   [--model M] [--seed 311] [--frames 40]
     .venv/bin/python bench/chamelion.py speed    [--model M] [--frames 40]
 
-``sweep``: runs the network once per frame of held-out scenarios (seeds never used in training),
-keeps its per-frame outputs, and replays the scan decision and the log-odds map update for every
-tau_scan, tau_map in {0.3, ..., 0.9} (the paper's Fig. 9); prints IoU_PC and PR/RR/F1 per value.
+``sweep``: runs the network once per frame of held-out scenarios (seeds never used in training,
+nor in ``compare``), keeps its per-frame outputs, and replays the scan decision and the log-odds
+map update: every tau_scan, tau_map in {0.3, ..., 0.9} alone (the paper's Fig. 9), then tau_scan
+with the class threshold tau_change, and tau_map with the update's observation bounds (obs_min /
+obs_max); prints IoU_PC and PR/RR/F1 and the values it recommends.
 ``compare``: chamelion vs occupancy vs visibility end to end (the CLI's code path), scored with
 ``chamelion score``'s code, on site and office scenarios with 16/32/64-beam and solid-state sensors.
 ``robust``: F1 at ``--pose-noise`` 0 and 1 (same scene and seed), and with the prior map
@@ -42,6 +44,13 @@ from chamelion_cli.sim import simulate_scenario
 TAUS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 FAMILIES = (("site", "vlp16"), ("site", "os1-32"), ("site", "hdl64"), ("site", "livox"),
             ("office", "vlp16"), ("office", "os1-32"), ("office", "hdl64"), ("office", "livox"))  # fmt: skip
+# The sweep leaves the solid-state pattern out: at these seeds no method finds a change there to score.
+SWEEP_FAMILIES = tuple(f for f in FAMILIES if f[1] != "livox")
+MAP_TAUS = (0.1, 0.2, 0.3, 0.5, 0.7)
+CHANGE_TAUS = (0.1, 0.2, 0.3, 0.4, 0.5)
+TIE = 0.005  # mean scores closer than this to the best are a tie (see _pick)
+SCAN_TAUS = (0.7, 0.8, 0.9, 1.0)
+OBS_BOUNDS = ((0.0, 1.0), (0.2, 0.9), (0.3, 0.9), (0.35, 0.7), (0.38, 0.7), (0.38, 0.9))
 
 
 def _machine() -> str:
@@ -89,55 +98,115 @@ def record_outputs(sc: Path, method: str, options: dict, max_range: float = 50.0
     }
 
 
-def replay(rec: dict, tau_scan: float, tau_map: float, prior: float = 0.4) -> tuple[ScanCounts, MapCounts]:
-    """The pipeline's decision and map update on recorded outputs, for one threshold pair."""
+def replay(
+    rec: dict,
+    tau_scan: float,
+    tau_map: float,
+    prior: float = 0.4,
+    obs: tuple[float, float] = (0.0, 1.0),
+    tau_change: float = 0.5,
+) -> tuple[ScanCounts, MapCounts]:
+    """The pipeline's decision and map update on recorded outputs, for one setting."""
     sc = ScanCounts()
-    lo = LogOddsMap(rec["n_map"], MapUpdateConfig(prior=prior, tau_map=tau_map))
+    cfg = MapUpdateConfig(prior=prior, tau_map=tau_map, obs_min=obs[0], obs_max=obs[1])
+    lo = LogOddsMap(rec["n_map"], cfg)
     for f in rec["frames"]:
-        sc = sc + scan_counts(f["gt"], decide_scan(f["p"], f["c"], f["valid"], tau_scan))
+        sc = sc + scan_counts(f["gt"], decide_scan(f["p"], f["c"], f["valid"], tau_scan, tau_change))
         lo.update(f["idx"], f["pr"], f["mc"])
     pred = np.where(lo.removed(), 2, 0)
     return sc, map_counts(rec["map_gt"], pred)
 
 
+def _pool(counts: list[MapCounts]) -> MapCounts:
+    return MapCounts(*(sum(getattr(m, k) for m in counts) for k in
+                       ("kept_static", "removed_static", "removed_nc", "kept_nc", "ignored")))  # fmt: skip
+
+
+def _pick(grid: dict, departure) -> tuple:
+    """The setting with the best mean score, where settings within TIE of it count as tied and the
+    one nearest the paper's rule wins (smallest ``departure``: tau_change from 0.5, bounds from
+    none). Ties are real here: on the tuning seeds tau_change 0.1 and 0.2 differ by 0.001."""
+    top = max(v[0] for v in grid.values())
+    return min((k for k, v in grid.items() if v[0] >= top - TIE), key=lambda k: (departure(k), -grid[k][0]))
+
+
 def sweep(args: argparse.Namespace) -> None:
+    """Stage 1: tau_scan and tau_map alone (the paper's Fig. 9); stage 2: tau_map with observation bounds."""
     root = Path(args.out)
     recs = []
     for seed in (int(s) for s in args.seeds.split(",")):
-        for scene, sensor in (
-            ("site", "os1-32"),
-            ("office", "vlp16"),
-            ("site", "livox"),
-            ("office", "hdl64"),
-        ):
+        for scene, sensor in SWEEP_FAMILIES:
             sc = _scenario(root, scene, sensor, args.frames, seed)
             recs.append((f"{scene}/{sensor}/s{seed}", record_outputs(sc, "chamelion", _opts(args))))
             print(f"recorded {scene}/{sensor}/s{seed}", flush=True)
-    print(f"\n{_machine()}; {time.strftime('%Y-%m-%d')}; scenarios: {', '.join(n for n, _ in recs)}")
+    print(
+        f"\n{_machine()}; {time.strftime('%Y-%m-%d')}; {args.frames} frames; scenarios: {', '.join(n for n, _ in recs)}"
+    )
+    print("\nStage 1, the other threshold at 0.5, no observation bounds; counts pooled over the scenarios:")
     print("\n| tau | IoU_PC (tau_scan) | PR (tau_map) | RR (tau_map) | F1 (tau_map) |")
     print("|---:|---:|---:|---:|---:|")
     results = {}
     for tau in TAUS:
-        s_tot, m_tot = ScanCounts(), MapCounts()
+        s_tot = ScanCounts()
         for _, rec in recs:
-            s, _ = replay(rec, tau, 0.5)
-            _, m = replay(rec, 0.5, tau)
-            s_tot = s_tot + s
-            m_tot = MapCounts(*(a + b for a, b in zip(
-                (m_tot.kept_static, m_tot.removed_static, m_tot.removed_nc, m_tot.kept_nc, m_tot.ignored),
-                (m.kept_static, m.removed_static, m.removed_nc, m.kept_nc, m.ignored), strict=True)))  # fmt: skip
+            s_tot = s_tot + replay(rec, tau, 0.5)[0]
+        m_tot = _pool([replay(rec, 0.5, tau)[1] for _, rec in recs])
         results[tau] = (s_tot.iou, m_tot.pr, m_tot.rr, m_tot.f1)
         print(
             f"| {tau:.1f} | {s_tot.iou:.3f} | {m_tot.pr:.3f} | {m_tot.rr:.3f} | {m_tot.f1:.3f} |", flush=True
         )
-    best_s = max(TAUS, key=lambda t: results[t][0])
-    best_m = max(TAUS, key=lambda t: results[t][3])
+    # Stage 1b: the class threshold with the confidence gate, scored by the mean over scenarios of
+    # their IoU_PC (each scenario family counts the same, as issue #7's targets do).
+    print("\nStage 1b, mean IoU_PC over the scenarios (pooled in brackets); rows: tau_change:")
+    print("\n| tau_change | " + " | ".join(f"tau_scan {t:.1f}" for t in SCAN_TAUS) + " |")
+    print("|---|" + "---:|" * len(SCAN_TAUS))
+    scan_grid = {}
+    for tc in CHANGE_TAUS:
+        cells = []
+        for ts in SCAN_TAUS:
+            counts = [replay(rec, ts, 0.5, tau_change=tc)[0] for _, rec in recs]
+            pooled = ScanCounts()
+            for c in counts:
+                pooled = pooled + c
+            scan_grid[(tc, ts)] = (float(np.mean([c.iou for c in counts])), pooled.iou)
+            cells.append(f"{scan_grid[(tc, ts)][0]:.3f} ({pooled.iou:.3f})")
+        print(f"| {tc:.1f} | " + " | ".join(cells) + " |", flush=True)
+    best_c, best_s = _pick(scan_grid, lambda k: abs(k[0] - 0.5))
     print(
-        f"\nbest tau_scan {best_s} (IoU_PC {results[best_s][0]:.3f}), best tau_map {best_m} (F1 {results[best_m][3]:.3f})"
+        f"\nbest tau_scan {best_s} with tau_change {best_c} (mean IoU_PC {scan_grid[(best_c, best_s)][0]:.3f})"
     )
+    # Stage 2: the map update's gate and observation bounds together, scored by the mean over
+    # scenarios of their map F1 (each scenario family counts the same, as issue #7's targets do).
+    print("\nStage 2, mean map F1 over the scenarios (pooled F1 in brackets); rows: obs_min / obs_max:")
+    print("\n| obs bounds | " + " | ".join(f"tau_map {t:.1f}" for t in MAP_TAUS) + " |")
+    print("|---|" + "---:|" * len(MAP_TAUS))
+    grid = {}
+    for obs in OBS_BOUNDS:
+        cells = []
+        for tau in MAP_TAUS:
+            ms = [replay(rec, 0.5, tau, obs=obs)[1] for _, rec in recs]
+            grid[(obs, tau)] = (float(np.mean([m.f1 for m in ms])), _pool(ms).f1)
+            cells.append(f"{grid[(obs, tau)][0]:.3f} ({grid[(obs, tau)][1]:.3f})")
+        print(f"| {obs[0]:g} / {obs[1]:g} | " + " | ".join(cells) + " |", flush=True)
+    best_obs, best_m = _pick(grid, lambda k: k[0][0] + (1.0 - k[0][1]))
+    print(
+        f"\nbest tau_map {best_m} with obs bounds {best_obs[0]:g} / {best_obs[1]:g} (mean F1 {grid[(best_obs, best_m)][0]:.3f})"
+    )
+    chosen = {"tau_scan": best_s, "tau_change": best_c, "tau_map": best_m, "obs_min": best_obs[0],
+              "obs_max": best_obs[1]}  # fmt: skip
+    record = {**chosen, "chosen_by": f"bench/chamelion.py sweep --seeds {args.seeds} --frames {args.frames}",
+              "scenarios": [n for n, _ in recs], "stage1": {str(k): v for k, v in results.items()},
+              "stage1b": [[tc, ts, *v] for (tc, ts), v in scan_grid.items()],
+              "stage2": [[*obs, tau, *v] for (obs, tau), v in grid.items()]}  # fmt: skip
     if args.json:
-        Path(args.json).write_text(json.dumps({"tau_scan": best_s, "tau_map": best_m,
-                                               "table": {str(k): v for k, v in results.items()}}, indent=1))  # fmt: skip
+        Path(args.json).write_text(json.dumps(record, indent=1))
+    if args.apply:
+        from chamelion_cli.detect.detectors.learned import default_weights_path
+        from chamelion_cli.model.checkpoint import update_training_metadata
+
+        target = Path(args.model) if args.model else default_weights_path()
+        update_training_metadata(target, {"recommended_thresholds": chosen, "threshold_sweep": record})
+        print(f"recorded in {target.with_suffix('.json')}: {chosen}")
 
 
 def _taus(method: str, options: dict) -> dict:
@@ -255,8 +324,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="/tmp/bench_chamelion")
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--seed", type=int, default=301)
-    p.add_argument("--seeds", default="201")
+    p.add_argument("--seeds", default="201,202,203,204")
     p.add_argument("--json", default="")
+    p.add_argument(
+        "--apply", action="store_true", help="sweep: record the chosen values in the model's metadata"
+    )
     p.add_argument("--scene", default="", help="compare: only this scene family")
     p.add_argument("--sensor", default="", help="compare: only this sensor")
     args = p.parse_args(argv)

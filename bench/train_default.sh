@@ -5,11 +5,12 @@
 # --objects -> augment -> train. No second session and no ground truth enter training. The seeds
 # 101-108 are reserved for training; evaluation (bench/chamelion.py) uses seeds 201+.
 #
-# Usage: bench/train_default.sh WORK_DIR [data|train|all]   (default: all)
+# Usage: bench/train_default.sh WORK_DIR [data|train|sweep|all]   (default: all)
 set -euo pipefail
-WORK=${1:?usage: bench/train_default.sh WORK_DIR [data|train|all]}
+WORK=${1:?usage: bench/train_default.sh WORK_DIR [data|train|sweep|all]}
 STAGE=${2:-all}
 CH=${CHAMELION:-chamelion}
+PY=${PYTHON:-python3}
 FRAMES=${FRAMES:-60}
 SAMPLES=${SAMPLES:-60}
 MINUTES=${MINUTES:-0}
@@ -53,4 +54,12 @@ if [[ $STAGE == train || $STAGE == all ]]; then
   $CH train "${dirs[@]}" -o "$WORK/model.pt" --epochs "${EPOCHS:-12}" --epoch-size 150 \
     --max-minutes "$MINUTES" --max-steps "$MAX_STEPS" --voxel 0.2 --crop 12 --seed 0 \
     --map-holdout 12 --select last --threads "${THREADS:-1}" --force
+fi
+
+if [[ $STAGE == sweep || $STAGE == all ]]; then
+  # Decision thresholds and the map update's observation bounds, chosen on held-out seeds 201-204
+  # (never used in training nor in `compare`) and recorded in the model's metadata, which
+  # `chamelion detect` reads. Only the .json changes; the weights and their sha256 stay.
+  $PY "$(dirname "$0")/chamelion.py" sweep --model "$WORK/model.pt" --out "$WORK/sweep" \
+    --seeds 201,202,203,204 --frames 40 --json "$WORK/sweep.json" --apply
 fi

@@ -167,6 +167,7 @@ def test_bad_inputs_fail_with_one_line(inputs, tmp_path, scene, capsys):
 
     assert "nope" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--method", "nope"))
     assert "unknown option" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--opt", "bogus=1"))
+    assert "obs_min" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--obs-min", "0.45"))
     code = run(
         ["detect", str(inputs / "session"), "--map", str(tmp_path / "missing.pcd"), "-o", str(tmp_path / "b")]
     )
@@ -269,7 +270,7 @@ class _Recommends:
     name = "test-recommends"
 
     def recommended_thresholds(self):
-        return {"tau_scan": 0.3, "tau_map": 0.8}
+        return {"tau_scan": 0.3, "tau_map": 0.8, "obs_min": 0.3, "obs_max": 0.9}
 
     def prepare(self, prior_map, config):
         pass
@@ -291,3 +292,12 @@ def test_detector_recommended_thresholds_apply_unless_given(inputs, tmp_path):
     assert code == 0
     cfg = json.loads((tmp_path / "g" / "run.json").read_text())["config"]
     assert (cfg["tau_scan"], cfg["tau_map"]) == (0.6, 0.8)
+    assert (cfg["obs_min"], cfg["obs_max"]) == (0.3, 0.9)
+    code = _detect(inputs, "-o", str(tmp_path / "b"), "--method", "test-recommends", "--obs-max", "0.95")
+    assert code == 0
+    cfg = json.loads((tmp_path / "b" / "run.json").read_text())["config"]
+    assert (cfg["obs_min"], cfg["obs_max"]) == (0.3, 0.95)
+    # A classical detector recommends nothing: observations are taken as they are.
+    assert _detect(inputs, "-o", str(tmp_path / "o"), "--method", "occupancy") == 0
+    cfg = json.loads((tmp_path / "o" / "run.json").read_text())["config"]
+    assert (cfg["obs_min"], cfg["obs_max"]) == (0.0, 1.0)

@@ -18,6 +18,7 @@ from chamelion_cli.detect.detectors.base import (
     get_detector,
     register_detector,
 )
+from chamelion_cli.detect.detectors.learned import default_weights_path
 from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan
 from chamelion_cli.errors import InputError
 from chamelion_cli.types import Label, PriorMap, Scan
@@ -98,6 +99,8 @@ def test_decide_scan_rule():
     c = np.array([0.1, 0.6, 0.0, 0.49, 0.0, 0.0])
     valid = np.array([True, True, True, True, True, False])
     assert decide_scan(p, c, valid, tau_scan=0.5).tolist() == [1, 0, 0, 1, 0, 255]
+    # a lower class threshold calls the 0.4 and 0.5 points new too, the confidence gate still holds
+    assert decide_scan(p, c, valid, tau_scan=0.5, tau_change=0.3).tolist() == [1, 0, 1, 1, 1, 255]
 
 
 def test_registry_and_protocol():
@@ -143,3 +146,25 @@ def test_nan_map_points_are_kept_in_order_and_never_judged(scene):
         assert np.allclose(post[nan_rows], proc.map_state.config.prior)
         removed = (change == 2) & (scene.role == "removed")
         assert removed.sum() > 0.3 * np.count_nonzero(scene.role == "removed")
+
+
+@pytest.mark.skipif(not default_weights_path().is_file(), reason="shipped weights not built yet")
+def test_learned_map_points_beyond_map_max_range_give_no_evidence(scene):
+    cfg = DetectConfig(method="chamelion")
+    scan = scene.scans[0]
+    outs = {}
+    for reach in (0.0, 8.0):
+        det = get_detector("chamelion", threads=1, cache_margin=0.0, map_max_range=reach)
+        proc = FrameProcessor(scene.prior, det, cfg)
+        frame = proc.make_frame(scan)
+        outs[reach] = (frame, det.detect(frame).check(frame))
+    frame, full = outs[0.0]
+    _, gated = outs[8.0]
+    far = np.linalg.norm(frame.map_points.astype(np.float64) - scan.pose[:3, 3], axis=1) > 8.0
+    assert 0 < far.sum() < len(far)  # the reach splits this crop
+    assert (full.map_confidence[far] > 0).any()  # without the limit far points do get evidence
+    assert (gated.map_confidence[far] == 0).all()
+    # nearer points, and everything about the scan, are exactly what the unlimited run gave
+    np.testing.assert_array_equal(gated.map_confidence[~far], full.map_confidence[~far])
+    np.testing.assert_array_equal(gated.p_removed, full.p_removed)
+    np.testing.assert_array_equal(gated.p_change, full.p_change)

@@ -81,9 +81,43 @@ def test_vectorized_update_touches_only_given_points_and_validates():
     assert m.update(np.array([], dtype=np.int64), np.array([]), np.array([])) == 0
 
 
+def test_observation_bounds_limit_each_step():
+    cfg = MapUpdateConfig(prior=0.4, obs_min=0.38, obs_max=0.7, clamp_min=None, clamp_max=None)
+    m = LogOddsMap(3, cfg)
+    m.update(np.arange(3), np.array([0.0, 1.0, 0.5]), np.ones(3))
+    # "still here" moves at most l0 - logit(0.38), "gone" at most logit(0.7) - l0; inside the bounds
+    # an observation is taken as it is.
+    assert m.log_odds[0] == pytest.approx(float(logit(0.38)), abs=1e-5)
+    assert m.log_odds[1] == pytest.approx(float(logit(0.7)), abs=1e-5)
+    assert m.log_odds[2] == pytest.approx(float(logit(0.5)), abs=1e-5)
+
+
+def test_bounded_votes_remove_a_point_an_unbounded_filter_keeps():
+    # A gone point seen "gone" in 8 frames and confidently "still here" in 4 later ones (what
+    # the learned detector does on gone points 10-20 m away): the unbounded update ends on the
+    # last votes and keeps it; with bounds each vote counts by its kind, and 8 "gone" outweigh 4.
+    votes = np.array([0.99] * 8 + [0.01] * 4)
+    plain = LogOddsMap(1, MapUpdateConfig(prior=0.4))
+    bounded = LogOddsMap(1, MapUpdateConfig(prior=0.4, obs_min=0.38, obs_max=0.7))
+    for p in votes:
+        plain.update(np.array([0]), np.array([p]), np.array([1.0]))
+        bounded.update(np.array([0]), np.array([p]), np.array([1.0]))
+    assert not plain.removed()[0]
+    assert bounded.removed()[0]
+    # ... and a static point with one stray "gone" among many "still here" votes stays.
+    static = LogOddsMap(1, MapUpdateConfig(prior=0.4, obs_min=0.38, obs_max=0.7))
+    for p in [0.99] + [0.01] * 30:
+        static.update(np.array([0]), np.array([p]), np.array([1.0]))
+    assert not static.removed()[0]
+
+
 @pytest.mark.parametrize(
     "kwargs",
     [
+        {"obs_min": 0.4},
+        {"obs_max": 0.4},
+        {"obs_min": -0.1},
+        {"obs_max": 1.1},
         {"prior": 0.6},
         {"prior": 0.0},
         {"tau_map": 1.5},

@@ -10,7 +10,13 @@ import pytest
 import torch
 
 from chamelion_cli.errors import CheckpointError
-from chamelion_cli.model.checkpoint import load_checkpoint, metadata_path, read_metadata, save_checkpoint
+from chamelion_cli.model.checkpoint import (
+    load_checkpoint,
+    metadata_path,
+    read_metadata,
+    save_checkpoint,
+    update_training_metadata,
+)
 from chamelion_cli.model.network import ChangeNet, ChangeNetConfig, predict_points
 
 SMALL = ChangeNetConfig(widths_down=(8, 8), widths_up=(8, 8), stem_width=4, voxel_size=0.2)
@@ -53,6 +59,21 @@ def test_round_trip(saved):
     np.testing.assert_array_equal(a.map_confidence, b.map_confidence)
     # The temp files are gone.
     assert sorted(p.name for p in path.parent.iterdir()) == ["model.json", "model.pt"]
+
+
+def test_training_metadata_update_keeps_weights_loadable(saved):
+    net, path = saved
+    weights = path.read_bytes()
+    update_training_metadata(path, {"recommended_thresholds": {"tau_scan": 0.9, "obs_min": 0.38}})
+    assert path.read_bytes() == weights  # only the JSON changes
+    loaded, meta = load_checkpoint(path)  # the sha256 still matches
+    assert meta["training"]["recommended_thresholds"] == {"tau_scan": 0.9, "obs_min": 0.38}
+    assert meta["training"]["epochs"] == 3 and meta["training"]["loss"] == 0.25  # the rest kept
+    for k, v in net.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v)
+    with pytest.raises(CheckpointError, match="JSON"):
+        update_training_metadata(path, {"bad": object()})
+    assert read_metadata(path)["training"]["recommended_thresholds"]["tau_scan"] == 0.9  # not half-written
 
 
 def test_fused_round_trip(tmp_path):

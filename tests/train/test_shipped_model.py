@@ -25,8 +25,11 @@ def test_shipped_weights_load():
     assert default_weights_path().stat().st_size < 20 * 1024 * 1024
     assert meta["training"]["data"]["train_samples"] > 0
     rec = recommended_thresholds()
-    assert set(rec) == {"tau_scan", "tau_map"}
-    assert all(0.0 < v < 1.0 for v in rec.values())
+    assert set(rec) == {"tau_scan", "tau_change", "tau_map", "obs_min", "obs_max"}
+    assert all(0.0 <= v <= 1.0 for v in rec.values())
+    assert rec["obs_min"] < 0.4 < rec["obs_max"]  # both kinds of vote count with the default prior
+    # the sweep that chose them is recorded with them
+    assert meta["training"]["threshold_sweep"]["tau_map"] == rec["tau_map"]
 
 
 @pytest.fixture(scope="module")
@@ -55,13 +58,7 @@ def test_chamelion_beats_classical_detectors_on_scan_iou(scores):
         assert ch > _value(scores[other], "scan_iou"), (other, ch, _value(scores[other], "scan_iou"))
 
 
-# The map side of issue #7's claim is a real end-to-end assertion too, and the shipped model does
-# not meet it on this scenario yet (see docs/model-card.md, 'Tests', for the measured numbers). A
-# strict xfail: a retrained model that passes turns it red, and then the marker goes.
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True, reason="measured gap of the shipped model on this scenario (docs/model-card.md)"
-)
 def test_chamelion_beats_classical_detectors_on_map_f1(scores):
     ch = _value(scores["chamelion"], "map_f1")
     for other in ("occupancy", "visibility"):

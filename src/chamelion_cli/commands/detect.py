@@ -53,7 +53,14 @@ def register(app: typer.Typer) -> None:
         tau_scan: float | None = typer.Option(
             None,
             "--tau-scan",
-            help="Scan point is a change iff p>0.5 and confidence < this. Default: the model's "
+            help="Scan point is a change iff p > tau-change and confidence < this. Default: the "
+            "model's recommended value for chamelion, 0.5 otherwise.",
+            show_default=False,
+        ),
+        tau_change: float | None = typer.Option(
+            None,
+            "--tau-change",
+            help="Scan point is a change iff p > this and confidence < tau-scan. Default: the model's "
             "recommended value for chamelion, 0.5 otherwise.",
             show_default=False,
         ),
@@ -71,6 +78,20 @@ def register(app: typer.Typer) -> None:
         clamp_min: float = typer.Option(-2.0, "--clamp-min", help="Lower log-odds bound."),
         clamp_max: float = typer.Option(3.5, "--clamp-max", help="Upper log-odds bound."),
         no_clamp: bool = typer.Option(False, "--no-clamp", help="Do not bound the log-odds."),
+        obs_min: float | None = typer.Option(
+            None,
+            "--obs-min",
+            help="Clip each frame's P(gone) to at least this before the log-odds step. Default: the "
+            "model's recommended value for chamelion, 0 otherwise.",
+            show_default=False,
+        ),
+        obs_max: float | None = typer.Option(
+            None,
+            "--obs-max",
+            help="Clip each frame's P(gone) to at most this. Default: the model's recommended value "
+            "for chamelion, 1 otherwise.",
+            show_default=False,
+        ),
         publish_every: int = typer.Option(
             0, "--publish-every", help="Also publish the updated map every K scans."
         ),
@@ -113,10 +134,13 @@ def register(app: typer.Typer) -> None:
             max_range=max_range,
             min_range=min_range,
             tau_scan=tau_scan,
+            tau_change=tau_change,
             tau_map=tau_map,
             prior=prior,
             clamp_min=None if no_clamp else clamp_min,
             clamp_max=None if no_clamp else clamp_max,
+            obs_min=obs_min,
+            obs_max=obs_max,
             publish_every=publish_every,
             align=align,
             initial_pose=initial_pose,

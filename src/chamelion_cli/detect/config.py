@@ -9,7 +9,11 @@ from typing import Any
 from chamelion_cli.detect.map_update import MapUpdateConfig
 from chamelion_cli.errors import InputError
 
-__all__ = ["DetectConfig"]
+__all__ = ["RECOMMENDABLE", "DetectConfig"]
+
+# The DetectConfig fields a detector may recommend values for (the learned model's checkpoint
+# records them); the pipeline uses them where the caller gave none.
+RECOMMENDABLE = ("tau_scan", "tau_change", "tau_map", "obs_min", "obs_max")
 
 
 @dataclass
@@ -18,9 +22,10 @@ class DetectConfig:
 
     Ranges are in metres from the sensor. ``min_range``/``max_range`` bound the scan points that
     are judged (others are 255) and the map crop. ``crop_z_min``/``crop_z_max`` is the height window
-    of the map crop relative to the sensor (map frame z). ``tau_scan``: a scan point is a positive
-    change iff ``p_change > 0.5`` and ``confidence < tau_scan``. ``tau_map``, ``prior``,
-    ``clamp_min``/``clamp_max``: the log-odds map update (:mod:`chamelion_cli.detect.map_update`).
+    of the map crop relative to the sensor (map frame z). ``tau_scan``, ``tau_change``: a scan
+    point is a positive change iff ``p_change > tau_change`` and ``confidence < tau_scan`` (the
+    paper's rule has ``tau_change`` 0.5, the class head's argmax). ``tau_map``, ``prior``,
+    ``clamp_min``/``clamp_max``, ``obs_min``/``obs_max``: the log-odds map update (:mod:`chamelion_cli.detect.map_update`).
     ``publish_every``: also publish the updated map every K scans (0: only at the end).
     ``options``: detector-specific options, validated by the detector.
     """
@@ -31,10 +36,13 @@ class DetectConfig:
     crop_z_min: float = -10.0
     crop_z_max: float = 10.0
     tau_scan: float = 0.5
+    tau_change: float = 0.5
     tau_map: float = 0.5
     prior: float = 0.4
     clamp_min: float | None = -2.0
     clamp_max: float | None = 3.5
+    obs_min: float = 0.0
+    obs_max: float = 1.0
     publish_every: int = 0
     options: dict[str, Any] = field(default_factory=dict)
 
@@ -43,7 +51,7 @@ class DetectConfig:
             raise InputError(f"need 0 <= min_range < max_range < inf, got {self.min_range}, {self.max_range}")
         if self.crop_z_min >= self.crop_z_max:
             raise InputError("crop_z_min must be below crop_z_max")
-        for name in ("tau_scan", "tau_map"):
+        for name in ("tau_scan", "tau_change", "tau_map"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise InputError(f"{name} must be in [0, 1], got {value}")
@@ -57,7 +65,12 @@ class DetectConfig:
     def map_update(self) -> MapUpdateConfig:
         """The log-odds filter options."""
         return MapUpdateConfig(
-            prior=self.prior, tau_map=self.tau_map, clamp_min=self.clamp_min, clamp_max=self.clamp_max
+            prior=self.prior,
+            tau_map=self.tau_map,
+            clamp_min=self.clamp_min,
+            clamp_max=self.clamp_max,
+            obs_min=self.obs_min,
+            obs_max=self.obs_max,
         )
 
     def to_dict(self) -> dict[str, Any]:

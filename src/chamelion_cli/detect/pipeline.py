@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from chamelion_cli.detect.config import DetectConfig
+from chamelion_cli.detect.config import RECOMMENDABLE, DetectConfig
 from chamelion_cli.detect.detectors.base import (
     DEFAULT_METHOD,
     DetectionOutput,
@@ -57,12 +57,11 @@ _OVERLAP_PATIENCE = 10
 
 
 def decide_scan(
-    p_change: np.ndarray, confidence: np.ndarray, valid: np.ndarray, tau_scan: float
+    p_change: np.ndarray, confidence: np.ndarray, valid: np.ndarray, tau_scan: float, tau_change: float = 0.5
 ) -> np.ndarray:
-    """The paper's scan rule: 1 where p_change > 0.5 and confidence < tau_scan, else 0; 255 where invalid."""
-    change = np.where((p_change > 0.5) & (confidence < tau_scan), Label.POSITIVE, Label.STATIC).astype(
-        np.uint8
-    )
+    """The paper's scan rule: 1 where p_change > tau_change and confidence < tau_scan, else 0; 255 where invalid."""
+    is_new = (p_change > tau_change) & (confidence < tau_scan)
+    change = np.where(is_new, Label.POSITIVE, Label.STATIC).astype(np.uint8)
     change[~np.asarray(valid, dtype=bool)] = Label.UNKNOWN
     return change
 
@@ -176,7 +175,9 @@ class FrameProcessor:
         t1 = time.perf_counter()
         out = self._run_detector(frame)
         t2 = time.perf_counter()
-        change = decide_scan(out.p_change, out.confidence, frame.valid, self.config.tau_scan)
+        change = decide_scan(
+            out.p_change, out.confidence, frame.valid, self.config.tau_scan, self.config.tau_change
+        )
         p_change = np.where(frame.valid, out.p_change, 0.0).astype(np.float32)
         confidence = np.where(frame.valid, out.confidence, 0.0).astype(np.float32)
         t3 = time.perf_counter()
@@ -308,8 +309,9 @@ def detect(
     """Run change detection over a session against a prior map and write the run directory.
 
     ``config`` takes the :class:`DetectConfig` fields (max_range, tau_scan, tau_map, prior,
-    clamp_min, clamp_max, publish_every, ...); tau_scan / tau_map left out or None take the
-    detector's recommended pair (the learned model's checkpoint), else 0.5. Any other keyword is a
+    clamp_min, clamp_max, obs_min, obs_max, publish_every, ...); tau_scan / tau_change / tau_map /
+    obs_min / obs_max left out or None take the detector's recommended values (the learned model's
+    checkpoint), else DetectConfig's defaults. Any other keyword is a
     detector option (as are the entries of ``detector_options``). Raises typed errors
     (:mod:`chamelion_cli.errors`) for bad input.
     """
@@ -319,10 +321,10 @@ def detect(
     pipeline_kwargs, extra = DetectConfig.split_kwargs(config)
     options = {**(detector_options or {}), **extra}
     detector = get_detector(method, **options)  # unknown method / options fail before any work
-    # tau_scan / tau_map not given (or None): the detector's recommended pair when it has one
-    # (the learned model stores it in its checkpoint), else DetectConfig's defaults.
+    # Thresholds and observation bounds not given (or None): the detector's recommended values
+    # when it has them (the learned model stores them in its checkpoint), else DetectConfig's.
     recommended = getattr(detector, "recommended_thresholds", dict)()
-    for name in ("tau_scan", "tau_map"):
+    for name in RECOMMENDABLE:
         if pipeline_kwargs.get(name) is None:
             pipeline_kwargs.pop(name, None)
             if name in recommended:

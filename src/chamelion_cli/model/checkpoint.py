@@ -25,7 +25,15 @@ from chamelion_cli.errors import CheckpointError
 from chamelion_cli.model.network import ChangeNet, ChangeNetConfig
 from chamelion_cli.types import Label
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "load_checkpoint", "metadata_path", "read_metadata", "save_checkpoint"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "load_checkpoint",
+    "metadata_path",
+    "read_metadata",
+    "save_checkpoint",
+    "update_training_metadata",
+]
 
 FORMAT = "chamelion-changenet"
 FORMAT_VERSION = 1
@@ -116,6 +124,25 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     expected = {"static": int(Label.STATIC), "positive": int(Label.POSITIVE), "negative": int(Label.NEGATIVE)}
     if meta["label_codes"] != expected:
         raise CheckpointError(f"{mpath}: label codes {meta['label_codes']} differ from {expected}")
+    return meta
+
+
+def update_training_metadata(path: str | Path, entries: dict[str, Any]) -> dict[str, Any]:
+    """Set ``entries`` in the ``training`` summary of checkpoint ``path``'s metadata; returns the new metadata.
+
+    The weights file is not touched (its sha256 stays valid): this is how values chosen after
+    training, such as the recommended thresholds of ``bench/chamelion.py sweep --apply``, are
+    recorded. The JSON is replaced atomically.
+    """
+    meta = read_metadata(path)
+    training = dict(meta.get("training") or {})
+    training.update(entries)
+    meta["training"] = training
+    try:
+        meta_bytes = (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()
+    except TypeError as exc:
+        raise CheckpointError(f"training summary is not JSON-serializable: {exc}") from exc
+    _atomic_write(metadata_path(path), meta_bytes)
     return meta
 
 

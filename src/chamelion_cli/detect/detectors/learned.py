@@ -6,7 +6,8 @@ voxelized together and run through the network; voxel outputs are sliced back to
 
 * scan side — ``p_change`` = P(positive change) from the class head, ``confidence`` = the
   confidence head (trained on the paper's c(d): how far the map explains the point). The
-  pipeline calls a point new iff ``p_change > 0.5`` and ``confidence < tau_scan``.
+  pipeline calls a point new iff ``p_change > tau_change`` (0.5 unless the checkpoint recommends
+  another value) and ``confidence < tau_scan``.
 * map side — ``p_removed`` = P(negative change), ``map_confidence`` = the confidence head
   (trained as "this scan observed the map point's place"); the log-odds update folds a frame in
   only where it exceeds ``tau_map``. Map points outside the scan's reach get confidence 0.
@@ -16,8 +17,10 @@ from, so the network never saw a scan point in a place the map does not cover, a
 on crops of +-12 m (+-3 m jitter) around the sensor. A scan point whose map column
 (``known_cell`` x ``known_cell`` m) holds no map point at all, or that lies beyond
 ``pc_max_range`` (25 m: about twice the reach of the training crops), therefore gets
-``p_change`` 0.5: "no evidence", never a change (the classical
-detectors treat unknown places the same way).
+``p_change`` 0: never a change, whatever ``tau_change`` (the classical detectors treat unknown
+places the same way). On the map side, points beyond ``map_max_range``
+(20 m) get confidence 0: measured on held-out seeds, the network's "still there" calls on gone
+points grow from under 0.1 % of its confident views within 10 m to 11-12 % at 10-20 m.
 
 Map-side caching: everything of the network that depends only on the map (voxels at every
 stride, map-to-map kernel maps, the map half of the stem) is built once for a crop of radius
@@ -60,7 +63,8 @@ def default_weights_path() -> Path:
 
 
 def recommended_thresholds(model: str | Path | None = None) -> dict[str, float]:
-    """``tau_scan`` / ``tau_map`` recorded in a checkpoint's metadata (empty when none are)."""
+    """The decision values a checkpoint's metadata recommends (those of ``RECOMMENDABLE`` it has)."""
+    from chamelion_cli.detect.config import RECOMMENDABLE
     from chamelion_cli.model.checkpoint import read_metadata
 
     path = Path(model) if model else default_weights_path()
@@ -69,7 +73,7 @@ def recommended_thresholds(model: str | Path | None = None) -> dict[str, float]:
     except CheckpointError:
         return {}
     rec = meta.get("training", {}).get("recommended_thresholds", {})
-    return {k: float(v) for k, v in rec.items() if k in ("tau_scan", "tau_map")}
+    return {k: float(v) for k, v in rec.items() if k in RECOMMENDABLE}
 
 
 @dataclass(frozen=True)
@@ -82,14 +86,15 @@ class LearnedOptions:
     cache_margin: float = 5.0  # metres the sensor may move before the map-side cache is rebuilt (0: no cache)
     known_cell: float = 2.0  # a scan point can be new only where the map has points in its column (m; 0: off)
     pc_max_range: float = 25.0  # scan points beyond this range are not called new (m; 0: no limit)
+    map_max_range: float = 20.0  # map points beyond this range are no evidence for the update (m; 0: off)
 
     def __post_init__(self) -> None:
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if self.threads < 0:
             raise ValueError("threads must be >= 0")
-        if self.cache_margin < 0 or self.known_cell < 0 or self.pc_max_range < 0:
-            raise ValueError("cache_margin, known_cell and pc_max_range must be >= 0")
+        if min(self.cache_margin, self.known_cell, self.pc_max_range, self.map_max_range) < 0:
+            raise ValueError("cache_margin, known_cell, pc_max_range and map_max_range must be >= 0")
 
 
 @register_detector
@@ -106,7 +111,7 @@ class LearnedDetector:
         self.timings: dict[str, float] = {"voxelize": 0.0, "network": 0.0, "slice": 0.0}
 
     def recommended_thresholds(self) -> dict[str, float]:
-        """The checkpoint's recommended ``tau_scan`` / ``tau_map`` (used where the caller gave none)."""
+        """The checkpoint's recommended thresholds and bounds (used where the caller gave none)."""
         return recommended_thresholds(self.options.model or None)
 
     def prepare(self, prior_map: Any, config: Any) -> None:
@@ -225,11 +230,14 @@ class LearnedDetector:
             c = out.confidence.float()
             t2 = time.perf_counter()
             p_change[valid] = np.where(
-                self._judgeable(frame, valid), probs[inp.scan_index, 1].cpu().numpy(), 0.5
+                self._judgeable(frame, valid), probs[inp.scan_index, 1].cpu().numpy(), 0.0
             )
             conf[valid] = c[inp.scan_index].cpu().numpy()
             p_removed[:] = probs[map_rows, 2].cpu().numpy()
             map_conf[:] = c[map_rows].cpu().numpy()
+        if self.options.map_max_range > 0:
+            rel = frame.map_points[:, :3].astype(np.float64) - origin
+            map_conf[np.einsum("ij,ij->i", rel, rel) > self.options.map_max_range**2] = 0.0
         t3 = time.perf_counter()
         self.timings["voxelize"] += t1 - t0
         self.timings["network"] += t2 - t1
