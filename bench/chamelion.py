@@ -50,7 +50,11 @@ MAP_TAUS = (0.1, 0.2, 0.3, 0.5, 0.7)
 CHANGE_TAUS = (0.1, 0.2, 0.3, 0.4, 0.5)
 TIE = 0.005  # mean scores closer than this to the best are a tie (see _pick)
 SCAN_TAUS = (0.7, 0.8, 0.9, 1.0)
-OBS_BOUNDS = ((0.0, 1.0), (0.2, 0.9), (0.3, 0.9), (0.35, 0.7), (0.38, 0.7), (0.38, 0.9))
+OBS_BOUNDS = ((0.0, 1.0), (0.2, 0.9), (0.3, 0.9), (0.3, 0.7), (0.33, 0.7), (0.35, 0.7), (0.35, 0.9), (0.38, 0.7),
+              (0.38, 0.9))  # fmt: skip
+# The bounds exist to fix recall, not to trade the static map for it: a setting whose mean PR falls
+# more than this below the unbounded filter's (at its best tau_map) is not eligible.
+PR_SLACK = 0.005
 
 
 def _machine() -> str:
@@ -176,8 +180,9 @@ def sweep(args: argparse.Namespace) -> None:
         f"\nbest tau_scan {best_s} with tau_change {best_c} (mean IoU_PC {scan_grid[(best_c, best_s)][0]:.3f})"
     )
     # Stage 2: the map update's gate and observation bounds together, scored by the mean over
-    # scenarios of their map F1 (each scenario family counts the same, as issue #7's targets do).
-    print("\nStage 2, mean map F1 over the scenarios (pooled F1 in brackets); rows: obs_min / obs_max:")
+    # scenarios of their map F1 (each scenario family counts the same, as issue #7's targets do),
+    # among the settings that keep the static map about as well as the unbounded filter (PR_SLACK).
+    print("\nStage 2, mean map F1 over the scenarios (mean PR in brackets); rows: obs_min / obs_max:")
     print("\n| obs bounds | " + " | ".join(f"tau_map {t:.1f}" for t in MAP_TAUS) + " |")
     print("|---|" + "---:|" * len(MAP_TAUS))
     grid = {}
@@ -185,12 +190,17 @@ def sweep(args: argparse.Namespace) -> None:
         cells = []
         for tau in MAP_TAUS:
             ms = [replay(rec, 0.5, tau, obs=obs)[1] for _, rec in recs]
-            grid[(obs, tau)] = (float(np.mean([m.f1 for m in ms])), _pool(ms).f1)
+            grid[(obs, tau)] = (float(np.mean([m.f1 for m in ms])), float(np.mean([m.pr for m in ms])))
             cells.append(f"{grid[(obs, tau)][0]:.3f} ({grid[(obs, tau)][1]:.3f})")
         print(f"| {obs[0]:g} / {obs[1]:g} | " + " | ".join(cells) + " |", flush=True)
-    best_obs, best_m = _pick(grid, lambda k: k[0][0] + (1.0 - k[0][1]))
+    plain = max((k for k in grid if k[0] == (0.0, 1.0)), key=lambda k: grid[k][0])
+    floor = grid[plain][1] - PR_SLACK
+    eligible = {k: v for k, v in grid.items() if v[1] >= floor}
+    best_obs, best_m = _pick(eligible, lambda k: k[0][0] + (1.0 - k[0][1]))
     print(
-        f"\nbest tau_map {best_m} with obs bounds {best_obs[0]:g} / {best_obs[1]:g} (mean F1 {grid[(best_obs, best_m)][0]:.3f})"
+        f"\nPR floor {floor:.4f} (unbounded filter at tau_map {plain[1]}: PR {grid[plain][1]:.4f}); best tau_map "
+        f"{best_m} with obs bounds {best_obs[0]:g} / {best_obs[1]:g} (mean F1 {grid[(best_obs, best_m)][0]:.3f}, "
+        f"PR {grid[(best_obs, best_m)][1]:.3f})"
     )
     chosen = {"tau_scan": best_s, "tau_change": best_c, "tau_map": best_m, "obs_min": best_obs[0],
               "obs_max": best_obs[1]}  # fmt: skip

@@ -25,7 +25,8 @@ class DetectConfig:
     of the map crop relative to the sensor (map frame z). ``tau_scan``, ``tau_change``: a scan
     point is a positive change iff ``p_change > tau_change`` and ``confidence < tau_scan`` (the
     paper's rule has ``tau_change`` 0.5, the class head's argmax). ``tau_map``, ``prior``,
-    ``clamp_min``/``clamp_max``, ``obs_min``/``obs_max``: the log-odds map update (:mod:`chamelion_cli.detect.map_update`).
+    ``clamp_min``/``clamp_max``, ``obs_min``/``obs_max``: the log-odds map update
+    (:mod:`chamelion_cli.detect.map_update`).
     ``publish_every``: also publish the updated map every K scans (0: only at the end).
     ``options``: detector-specific options, validated by the detector.
     """

@@ -45,7 +45,8 @@ What the confidences mean (the paper's cross-visibility, as the pipeline uses it
 
 * scan ``confidence`` — how far the prior map explains the point (the point lies on a surface seen
   in both domains). The pipeline calls a scan point a positive change iff ``p_change > tau_change``
-  (0.5 unless the detector recommends another) and ``confidence < tau_scan``; so a point the map explains is never called new.
+  (0.5 unless the detector recommends another) and ``confidence < tau_scan``; so a point the map
+  explains is never called new.
 * ``map_confidence`` — how far this scan observed the map point's place (a return on it, or rays
   that passed through it). The map update folds ``p_removed`` in only where ``map_confidence >
   tau_map``; occluded or out-of-view map points must get a low confidence.
