@@ -126,6 +126,20 @@ def _pool(counts: list[MapCounts]) -> MapCounts:
                        ("kept_static", "removed_static", "removed_nc", "kept_nc", "ignored")))  # fmt: skip
 
 
+def _grid_table(rows, cols, row_name: str, col_name: str, row_label, cell) -> dict:
+    """Print a markdown table of ``cell(row, col) -> (score, other)`` and return {(row, col): value}."""
+    print(f"\n| {row_name} | " + " | ".join(f"{col_name} {c:.1f}" for c in cols) + " |")
+    print("|---|" + "---:|" * len(cols))
+    grid = {}
+    for r in rows:
+        cells = []
+        for c in cols:
+            grid[(r, c)] = cell(r, c)
+            cells.append(f"{grid[(r, c)][0]:.3f} ({grid[(r, c)][1]:.3f})")
+        print(f"| {row_label(r)} | " + " | ".join(cells) + " |", flush=True)
+    return grid
+
+
 def _pick(grid: dict, departure) -> tuple:
     """The setting with the best mean score, where settings within TIE of it count as tied and the
     one nearest the paper's rule wins (smallest ``departure``: tau_change from 0.5, bounds from
@@ -159,40 +173,36 @@ def sweep(args: argparse.Namespace) -> None:
         print(
             f"| {tau:.1f} | {s_tot.iou:.3f} | {m_tot.pr:.3f} | {m_tot.rr:.3f} | {m_tot.f1:.3f} |", flush=True
         )
+
     # Stage 1b: the class threshold with the confidence gate, scored by the mean over scenarios of
     # their IoU_PC (each scenario family counts the same, as issue #7's targets do).
+    def scan_cell(tc: float, ts: float) -> tuple[float, float]:
+        counts = [replay(rec, ts, 0.5, tau_change=tc)[0] for _, rec in recs]
+        pooled = ScanCounts()
+        for c in counts:
+            pooled = pooled + c
+        return float(np.mean([c.iou for c in counts])), pooled.iou
+
     print("\nStage 1b, mean IoU_PC over the scenarios (pooled in brackets); rows: tau_change:")
-    print("\n| tau_change | " + " | ".join(f"tau_scan {t:.1f}" for t in SCAN_TAUS) + " |")
-    print("|---|" + "---:|" * len(SCAN_TAUS))
-    scan_grid = {}
-    for tc in CHANGE_TAUS:
-        cells = []
-        for ts in SCAN_TAUS:
-            counts = [replay(rec, ts, 0.5, tau_change=tc)[0] for _, rec in recs]
-            pooled = ScanCounts()
-            for c in counts:
-                pooled = pooled + c
-            scan_grid[(tc, ts)] = (float(np.mean([c.iou for c in counts])), pooled.iou)
-            cells.append(f"{scan_grid[(tc, ts)][0]:.3f} ({pooled.iou:.3f})")
-        print(f"| {tc:.1f} | " + " | ".join(cells) + " |", flush=True)
+    scan_grid = _grid_table(
+        CHANGE_TAUS, SCAN_TAUS, "tau_change", "tau_scan", lambda tc: f"{tc:.1f}", scan_cell
+    )
     best_c, best_s = _pick(scan_grid, lambda k: abs(k[0] - 0.5))
     print(
         f"\nbest tau_scan {best_s} with tau_change {best_c} (mean IoU_PC {scan_grid[(best_c, best_s)][0]:.3f})"
     )
+
     # Stage 2: the map update's gate and observation bounds together, scored by the mean over
     # scenarios of their map F1 (each scenario family counts the same, as issue #7's targets do),
     # among the settings that keep the static map about as well as the unbounded filter (PR_SLACK).
+    def map_cell(obs: tuple[float, float], tau: float) -> tuple[float, float]:
+        ms = [replay(rec, 0.5, tau, obs=obs)[1] for _, rec in recs]
+        return float(np.mean([m.f1 for m in ms])), float(np.mean([m.pr for m in ms]))
+
     print("\nStage 2, mean map F1 over the scenarios (mean PR in brackets); rows: obs_min / obs_max:")
-    print("\n| obs bounds | " + " | ".join(f"tau_map {t:.1f}" for t in MAP_TAUS) + " |")
-    print("|---|" + "---:|" * len(MAP_TAUS))
-    grid = {}
-    for obs in OBS_BOUNDS:
-        cells = []
-        for tau in MAP_TAUS:
-            ms = [replay(rec, 0.5, tau, obs=obs)[1] for _, rec in recs]
-            grid[(obs, tau)] = (float(np.mean([m.f1 for m in ms])), float(np.mean([m.pr for m in ms])))
-            cells.append(f"{grid[(obs, tau)][0]:.3f} ({grid[(obs, tau)][1]:.3f})")
-        print(f"| {obs[0]:g} / {obs[1]:g} | " + " | ".join(cells) + " |", flush=True)
+    grid = _grid_table(
+        OBS_BOUNDS, MAP_TAUS, "obs bounds", "tau_map", lambda o: f"{o[0]:g} / {o[1]:g}", map_cell
+    )
     plain = max((k for k in grid if k[0] == (0.0, 1.0)), key=lambda k: grid[k][0])
     floor = grid[plain][1] - PR_SLACK
     eligible = {k: v for k, v in grid.items() if v[1] >= floor}
