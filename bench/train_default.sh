@@ -3,25 +3,30 @@
 #
 # Only the project's own single-session pipeline is used: simulate --single-session -> build-map
 # --objects -> augment -> train. No second session and no ground truth enter training. The seeds
-# 101-108 are reserved for training; evaluation (bench/chamelion.py) uses seeds 201+.
+# 101-112 are reserved for training; evaluation (bench/chamelion.py) uses seeds 201+.
 #
-# Usage: bench/train_default.sh WORK_DIR [data|train|sweep|all]   (default: all)
+# Stages: data (12 sessions), train (the 8 base sessions, 1800 steps -> base.pt), finetune (all
+# 12, 600 steps from base.pt -> model.pt), sweep (thresholds and map-update bounds on held-out
+# seeds 201-204, written into model.json). Copy model.pt + model.json into the package to ship.
+#
+# Usage: bench/train_default.sh WORK_DIR [data|train|finetune|sweep|all]   (default: all)
 set -euo pipefail
-WORK=${1:?usage: bench/train_default.sh WORK_DIR [data|train|sweep|all]}
+WORK=${1:?usage: bench/train_default.sh WORK_DIR [data|train|finetune|sweep|all]}
 STAGE=${2:-all}
 CH=${CHAMELION:-chamelion}
 PY=${PYTHON:-python3}
 FRAMES=${FRAMES:-60}
 SAMPLES=${SAMPLES:-60}
 MINUTES=${MINUTES:-0}
-# The shipped model ran all 12 epochs of 150 samples (1800 steps; 17 min on the shared 2-core CPU)
-# and keeps the last epoch's weights (--select last) with the map hold-out on (--map-holdout 12).
+# The base run takes all 12 epochs of 150 samples (1800 steps; 17 min on the shared 2-core CPU)
+# and keeps the last epoch's weights (--select last) with the map hold-out on (--map-holdout 12);
+# the fine-tune 4 epochs (600 steps, 4.9 min) at a quarter of the learning rate.
 # MINUTES / MAX_STEPS cap a run by wall time or steps (0: no cap); `--resume` continues a capped run.
 MAX_STEPS=${MAX_STEPS:-0}
 mkdir -p "$WORK"
 
 # scene sensor seed
-SESSIONS=(
+BASE_SESSIONS=(
   "site os1-32 101"
   "site vlp16 102"
   "site hdl64 103"
@@ -31,9 +36,25 @@ SESSIONS=(
   "office os1-64 107"
   "office livox 108"
 )
+# Added for the fine-tune: sparse and indoor sessions, the base model's weak cases.
+EXTRA_SESSIONS=(
+  "office vlp16 109"
+  "office hdl64 110"
+  "site vlp16 111"
+  "office vlp16 112"
+)
+
+# Training folders in name order (the order the shipped runs read them in; it fixes which sample
+# each seeded draw picks).
+train_dirs() {
+  for s in "$@"; do
+    read -r scene sensor seed <<<"$s"
+    echo "$WORK/${scene}_${sensor}_${seed}/train"
+  done | LC_ALL=C sort
+}
 
 if [[ $STAGE == data || $STAGE == all ]]; then
-  for s in "${SESSIONS[@]}"; do
+  for s in "${BASE_SESSIONS[@]}" "${EXTRA_SESSIONS[@]}"; do
     read -r scene sensor seed <<<"$s"
     d="$WORK/${scene}_${sensor}_${seed}"
     $CH simulate "$d" --scene "$scene" --sensor "$sensor" --seed "$seed" --frames "$FRAMES" --single-session --force >/dev/null
@@ -44,16 +65,19 @@ if [[ $STAGE == data || $STAGE == all ]]; then
   done
 fi
 
+# One torch thread: on 2 shared cores, two threads were measured ~10x slower under load.
 if [[ $STAGE == train || $STAGE == all ]]; then
-  dirs=()
-  for s in "${SESSIONS[@]}"; do
-    read -r scene sensor seed <<<"$s"
-    dirs+=("$WORK/${scene}_${sensor}_${seed}/train")
-  done
-  # One torch thread: on 2 shared cores, two threads were measured ~10x slower under load.
-  $CH train "${dirs[@]}" -o "$WORK/model.pt" --epochs "${EPOCHS:-12}" --epoch-size 150 \
+  mapfile -t dirs < <(train_dirs "${BASE_SESSIONS[@]}")
+  $CH train "${dirs[@]}" -o "$WORK/base.pt" --epochs "${EPOCHS:-12}" --epoch-size 150 \
     --max-minutes "$MINUTES" --max-steps "$MAX_STEPS" --voxel 0.2 --crop 12 --seed 0 \
     --map-holdout 12 --select last --threads "${THREADS:-1}" --force
+fi
+
+if [[ $STAGE == finetune || $STAGE == all ]]; then
+  mapfile -t dirs < <(train_dirs "${BASE_SESSIONS[@]}"; train_dirs "${EXTRA_SESSIONS[@]}")
+  $CH train "${dirs[@]}" -o "$WORK/model.pt" --init "$WORK/base.pt" --lr 5e-4 --epochs 4 \
+    --epoch-size 150 --voxel 0.2 --crop 12 --seed 1 --map-holdout 12 --select last \
+    --threads "${THREADS:-1}" --force
 fi
 
 if [[ $STAGE == sweep || $STAGE == all ]]; then
