@@ -64,6 +64,7 @@ def test_round_trip(saved):
 def test_training_metadata_update_keeps_weights_loadable(saved):
     net, path = saved
     weights = path.read_bytes()
+    assert path.stat().st_mode & 0o777 == 0o644  # readable by others, like any data file
     update_training_metadata(path, {"recommended_thresholds": {"tau_scan": 0.9, "obs_min": 0.38}})
     assert path.read_bytes() == weights  # only the JSON changes
     loaded, meta = load_checkpoint(path)  # the sha256 still matches

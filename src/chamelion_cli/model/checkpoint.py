@@ -52,6 +52,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private; weights are ordinary, shareable data
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
