@@ -52,6 +52,9 @@ def test_augment_writes_samples_reproducibly(mapped, capsys):
     assert sum(o["points"] for o in pc) == int((ta[0].scan_labels == 1).sum())
     c = TrainingSet(mapped["root"] / "a")
     assert c.map_points.shape[1] == 3
+    # Written through temp files, yet readable by others like any data file (mkstemp makes 0600).
+    for f in [a / "manifest.json", *a.glob("*.npz")]:
+        assert f.stat().st_mode & 0o777 == 0o644, f
 
 
 def test_augment_errors(mapped, capsys):

@@ -29,6 +29,7 @@ def test_build_map_writes_map_summary_and_objects(built, small_scenario, capsys)
     assert {"observations", "label"} <= set(prior.fields)
     assert prior.num_points > 1000
     summary = json.loads((built / "summary.json").read_text())
+    assert (built / "summary.json").stat().st_mode & 0o777 == 0o644  # not mkstemp's private 0600
     assert summary["scans"] == 20 and summary["voxels"] == prior.num_points
     assert summary["hd_removal"] == "tracking" and summary["extra"]["ground"] == "travel"
     assert summary["points_in"] >= summary["points_mapped"] > 0

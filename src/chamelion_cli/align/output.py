@@ -35,6 +35,7 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
             fh.write(text)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are ordinary data files
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -34,6 +34,7 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are ordinary data files
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
