@@ -5,12 +5,11 @@ from __future__ import annotations
 import csv
 import io
 import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
 from chamelion_cli.geometry.transforms import quat_from_matrix
+from chamelion_cli.io.atomic import atomic_write_text
 
 __all__ = ["REPORT_COLUMNS", "atomic_write_text", "tum_text", "write_report", "write_tum"]
 
@@ -25,21 +24,6 @@ REPORT_COLUMNS = [
     "reason",
     "seconds",
 ]
-
-
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    """Write ``text`` to ``path`` via a temp file in the same directory and ``os.replace``."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are ordinary data files
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def tum_text(stamps_ns: np.ndarray, poses: np.ndarray) -> str:

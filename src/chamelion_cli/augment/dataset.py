@@ -23,8 +23,6 @@ Every file is written to a temporary name in its directory and renamed into plac
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +31,7 @@ import numpy as np
 
 from chamelion_cli.augment.compose import Sample
 from chamelion_cli.errors import InputError
+from chamelion_cli.io.atomic import atomic_path, atomic_write_text
 
 __all__ = ["FORMAT", "SHARD_SIZE", "StoredSample", "TrainingSet", "write_npz_atomic", "write_training_set"]
 
@@ -42,29 +41,8 @@ SHARD_SIZE = 32
 
 def write_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
     """``np.savez`` to a temporary file beside ``path``, then rename it into place."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are ordinary data files
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=1)
-            fh.write("\n")
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are ordinary data files
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path, suffix=".npz") as tmp, tmp.open("wb") as fh:
+        np.savez(fh, **arrays)
 
 
 def _write_shard(path: Path, samples: list[Sample]) -> None:
@@ -139,7 +117,7 @@ def write_training_set(
         "map_points": len(map_points),
     }
     manifest = {"format": FORMAT, **meta, "counts": counts, "samples": entries}
-    _write_json_atomic(out_dir / "manifest.json", manifest)
+    atomic_write_text(out_dir / "manifest.json", json.dumps(manifest, indent=1) + "\n")
     return manifest
 
 

@@ -170,9 +170,9 @@ def run_build_map(
                 raise InputError(f"{exc}: all {skipped} scans lie outside the poses' time range") from None
             raise
     if json_out is not None:
-        from chamelion_cli.mapping.build import write_text_atomic
+        from chamelion_cli.io.atomic import atomic_write_text
 
-        write_text_atomic(json_out, json.dumps(summary.to_dict(), indent=1) + "\n")
+        atomic_write_text(json_out, json.dumps(summary.to_dict(), indent=1) + "\n")
     table = Table(title="chamelion build-map", show_header=False)
     for name, value in summary.rows():
         table.add_row(name, value)

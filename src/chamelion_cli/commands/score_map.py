@@ -70,8 +70,8 @@ def run_score_map(
     from rich.table import Table
 
     from chamelion_cli.errors import InputError
+    from chamelion_cli.io.atomic import atomic_write_text
     from chamelion_cli.io.pcd import read_pcd
-    from chamelion_cli.mapping.build import write_text_atomic
     from chamelion_cli.score.map_cleaning import score_map_cleaning
 
     if unit not in ("voxel", "point"):
@@ -101,7 +101,7 @@ def run_score_map(
     if score.static_total == 0 and score.dynamic_total == 0:
         raise InputError(f"{raw} has no point labelled static (0, 1, 2) or high-dynamic (251)")
     if json_out is not None:
-        write_text_atomic(json_out, json.dumps(score.to_dict(), indent=1) + "\n")
+        atomic_write_text(json_out, json.dumps(score.to_dict(), indent=1) + "\n")
     console = Console(quiet=quiet)
     what = "voxels" if unit == "voxel" else "points"
     table = Table(title=f"chamelion score-map ({what}, match {match} {score.tolerance:g} m)")

@@ -14,7 +14,6 @@ LZF-compressed data laid out field by field (all values of the first field, then
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from chamelion_cli.errors import InputError
+from chamelion_cli.io.atomic import atomic_write_bytes
 from chamelion_cli.types import PriorMap
 
 __all__ = ["PcdHeader", "read_pcd", "read_pcd_header", "write_pcd"]
@@ -355,14 +355,4 @@ def write_pcd(
         body = rec.tobytes()
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(header)
-            fh.write(body)
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private; a map is an ordinary data file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_bytes(path, header, body)

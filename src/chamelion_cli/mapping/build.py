@@ -7,7 +7,6 @@ centroid per voxel). Memory holds the voxel hash and the method's small state, n
 
 from __future__ import annotations
 
-import contextlib
 import os
 import time
 from collections.abc import Callable, Iterable
@@ -22,25 +21,7 @@ from chamelion_cli.mapping.accumulator import UNLABELLED, VoxelAccumulator
 from chamelion_cli.mapping.removal import MapFrame, make_removal
 from chamelion_cli.types import Scan
 
-__all__ = ["BuildMapSummary", "CropOptions", "build_map", "frame_from_scan", "write_text_atomic"]
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    """Write a text file through a temp file in the same folder and a rename."""
-    import tempfile
-
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are ordinary data files
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    return path
+__all__ = ["BuildMapSummary", "CropOptions", "build_map", "frame_from_scan"]
 
 
 @dataclass

@@ -9,19 +9,17 @@ Both files are written atomically (temp file in the same folder, then ``os.repla
 
 from __future__ import annotations
 
-import contextlib
 import datetime
 import hashlib
 import io
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from chamelion_cli.errors import CheckpointError
+from chamelion_cli.io.atomic import atomic_write_bytes
 from chamelion_cli.model.network import ChangeNet, ChangeNetConfig
 from chamelion_cli.types import Label
 
@@ -45,19 +43,11 @@ def metadata_path(path: str | Path) -> Path:
     return Path(path).with_suffix(".json")
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+def _meta_bytes(meta: dict[str, Any]) -> bytes:
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private; weights are ordinary, shareable data
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+        return (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()
+    except TypeError as exc:
+        raise CheckpointError(f"training summary is not JSON-serializable: {exc}") from exc
 
 
 def save_checkpoint(
@@ -97,12 +87,9 @@ def save_checkpoint(
         "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "torch_version": torch.__version__,
     }
-    try:
-        meta_bytes = (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()
-    except TypeError as exc:
-        raise CheckpointError(f"training summary is not JSON-serializable: {exc}") from exc
-    _atomic_write(path, data)
-    _atomic_write(metadata_path(path), meta_bytes)
+    meta_bytes = _meta_bytes(meta)
+    atomic_write_bytes(path, data, fsync=True)
+    atomic_write_bytes(metadata_path(path), meta_bytes, fsync=True)
     return path
 
 
@@ -139,11 +126,7 @@ def update_training_metadata(path: str | Path, entries: dict[str, Any]) -> dict[
     training = dict(meta.get("training") or {})
     training.update(entries)
     meta["training"] = training
-    try:
-        meta_bytes = (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()
-    except TypeError as exc:
-        raise CheckpointError(f"training summary is not JSON-serializable: {exc}") from exc
-    _atomic_write(metadata_path(path), meta_bytes)
+    atomic_write_bytes(metadata_path(path), _meta_bytes(meta), fsync=True)
     return meta
 
 

@@ -27,8 +27,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -40,6 +38,7 @@ import numpy as np
 from chamelion_cli.augment.dataset import StoredSample, TrainingSet
 from chamelion_cli.errors import InputError
 from chamelion_cli.geometry.neighbors import NearestNeighbors
+from chamelion_cli.io.atomic import atomic_path
 
 __all__ = [
     "Counts",
@@ -448,15 +447,8 @@ def last_path(output: Path) -> Path:
 def _save_state(path: Path, state: dict[str, Any]) -> None:
     import torch
 
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(state, tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are ordinary data files
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 @dataclass

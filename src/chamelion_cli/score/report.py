@@ -11,13 +11,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from chamelion_cli.io.atomic import atomic_path
 from chamelion_cli.score.compare import MAP_OUTCOMES, SCAN_OUTCOMES, RunScore
 
 __all__ = [
@@ -34,15 +34,9 @@ _SCAN_COLORS = {0: "#c8c8c8", 1: "#1a9850", 2: "#d73027", 3: "#4575b4"}
 
 def _atomic(path: Path, write: Callable[[Path], None]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # The temporary name keeps the target's suffix: matplotlib picks its format from it.
+    with atomic_path(path, suffix=path.suffix) as tmp:
+        write(tmp)
     return path
 
 
