@@ -121,11 +121,6 @@ def replay(
     return sc, map_counts(rec["map_gt"], pred)
 
 
-def _pool(counts: list[MapCounts]) -> MapCounts:
-    return MapCounts(*(sum(getattr(m, k) for m in counts) for k in
-                       ("kept_static", "removed_static", "removed_nc", "kept_nc", "ignored")))  # fmt: skip
-
-
 def _grid_table(rows, cols, row_name: str, col_name: str, row_label, cell) -> dict:
     """Print a markdown table of ``cell(row, col) -> (score, other)`` and return {(row, col): value}."""
     print(f"\n| {row_name} | " + " | ".join(f"{col_name} {c:.1f}" for c in cols) + " |")
@@ -149,7 +144,8 @@ def _pick(grid: dict, departure) -> tuple:
 
 
 def sweep(args: argparse.Namespace) -> None:
-    """Stage 1: tau_scan and tau_map alone (the paper's Fig. 9); stage 2: tau_map with observation bounds."""
+    """Stage 1: tau_scan and tau_map alone (the paper's Fig. 9); 1b: tau_change with tau_scan; 2: tau_map
+    with observation bounds (see the module docstring)."""
     root = Path(args.out)
     recs = []
     for seed in (int(s) for s in args.seeds.split(",")):
@@ -165,10 +161,8 @@ def sweep(args: argparse.Namespace) -> None:
     print("|---:|---:|---:|---:|---:|")
     results = {}
     for tau in TAUS:
-        s_tot = ScanCounts()
-        for _, rec in recs:
-            s_tot = s_tot + replay(rec, tau, 0.5)[0]
-        m_tot = _pool([replay(rec, 0.5, tau)[1] for _, rec in recs])
+        s_tot = sum((replay(rec, tau, 0.5)[0] for _, rec in recs), ScanCounts())
+        m_tot = sum((replay(rec, 0.5, tau)[1] for _, rec in recs), MapCounts())
         results[tau] = (s_tot.iou, m_tot.pr, m_tot.rr, m_tot.f1)
         print(
             f"| {tau:.1f} | {s_tot.iou:.3f} | {m_tot.pr:.3f} | {m_tot.rr:.3f} | {m_tot.f1:.3f} |", flush=True
@@ -178,10 +172,7 @@ def sweep(args: argparse.Namespace) -> None:
     # their IoU_PC (each scenario family counts the same, as issue #7's targets do).
     def scan_cell(tc: float, ts: float) -> tuple[float, float]:
         counts = [replay(rec, ts, 0.5, tau_change=tc)[0] for _, rec in recs]
-        pooled = ScanCounts()
-        for c in counts:
-            pooled = pooled + c
-        return float(np.mean([c.iou for c in counts])), pooled.iou
+        return float(np.mean([c.iou for c in counts])), sum(counts, ScanCounts()).iou
 
     print("\nStage 1b, mean IoU_PC over the scenarios (pooled in brackets); rows: tau_change:")
     scan_grid = _grid_table(
@@ -222,11 +213,11 @@ def sweep(args: argparse.Namespace) -> None:
         Path(args.json).write_text(json.dumps(record, indent=1))
     if args.apply:
         from chamelion_cli.detect.detectors.learned import default_weights_path
-        from chamelion_cli.model.checkpoint import update_training_metadata
+        from chamelion_cli.model.checkpoint import metadata_path, update_training_metadata
 
         target = Path(args.model) if args.model else default_weights_path()
         update_training_metadata(target, {"recommended_thresholds": chosen, "threshold_sweep": record})
-        print(f"recorded in {target.with_suffix('.json')}: {chosen}")
+        print(f"recorded in {metadata_path(target)}: {chosen}")
 
 
 def _taus(method: str, options: dict) -> dict:

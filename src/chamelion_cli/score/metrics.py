@@ -71,6 +71,13 @@ class MapCounts:
     kept_nc: int = 0  # missed removals
     ignored: int = 0
 
+    def __add__(self, other: MapCounts) -> MapCounts:
+        return MapCounts(*(a + b for a, b in zip(self.as_tuple(), other.as_tuple(), strict=True)))
+
+    def as_tuple(self) -> tuple[int, int, int, int, int]:
+        """(kept_static, removed_static, removed_nc, kept_nc, ignored)."""
+        return (self.kept_static, self.removed_static, self.removed_nc, self.kept_nc, self.ignored)
+
     @property
     def pr(self) -> float:
         """Preservation rate: kept static / all static."""
