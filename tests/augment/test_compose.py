@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from synth import SENSOR_HEIGHT, WALL_X, box_object, ring_scan
+from synth import SENSOR_HEIGHT, WALL_X, box_object, box_surface, ring_scan
 
 from chamelion_cli.augment.compose import IGNORE, ComposeConfig, compose_sample, yaw_matrix
+from chamelion_cli.augment.objects import ObjectTemplate, ground_elevation
 from chamelion_cli.augment.occlusion import beam_spacing_deg, paste_with_occlusion
 from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.geometry.transforms import transform_points
@@ -155,3 +156,83 @@ def test_unmapped_scan_points_are_ignored(scene):
         ComposeConfig(pc_per_sample=(0, 0), nc_per_sample=(0, 0)),
     )
     np.testing.assert_array_equal(s.scan_labels == IGNORE, on_wall)
+
+
+def test_ground_elevation_of_a_raised_object_and_of_one_on_the_ground():
+    # A mapped floor (z = 0) around a 1 m table top whose legs the map lacks, and a box on the floor.
+    g = np.arange(-4.0, 4.0, 0.1)
+    xx, yy = np.meshgrid(g, g)
+    floor = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], 1)
+    top = box_surface((1.0, 1.0, 0.05)) + np.array([0.0, 0.0, 0.72])
+    box = box_surface((0.6, 0.6, 0.9)) + np.array([2.5, 0.0, 0.02])
+    m = np.concatenate([floor, top, box])
+    assert ground_elevation(m, np.array([0.0, 0.0, 0.72]), 0.7) == pytest.approx(0.72, abs=0.01)
+    assert (
+        ground_elevation(m, np.array([2.5, 0.0, 0.02]), 0.45) == 0.0
+    )  # on the ground (noise, not elevation)
+    assert ground_elevation(m, np.array([0.0, 0.0, 3.0]), 0.7) == 1.5  # clamped
+    assert ground_elevation(m, np.array([20.0, 0.0, 0.5]), 0.7) == 0.0  # nothing mapped around it
+
+
+def test_raised_objects_are_placed_at_their_elevation(scene):
+    scan, pose, scan_map, objects = scene
+    raised = [
+        ObjectTemplate(o.object_id, o.accumulated, o.snapshots, o.views, o.source, elevation=0.6)
+        for o in objects
+    ]
+    ground = scan[:, 2] < -SENSOR_HEIGHT + 0.05
+    s = compose_sample(
+        scan, pose, ground, NearestNeighbors(scan_map), raised, np.random.default_rng(3), ComposeConfig()
+    )
+    floor_z = ORIGIN[2] - SENSOR_HEIGHT
+    assert s.placements
+    for p in s.placements:
+        assert p.position[2] == pytest.approx(floor_z + 0.6, abs=0.05)
+    # Map-inserted objects float 0.6 m over the floor; pasted points too (none below the raised base).
+    assert s.nc_points[:, 2].min() == pytest.approx(floor_z + 0.6, abs=0.05)
+    pasted = transform_points(s.pose, s.scan_points[s.scan_labels == 1])
+    assert pasted[:, 2].min() >= floor_z + 0.55
+    # Floor under a pasted raised object stays in the scan where its body does not hide it from the sensor.
+    plain = _compose(scene, 3)
+    assert (s.scan_labels == 0).sum() >= (plain.scan_labels == 0).sum() - 5
+
+
+def test_map_floor_placement_reaches_where_the_scan_sees_no_ground(scene):
+    scan, pose, scan_map, objects = scene
+    ground = scan[:, 2] < -SENSOR_HEIGHT + 0.05
+    horiz = np.hypot(*(scan_map[ground, :2] - ORIGIN[:2]).T)
+    blind = horiz.min()  # the lowest beam meets the floor here (~6.3 m for 15 degrees at 1.7 m)
+    assert blind > 5.5
+    # The map: the scan plus a mapped floor all around (what other scans of the session saw).
+    g = np.arange(-20.0, 20.0, 0.2)
+    xx, yy = np.meshgrid(g, g)
+    floor = np.stack(
+        [xx.ravel() + ORIGIN[0], yy.ravel() + ORIGIN[1], np.full(xx.size, ORIGIN[2] - SENSOR_HEIGHT)], 1
+    )
+    floor = floor[floor[:, 0] < ORIGIN[0] + WALL_X - 0.5]
+    m = np.concatenate([scan_map, floor])
+
+    def dists(samples):
+        return np.array([np.hypot(*(p.position[:2] - ORIGIN[:2])) for s in samples for p in s.placements])
+
+    nn = NearestNeighbors(m)
+    scan_only = [compose_sample(scan, pose, ground, nn, objects, np.random.default_rng(k)) for k in range(8)]
+    with_map = [
+        compose_sample(scan, pose, ground, nn, objects, np.random.default_rng(k), map_points=m)
+        for k in range(8)
+    ]
+    assert dists(scan_only).min() >= blind - 0.6  # an object's base is a scan ground point
+    d = dists(with_map)
+    # Some now stand where the scan has no ground (distance is drawn uniformly: about a tenth expected).
+    assert np.sum(d < blind - 0.6) >= 3 and np.mean(d < blind - 0.6) > 0.04
+    assert d.min() >= ComposeConfig().min_range - 1e-6 and d.max() <= ComposeConfig().max_range + 1e-6
+    for s in with_map:
+        # On the floor, and labels still match geometry: the pasted points are the label-1 points.
+        for p in s.placements:
+            assert p.position[2] == pytest.approx(ORIGIN[2] - SENSOR_HEIGHT, abs=0.11)
+        # (a later pasted object may hide a few points of an earlier one)
+        pasted = sum(p.num_points for p in s.placements if p.kind == "pc")
+        assert 0.9 * pasted <= (s.scan_labels == 1).sum() <= pasted
+    off = ComposeConfig(map_ground_share=0.0)
+    again = compose_sample(scan, pose, ground, nn, objects, np.random.default_rng(0), off, map_points=m)
+    np.testing.assert_array_equal(again.scan_points, scan_only[0].scan_points)

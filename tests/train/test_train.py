@@ -23,7 +23,14 @@ from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.model.checkpoint import load_checkpoint
 from chamelion_cli.model.losses import LossConfig, change_loss
 from chamelion_cli.model.network import build_input
-from chamelion_cli.model.train import ExampleConfig, TrainConfig, TrainData, last_path, train
+from chamelion_cli.model.train import (
+    ExampleConfig,
+    TrainConfig,
+    TrainData,
+    carve_footprints,
+    last_path,
+    train,
+)
 from chamelion_cli.types import Scan
 
 
@@ -222,3 +229,59 @@ def test_map_holdout_drops_only_what_the_samples_own_scans_saw(tiny_set, tmp_pat
     old_data = TrainData([old], 0.2, 3)
     with pytest.raises(InputError, match="map-holdout"):
         old_data.example(pair, ExampleConfig(**{**base.__dict__, "map_holdout": 1}), np.random.default_rng(0))
+
+
+def test_carve_footprints_removes_floor_under_chosen_objects_only():
+    # A flat mapped floor (0.1 m grid, z = 0) with a wall, and two 1 m boxes inserted 3 m apart.
+    g = np.arange(-5.0, 5.0, 0.1) + 0.05
+    xx, yy = np.meshgrid(g, g, indexing="ij")
+    floor = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1)
+    wall = np.stack([np.full(50, 4.95), np.zeros(50), np.linspace(0.0, 2.0, 50)], axis=1)
+    mp = np.concatenate([floor, wall])
+    rng = np.random.default_rng(1)
+    boxes = [rng.uniform([x0, -0.5, 0.02], [x0 + 1.0, 0.5, 1.0], (300, 3)) for x0 in (-2.5, 1.5)]
+    nc = np.concatenate(boxes)
+
+    def under(b):
+        return (
+            (floor[:, 0] >= b[:, 0].min() - 0.2)
+            & (floor[:, 0] <= b[:, 0].max() + 0.2)
+            & (np.abs(floor[:, 1]) <= 0.7)
+        )
+
+    kept = carve_footprints(mp, nc, 1.0, 0.2, 0.1, np.random.default_rng(0))
+    removed = len(mp) - len(kept)
+    # Every floor point under both footprints (1 m x 1 m, +- one 0.2 m cell of rounding) goes, the wall stays.
+    assert 2 * 100 <= removed <= under(boxes[0]).sum() + under(boxes[1]).sum()
+    assert np.sum(kept[:, 0] > 4.9) == 50 + np.sum(floor[:, 0] > 4.9)
+    far = NearestNeighbors(kept.astype(np.float32)).query(
+        np.array([[-2.0, 0.0, 0.0], [2.0, 0.0, 0.0]], np.float32)
+    )[0]
+    assert np.all(far > 0.2)  # the footprints' centres have no floor left
+    assert len(carve_footprints(mp, nc, 0.0, 0.2, 0.1, np.random.default_rng(0))) == len(mp)
+    # Objects are carved independently: with probability 0.5 some draws carve exactly one box.
+    counts = {
+        len(mp) - len(carve_footprints(mp, nc, 0.5, 0.2, 0.1, np.random.default_rng(s))) for s in range(12)
+    }
+    assert 0 in counts and removed in counts and len(counts) >= 3
+    # Higher structure over the footprint (a table top 0.5 m above the box's base) is kept.
+    top = np.stack([np.full(10, -2.0), np.linspace(-0.4, 0.4, 10), np.full(10, 0.5)], axis=1)
+    kept2 = carve_footprints(np.concatenate([mp, top]), nc, 1.0, 0.2, 0.1, np.random.default_rng(0))
+    assert len(kept2) == len(kept) + 10
+
+
+def test_nc_carve_applies_only_when_augmenting(tiny_set):
+    data = TrainData([tiny_set], 0.2, 3)
+    pair = next(p for p in data.train if len(data.sets[0][p[1]].nc_points))
+    fixed = dict(voxel=0.25, crop=7.0, crop_jitter=0.0, map_keep=(1.0, 1.0), scan_keep=(1.0, 1.0),
+                 pose_sigma_xyz=0.0, scale=(1.0, 1.0))  # fmt: skip
+    plain = data.example(pair, ExampleConfig(**fixed), np.random.default_rng(0))
+    carved = data.example(pair, ExampleConfig(**fixed, nc_carve=1.0), np.random.default_rng(0))
+    assert len(carved.map_xyz) < len(plain.map_xyz)
+    # The inserted objects themselves (label 2) and the scan are untouched.
+    assert (carved.map_labels == 2).sum() == (plain.map_labels == 2).sum()
+    assert len(carved.scan_xyz) == len(plain.scan_xyz)
+    val = dict(fixed, augment=False)
+    a = data.example(pair, ExampleConfig(**val), np.random.default_rng(0))
+    b = data.example(pair, ExampleConfig(**val, nc_carve=1.0), np.random.default_rng(0))
+    assert len(a.map_xyz) == len(b.map_xyz)

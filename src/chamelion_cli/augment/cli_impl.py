@@ -72,7 +72,7 @@ def run_augment(
     _prepare_output(output, force)
     prior = read_pcd(map_path)
     db = load_object_db(objects)
-    templates = templates_from_db(db)
+    templates = templates_from_db(db, map_points=prior.points)
     kwargs: dict[str, Any] = {}
     if topic is not None:
         kwargs["topic"] = topic

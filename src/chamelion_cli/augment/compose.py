@@ -9,7 +9,7 @@ database, a sample is:
 - the map with the accumulated shapes O^k of *other* objects added: negative changes (label 2);
   the scan, taken without them, shows the space where they stand as empty.
 
-Objects are placed on ground points of the scan, with a random yaw (a snapshot is turned so the
+Objects are placed on ground points of the scan (raised by their ``elevation``), with a random yaw (a snapshot is turned so the
 side its sensor saw faces the new sensor, then jittered), never overlapping existing structure
 (map or scan) or another inserted object. Scan points with no map point near them are things the
 map builder removed as moving; they get 255 (ignored by training) rather than a wrong "static".
@@ -47,6 +47,14 @@ class ComposeConfig:
     yaw_jitter_deg: float = 25.0
     unmapped_distance: float = 0.3  # scan points farther than this from the map are labelled IGNORE
     tries_per_object: int = 12
+    # Share of placements drawn from the prior map's floor rather than the scan's ground points.
+    # A scan has ground only where its beams reach the floor: a 16-beam sensor 1.7 m up sees none
+    # within ~6 m, so scan-ground placement never puts an object where the sensor sees only its
+    # upper part, and a model trained that way called near gone objects "still here". The map's
+    # floor covers those places (drawn uniformly in distance). 0: scan ground only (the paper's choice).
+    map_ground_share: float = 0.5
+    map_ground_slope: float = 0.05  # a map floor point may differ in height from the nearest scan
+    # ground point by 0.1 m + this x their horizontal distance (slopes, not steps, pass)
     occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)
 
 
@@ -114,6 +122,26 @@ class _Collider:
         self.discs.append((base[:2].copy(), obj.radius))
 
 
+def _map_floor(
+    map_points: np.ndarray, scan_ground: np.ndarray, sensor_pos: np.ndarray, cfg: ComposeConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Map points in the placement range at the height of the scan's ground nearby (map frame),
+    with draw weights that make the placement distance uniform (a uniform draw over the floor
+    would put 19 in 20 objects beyond the blind zone it is meant to reach)."""
+    if cfg.map_ground_share <= 0 or len(scan_ground) == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    m = np.asarray(map_points, dtype=np.float64)
+    horiz = np.hypot(m[:, 0] - sensor_pos[0], m[:, 1] - sensor_pos[1])
+    keep = (horiz >= cfg.min_range) & (horiz <= cfg.max_range)
+    m, horiz = m[keep], horiz[keep]
+    if len(m) == 0:
+        return m, np.zeros(0)
+    d, i = NearestNeighbors(scan_ground[:, :2]).query(m[:, :2], k=1)
+    ok = np.abs(m[:, 2] - scan_ground[i, 2]) <= 0.1 + cfg.map_ground_slope * d
+    w = 1.0 / np.maximum(horiz[ok], 1e-3)
+    return m[ok], w / w.sum()
+
+
 def compose_sample(
     scan_sensor: np.ndarray,
     pose: np.ndarray,
@@ -123,12 +151,15 @@ def compose_sample(
     rng: np.random.Generator,
     config: ComposeConfig | None = None,
     scan_index: int = -1,
+    map_points: np.ndarray | None = None,
 ) -> Sample:
     """Compose one sample from a scan (sensor frame, finite points only), its pose and ground mask.
 
     ``map_index`` indexes the prior map (map frame). ``objects`` is the database; the sets pasted
     into the scan and added to the map are disjoint. Placements that cannot be found in
     ``tries_per_object`` attempts are skipped, so a crowded scan yields fewer objects.
+    ``map_points`` (the prior map, map frame) enables placement on the map's floor
+    (``ComposeConfig.map_ground_share``).
     """
     cfg = config or ComposeConfig()
     scan = np.asarray(scan_sensor, dtype=np.float64)
@@ -143,6 +174,9 @@ def compose_sample(
     # Candidate base points: scan ground in the allowed horizontal range.
     horiz = np.hypot(scan_map[:, 0] - sensor_pos[0], scan_map[:, 1] - sensor_pos[1])
     cand = np.flatnonzero(ground_mask & (horiz >= cfg.min_range) & (horiz <= cfg.max_range))
+    floor, floor_w = (
+        _map_floor(map_points, scan_map[cand], sensor_pos, cfg) if map_points is not None else (None, None)
+    )
     usable = [o for o in objects if len(o.accumulated) > 0]
     placements: list[Placement] = []
     if len(cand) == 0 or not usable:
@@ -161,6 +195,13 @@ def compose_sample(
     cur_pts, cur_lab = scan, labels
     nc_parts: list[np.ndarray] = []
 
+    def draw_base(obj: ObjectTemplate) -> np.ndarray:
+        if floor is not None and len(floor) and rng.random() < cfg.map_ground_share:
+            ground_pt = floor[rng.choice(len(floor), p=floor_w)]
+        else:
+            ground_pt = scan_map[cand[rng.integers(len(cand))]]
+        return ground_pt + np.array([0.0, 0.0, obj.elevation])
+
     def test_points(obj: ObjectTemplate) -> np.ndarray:
         pts = obj.accumulated[obj.accumulated[:, 2] > cfg.base_skip]
         return _subsample(pts, 256, rng)
@@ -171,7 +212,7 @@ def compose_sample(
             continue
         probe = test_points(obj)
         for _ in range(cfg.tries_per_object):
-            base = scan_map[cand[rng.integers(len(cand))]].copy()
+            base = draw_base(obj)
             j = snaps[int(rng.integers(len(snaps)))]
             view = obj.views[j] if j < len(obj.views) else None
             jitter = np.radians(rng.uniform(-cfg.yaw_jitter_deg, cfg.yaw_jitter_deg))
@@ -198,7 +239,7 @@ def compose_sample(
     for obj in nc_objs:
         probe = test_points(obj)
         for _ in range(cfg.tries_per_object):
-            base = scan_map[cand[rng.integers(len(cand))]].copy()
+            base = draw_base(obj)
             yaw = rng.uniform(-np.pi, np.pi)
             if not collider.free(obj, _place(probe, yaw, base), base):
                 continue

@@ -18,7 +18,7 @@ import numpy as np
 
 from chamelion_cli.augment.compose import ComposeConfig, Sample, compose_sample
 from chamelion_cli.augment.dataset import write_training_set
-from chamelion_cli.augment.objects import ObjectTemplate
+from chamelion_cli.augment.objects import ObjectTemplate, ground_elevation
 from chamelion_cli.errors import InputError, PoseError
 from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.types import Scan
@@ -44,12 +44,14 @@ def templates_from_db(
     max_side: float = 5.0,
     max_height: float = 3.5,
     min_points: int = 50,
+    map_points: np.ndarray | None = None,
 ) -> list[ObjectTemplate]:
     """Object templates from an :class:`~chamelion_cli.mapping.objects.ObjectDatabase`.
 
     Objects larger than ``max_side`` (horizontal) or ``max_height``, or with fewer than
     ``min_points`` accumulated points, are left out: a wall fragment or a few stray returns make
-    implausible pasted objects.
+    implausible pasted objects. With ``map_points`` (the session's prior map) each template gets
+    its :func:`~chamelion_cli.augment.objects.ground_elevation`; without, all stand on the ground.
     """
     out = []
     for rec in db:
@@ -61,7 +63,10 @@ def templates_from_db(
             continue
         snaps = [np.asarray(s.points, np.float32).reshape(-1, 3) for s in rec.snapshots]
         views = [np.asarray(s.sensor_position, np.float64) for s in rec.snapshots]
-        out.append(ObjectTemplate(int(rec.object_id), acc, snaps, views, source=str(getattr(db, "path", ""))))
+        tpl = ObjectTemplate(int(rec.object_id), acc, snaps, views, source=str(getattr(db, "path", "")))
+        if map_points is not None:
+            tpl.elevation = ground_elevation(map_points, np.asarray(rec.base, np.float64), tpl.radius)
+        out.append(tpl)
     return out
 
 
@@ -163,7 +168,11 @@ def augment_session(
         pts, pose, gmask = ground_cache[k]
         # One child generator per sample: a sample does not depend on how many draws earlier ones took.
         child = np.random.default_rng([seed, n])
-        out.append(compose_sample(pts, pose, gmask, map_index, objects, child, cfg, scan_index=k))
+        out.append(
+            compose_sample(
+                pts, pose, gmask, map_index, objects, child, cfg, scan_index=k, map_points=map_points
+            )
+        )
         if progress is not None:
             progress(n + 1, len(picks))
     first, last = map_provenance(scans, map_index, len(map_points), max_range=max_range)

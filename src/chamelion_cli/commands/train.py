@@ -57,6 +57,14 @@ def register(app: typer.Typer) -> None:
             min=0,
             help="Drop from each sample's map what only scans within K (0..N, random) of its own scan saw.",
         ),
+        nc_carve: float = typer.Option(
+            0.0,
+            "--nc-carve",
+            min=0.0,
+            max=1.0,
+            help="Probability that a map-inserted object has the map's floor under it removed"
+            " (a real prior map has no floor beneath a standing object).",
+        ),
         decoder_convs: str = typer.Option(
             "",
             "--decoder-convs",
@@ -99,6 +107,7 @@ def register(app: typer.Typer) -> None:
             init=init,
             map_thin=map_thin,
             map_holdout=map_holdout,
+            nc_carve=nc_carve,
             select=select,
             val_fraction=val_fraction,
             seed=seed,

@@ -123,6 +123,15 @@ class ExampleConfig:
     # sample's map otherwise contains the very scan being checked, with the same rays and noise; a
     # real prior map was built from other viewpoints. Needs augment's first_scan/last_scan. 0: off.
     map_holdout: int = 0
+    # Footprint carving: each map-inserted (negative-change) object has, with this probability, the
+    # map's ground under it removed (cells of ``carve_cell`` m its points cover, up to ``carve_above``
+    # m above its lowest point). The mapping session of a real prior map never saw the floor beneath
+    # an object standing on it, so a real gone object leaves a hole there that the scan now fills;
+    # composed samples put the object over mapped floor, and a model trained only on those called
+    # gone objects over such holes "still here" (office/vlp16). 0: off.
+    nc_carve: float = 0.0
+    carve_cell: float = 0.2
+    carve_above: float = 0.1
     pose_sigma_xyz: float = 0.05  # metres: registration noise between scan and map
     pose_sigma_yaw_deg: float = 0.5
     pose_sigma_rp_deg: float = 0.3
@@ -178,6 +187,46 @@ class _SortedMap:
         return p[m]
 
 
+def carve_footprints(
+    map_points: np.ndarray,
+    nc_points: np.ndarray,
+    probability: float,
+    cell: float,
+    above: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Remove the map's points under inserted objects (see ``ExampleConfig.nc_carve``).
+
+    The objects are the 8-connected groups of ``cell``-sized xy cells ``nc_points`` occupy (augment
+    keeps inserted objects >= its clearance apart, so groups are objects); each is carved with
+    ``probability``: map points in its cells from 0.3 m below to ``above`` over its lowest point go.
+    Returns the kept map points.
+    """
+    from scipy.ndimage import label as connected
+
+    ij = np.floor(nc_points[:, :2] / cell).astype(np.int64)
+    lo = ij.min(axis=0)
+    ij -= lo
+    grid = np.zeros(tuple(ij.max(axis=0) + 1), np.int32)
+    grid[ij[:, 0], ij[:, 1]] = 1
+    comp, n = connected(grid, structure=np.ones((3, 3), int))
+    obj = comp[ij[:, 0], ij[:, 1]]  # 1..n per inserted point
+    carve = np.concatenate([[False], rng.random(n) < probability])
+    if not carve.any():
+        return map_points
+    zmin = np.full(n + 1, np.inf)
+    np.minimum.at(zmin, obj, nc_points[:, 2])
+    mij = np.floor(map_points[:, :2] / cell).astype(np.int64) - lo
+    inside = np.all((mij >= 0) & (mij < grid.shape), axis=1)
+    which = np.zeros(len(map_points), np.int64)
+    which[inside] = comp[mij[inside, 0], mij[inside, 1]]
+    z = map_points[:, 2]
+    # Only the layer the object stood on: an object found above the floor (a desk top whose legs
+    # the sensor missed) stands over floor its mapping session did see.
+    gone = carve[which] & (z <= zmin[which] + above) & (z >= zmin[which] - 0.3)
+    return map_points[~gone]
+
+
 def make_example(
     sample: StoredSample,
     base_map: _SortedMap,
@@ -222,6 +271,8 @@ def make_example(
     mp = base_map.box(lo + origin, hi + origin, holdout)
     nc = np.asarray(sample.nc_points, np.float64)
     nc = nc[np.all((nc >= lo + origin) & (nc <= hi + origin), axis=1)] if len(nc) else nc.reshape(0, 3)
+    if cfg.augment and cfg.nc_carve > 0 and len(nc) and len(mp):
+        mp = carve_footprints(mp, nc, cfg.nc_carve, cfg.carve_cell, cfg.carve_above, rng)
     map_local = np.concatenate([mp - origin, nc - origin]).astype(np.float32)
     map_lab = np.concatenate([np.zeros(len(mp), np.uint8), np.full(len(nc), 2, np.uint8)])
     in_box = np.all((scan_local >= lo) & (scan_local <= hi), axis=1)
@@ -717,6 +768,7 @@ def run_train(
     map_thin: int = 0,
     map_holdout: int = 0,
     select: str = "best",
+    nc_carve: float = 0.0,
 ) -> TrainResult:
     """The body of ``chamelion train``: a progress bar with loss and samples/s, a table per epoch."""
     from rich.console import Console
@@ -740,6 +792,8 @@ def run_train(
         raise InputError("--map-thin must be >= 0")
     if map_holdout < 0:
         raise InputError("--map-holdout must be >= 0")
+    if not 0.0 <= nc_carve <= 1.0:
+        raise InputError(f"--nc-carve must be in [0, 1], got {nc_carve}")
     if select not in ("best", "last"):
         raise InputError(f"--select must be best or last, got {select!r}")
     if init is not None and not Path(init).is_file():
@@ -761,7 +815,9 @@ def run_train(
         max_steps=max_steps,
         max_minutes=max_minutes,
         select=select,
-        example=ExampleConfig(voxel=voxel, crop=crop, map_thin_regions=map_thin, map_holdout=map_holdout),
+        example=ExampleConfig(
+            voxel=voxel, crop=crop, map_thin_regions=map_thin, map_holdout=map_holdout, nc_carve=nc_carve
+        ),
     )
     console = Console(stderr=True)
     table = Table(title=f"train → {output}")
