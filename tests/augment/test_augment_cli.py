@@ -70,3 +70,22 @@ def test_augment_errors(mapped, capsys):
     assert "object database" in capsys.readouterr().err
     assert _augment(mapped, mapped["root"] / "d", 1, "--pc", "5-2") == 2
     assert not (mapped["root"] / "d").exists()
+
+
+def test_map_ground_share_option(mapped, capsys):
+    # 0 gives the paper's scan-ground placement (recorded in the manifest), and a different set.
+    a, b = mapped["root"] / "share0", mapped["root"] / "share_default"
+    assert _augment(mapped, a, 3, "--map-ground-share", "0") == 0
+    assert _augment(mapped, b, 3) == 0
+    ta, tb = TrainingSet(a), TrainingSet(b)
+    assert ta.manifest["config"]["map_ground_share"] == 0.0
+    assert tb.manifest["config"]["map_ground_share"] == 0.5
+    assert any(
+        len(ta[i].nc_points) != len(tb[i].nc_points)
+        or not np.array_equal(ta[i].scan_labels, tb[i].scan_labels)
+        for i in range(5)
+    )
+    capsys.readouterr()
+    assert _augment(mapped, mapped["root"] / "share_bad", 3, "--map-ground-share", "1.5") == 2
+    assert "map-ground-share" in capsys.readouterr().err
+    assert not (mapped["root"] / "share_bad").exists()

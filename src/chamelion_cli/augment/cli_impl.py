@@ -50,6 +50,7 @@ def run_augment(
     max_range: float,
     ground: str,
     force: bool,
+    map_ground_share: float = 0.5,
 ) -> dict[str, Any]:
     """Read the inputs, compose, write, and print the summary table; returns the manifest."""
     import tempfile
@@ -82,7 +83,11 @@ def run_augment(
     scans = [s for s in sess if s.pose is not None]
     if not scans:
         raise InputError(f"{session}: no scan has a pose")
-    cfg = ComposeConfig(pc_per_sample=pc, nc_per_sample=nc, max_range=max_range)
+    if not 0.0 <= map_ground_share <= 1.0:
+        raise InputError(f"--map-ground-share must be in [0, 1], got {map_ground_share}")
+    cfg = ComposeConfig(
+        pc_per_sample=pc, nc_per_sample=nc, max_range=max_range, map_ground_share=map_ground_share
+    )
     segmenter = make_ground_segmenter(ground)
     source = {
         "session": str(session),

@@ -53,6 +53,14 @@ def register(app: typer.Typer) -> None:
         ground: str = typer.Option(
             "travel", "--ground", help="Ground segmentation for placement: travel or patchwork."
         ),
+        map_ground_share: float = typer.Option(
+            0.5,
+            "--map-ground-share",
+            min=0.0,
+            max=1.0,
+            help="Share of placements on the prior map's floor instead of the scan's ground"
+            " (reaches where a sparse sensor sees no ground; 0: scan ground only, as the paper).",
+        ),
         force: bool = typer.Option(False, "--force", "-f", help="Replace an existing training directory."),
     ) -> None:
         from chamelion_cli.augment.cli_impl import run_augment
@@ -70,5 +78,6 @@ def register(app: typer.Typer) -> None:
             nc_range=nc_range,
             max_range=max_range,
             ground=ground,
+            map_ground_share=map_ground_share,
             force=force,
         )
