@@ -5,9 +5,11 @@
 # --objects -> augment -> train. No second session and no ground truth enter training. The seeds
 # 101-112 are reserved for training; evaluation (bench/chamelion.py) uses seeds 201+.
 #
-# Stages: data (12 sessions), train (the 8 base sessions, 1800 steps -> base.pt), finetune (all
-# 12, 600 steps from base.pt -> model.pt), sweep (thresholds and map-update bounds on held-out
-# seeds 201-204, written into model.json). Copy model.pt + model.json into the package to ship.
+# Stages: data (12 sessions), train (the 8 base sessions, 1800 steps -> model.pt), sweep
+# (thresholds and map-update bounds on held-out seeds 201-204, written into model.json). Copy
+# model.pt + model.json into the package to ship. `finetune` (not in `all`): 600 more steps from
+# model.pt on all 12 sessions -> finetuned.pt; the previous shipped model was made that way, and
+# with today's augmentation it scored below the plain run on the tuning seeds (docs/model-card.md).
 #
 # Usage: bench/train_default.sh WORK_DIR [data|train|finetune|sweep|all]   (default: all)
 set -euo pipefail
@@ -18,9 +20,10 @@ PY=${PYTHON:-python3}
 FRAMES=${FRAMES:-60}
 SAMPLES=${SAMPLES:-60}
 MINUTES=${MINUTES:-0}
-# The base run takes all 12 epochs of 150 samples (1800 steps; 17 min on the shared 2-core CPU)
-# and keeps the last epoch's weights (--select last) with the map hold-out on (--map-holdout 12);
-# the fine-tune 4 epochs (600 steps, 4.9 min) at a quarter of the learning rate.
+# The run takes all 12 epochs of 150 samples (1800 steps; 18.6 min on the shared 2-core CPU) and
+# keeps the last epoch's weights (--select last) with the map hold-out on (--map-holdout 12) and
+# the floor under map-inserted objects carved with probability 0.6 (--nc-carve); the optional
+# fine-tune 4 epochs (600 steps, 4.7 min) at a quarter of the learning rate.
 # MINUTES / MAX_STEPS cap a run by wall time or steps (0: no cap); `--resume` continues a capped run.
 MAX_STEPS=${MAX_STEPS:-0}
 mkdir -p "$WORK"
@@ -36,7 +39,7 @@ BASE_SESSIONS=(
   "office os1-64 107"
   "office livox 108"
 )
-# Added for the fine-tune: sparse and indoor sessions, the base model's weak cases.
+# Added for the optional fine-tune: sparse and indoor sessions.
 EXTRA_SESSIONS=(
   "office vlp16 109"
   "office hdl64 110"
@@ -68,15 +71,15 @@ fi
 # One torch thread: on 2 shared cores, two threads were measured ~10x slower under load.
 if [[ $STAGE == train || $STAGE == all ]]; then
   mapfile -t dirs < <(train_dirs "${BASE_SESSIONS[@]}")
-  $CH train "${dirs[@]}" -o "$WORK/base.pt" --epochs "${EPOCHS:-12}" --epoch-size 150 \
+  $CH train "${dirs[@]}" -o "$WORK/model.pt" --epochs "${EPOCHS:-12}" --epoch-size 150 \
     --max-minutes "$MINUTES" --max-steps "$MAX_STEPS" --voxel 0.2 --crop 12 --seed 0 \
-    --map-holdout 12 --select last --threads "${THREADS:-1}" --force
+    --map-holdout 12 --nc-carve 0.6 --select last --threads "${THREADS:-1}" --force
 fi
 
-if [[ $STAGE == finetune || $STAGE == all ]]; then
+if [[ $STAGE == finetune ]]; then
   mapfile -t dirs < <(train_dirs "${BASE_SESSIONS[@]}"; train_dirs "${EXTRA_SESSIONS[@]}")
-  $CH train "${dirs[@]}" -o "$WORK/model.pt" --init "$WORK/base.pt" --lr 5e-4 --epochs 4 \
-    --epoch-size 150 --voxel 0.2 --crop 12 --seed 1 --map-holdout 12 --select last \
+  $CH train "${dirs[@]}" -o "$WORK/finetuned.pt" --init "$WORK/model.pt" --lr 5e-4 --epochs 4 \
+    --epoch-size 150 --voxel 0.2 --crop 12 --seed 1 --map-holdout 12 --nc-carve 0.6 --select last \
     --threads "${THREADS:-1}" --force
 fi
 

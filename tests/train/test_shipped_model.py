@@ -1,7 +1,7 @@
 """The shipped default weights: they load, and detect with them beats both classical detectors.
 
 The scenario is the shared ``small_scenario`` (simulated site, os1-32, seed 0): a seed never used
-to train the shipped model (training used seeds 101-112, see docs/model-card.md), with real
+to train the shipped model (training used seeds 101-108, see docs/model-card.md), with real
 multi-session ground truth that training never saw.
 """
 
