@@ -192,9 +192,20 @@ def test_raised_objects_are_placed_at_their_elevation(scene):
     assert s.nc_points[:, 2].min() == pytest.approx(floor_z + 0.6, abs=0.05)
     pasted = transform_points(s.pose, s.scan_points[s.scan_labels == 1])
     assert pasted[:, 2].min() >= floor_z + 0.55
-    # Floor under a pasted raised object stays in the scan where its body does not hide it from the sensor.
+
+    # The sensor sees floor under a raised pasted object (beams pass below its base); under the
+    # same object standing on the floor the body hides it (a stray point passes the sparse snapshot).
+    def floor_under(sample, placement):
+        pts = transform_points(sample.pose, sample.scan_points[sample.scan_labels == 0])
+        near = np.hypot(*(pts[:, :2] - placement.position[:2]).T) < 0.3
+        return int((near & (np.abs(pts[:, 2] - floor_z) < 0.05)).sum())
+
+    raised_pc = [p for p in s.placements if p.kind == "pc"]
     plain = _compose(scene, 3)
-    assert (s.scan_labels == 0).sum() >= (plain.scan_labels == 0).sum() - 5
+    plain_pc = [p for p in plain.placements if p.kind == "pc"]
+    assert raised_pc and plain_pc
+    raised_floor = np.mean([floor_under(s, p) for p in raised_pc])
+    assert raised_floor >= 4 and raised_floor > 3 * np.mean([floor_under(plain, p) for p in plain_pc])
 
 
 def test_map_floor_placement_reaches_where_the_scan_sees_no_ground(scene):
