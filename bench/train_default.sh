@@ -5,11 +5,12 @@
 # --objects -> augment -> train. No second session and no ground truth enter training. The seeds
 # 101-112 are reserved for training; evaluation (bench/chamelion.py) uses seeds 201+.
 #
-# Stages: data (12 sessions), train (the 8 base sessions, 1800 steps -> model.pt), sweep
-# (thresholds and map-update bounds on held-out seeds 201-204, written into model.json). Copy
-# model.pt + model.json into the package to ship. `finetune` (not in `all`): 600 more steps from
-# model.pt on all 12 sessions -> finetuned.pt; the previous shipped model was made that way, and
-# with today's augmentation it scored below the plain run on the tuning seeds (docs/model-card.md).
+# Stages: data (the 8 base sessions), train (1800 steps -> model.pt), sweep (thresholds and
+# map-update bounds on held-out seeds 201-204, written into model.json). Copy model.pt +
+# model.json into the package to ship. `finetune` (not in `all`): 600 more steps from model.pt on
+# all 12 sessions (it makes the 4 extra ones' data first) -> finetuned.pt; the previous shipped
+# model was made that way, and with today's augmentation it scored below the plain run on the
+# tuning seeds (docs/model-card.md).
 #
 # Usage: bench/train_default.sh WORK_DIR [data|train|finetune|sweep|all]   (default: all)
 set -euo pipefail
@@ -56,8 +57,9 @@ train_dirs() {
   done | LC_ALL=C sort
 }
 
-if [[ $STAGE == data || $STAGE == all ]]; then
-  for s in "${BASE_SESSIONS[@]}" "${EXTRA_SESSIONS[@]}"; do
+# simulate -> build-map -> augment for each "scene sensor seed" given.
+make_data() {
+  for s in "$@"; do
     read -r scene sensor seed <<<"$s"
     d="$WORK/${scene}_${sensor}_${seed}"
     $CH simulate "$d" --scene "$scene" --sensor "$sensor" --seed "$seed" --frames "$FRAMES" --single-session --force >/dev/null
@@ -66,6 +68,10 @@ if [[ $STAGE == data || $STAGE == all ]]; then
     $CH augment "$d/session_a" --map "$d/prior.pcd" --objects "$d/objects" -o "$d/train" \
       --samples "$SAMPLES" --seed "$seed" --force
   done
+}
+
+if [[ $STAGE == data || $STAGE == all ]]; then
+  make_data "${BASE_SESSIONS[@]}"
 fi
 
 # One torch thread: on 2 shared cores, two threads were measured ~10x slower under load.
@@ -77,6 +83,10 @@ if [[ $STAGE == train || $STAGE == all ]]; then
 fi
 
 if [[ $STAGE == finetune ]]; then
+  for s in "${EXTRA_SESSIONS[@]}"; do
+    read -r scene sensor seed <<<"$s"
+    [[ -f "$WORK/${scene}_${sensor}_${seed}/train/manifest.json" ]] || make_data "$s"
+  done
   mapfile -t dirs < <(train_dirs "${BASE_SESSIONS[@]}"; train_dirs "${EXTRA_SESSIONS[@]}")
   $CH train "${dirs[@]}" -o "$WORK/finetuned.pt" --init "$WORK/model.pt" --lr 5e-4 --epochs 4 \
     --epoch-size 150 --voxel 0.2 --crop 12 --seed 1 --map-holdout 12 --nc-carve 0.6 --select last \
