@@ -1,6 +1,6 @@
 """Benchmarks of the learned detector (``detect --method chamelion``): thresholds, accuracy, robustness, speed.
 
-    .venv/bin/python bench/chamelion.py sweep    [--model M] [--seeds 201,202,203,204] [--frames 40] [--apply]
+    .venv/bin/python bench/chamelion.py sweep    [--model M] [--seeds 201,...,208] [--frames 40] [--apply] [--no-fusion]
     .venv/bin/python bench/chamelion.py compare  [--model M] [--seed 301] [--frames 40]
     .venv/bin/python bench/chamelion.py robust   [--model M] [--seed 311] [--frames 40]
     .venv/bin/python bench/chamelion.py speed    [--model M] [--frames 40]
@@ -9,8 +9,11 @@
 nor in ``compare``), keeps its per-frame outputs, and replays the scan decision and the log-odds
 map update: every tau_scan, tau_map in {0.3, ..., 0.9} alone (the paper's Fig. 9), then tau_scan
 with the class threshold tau_change, and tau_map with the update's observation bounds (obs_min /
-obs_max); prints IoU_PC and PR/RR/F1 and the values it recommends.
-``compare``: chamelion vs occupancy vs visibility end to end (the CLI's code path), scored with
+obs_max); then (stage 3) evidence fusion with the visibility detector run on the same frames
+(``fuse_scan`` with tau_change, ``fuse_map`` with the bounds); prints IoU_PC and PR/RR/F1 and the
+values it recommends.
+``compare``: chamelion (the default: network + evidence fusion), the network alone (fusion off, its
+own swept values), occupancy and visibility end to end (the CLI's code path), scored with
 ``chamelion score``'s code, on site and office scenarios with 16/32/64-beam and solid-state sensors.
 ``robust``: F1 at ``--pose-noise`` 0 and 1 (same scene and seed), and with the prior map
 accumulated at 0.05-0.3 m (site only; the simulator builds the same scenario's map at that voxel).
@@ -34,7 +37,7 @@ import numpy as np
 from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors.base import get_detector
 from chamelion_cli.detect.map_update import LogOddsMap, MapUpdateConfig
-from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan, detect
+from chamelion_cli.detect.pipeline import FUSE_TAU_MAP, FrameProcessor, decide_scan, detect
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.io.session import open_session
 from chamelion_cli.score.compare import score_run
@@ -44,7 +47,9 @@ from chamelion_cli.sim import simulate_scenario
 TAUS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 FAMILIES = (("site", "vlp16"), ("site", "os1-32"), ("site", "hdl64"), ("site", "livox"),
             ("office", "vlp16"), ("office", "os1-32"), ("office", "hdl64"), ("office", "livox"))  # fmt: skip
-# The sweep leaves the solid-state pattern out: at these seeds no method finds a change there to score.
+# The sweep's scan stages leave the solid-state pattern out: its scenarios have (almost) no new-object
+# point in view, so their IoU_PC is 0 or undefined whatever the setting. Its map stages keep it: the
+# gone objects are seen, and on seeds 201-208 tau_map 0.2 against 0.1 cost it 0.1 map F1.
 SWEEP_FAMILIES = tuple(f for f in FAMILIES if f[1] != "livox")
 MAP_TAUS = (0.1, 0.2, 0.3, 0.5, 0.7)
 CHANGE_TAUS = (0.1, 0.2, 0.3, 0.4, 0.5)
@@ -55,6 +60,9 @@ OBS_BOUNDS = ((0.0, 1.0), (0.2, 0.9), (0.3, 0.9), (0.3, 0.7), (0.33, 0.7), (0.35
 # The bounds exist to fix recall, not to trade the static map for it: a setting whose mean PR falls
 # more than this below the unbounded filter's (at its best tau_map) is not eligible.
 PR_SLACK = 0.005
+# Stage 3, evidence fusion with the visibility detector (DetectConfig.fuse_scan / fuse_map).
+FUSE_SCANS = (0.0, 0.25, 0.5, 0.75)
+FUSE_MAPS = (0.0, 0.5, 1.0, 2.0, 3.0)
 
 
 def _machine() -> str:
@@ -79,11 +87,15 @@ def _opts(args: argparse.Namespace) -> dict:
     return {"threads": 1, **({"model": args.model} if args.model else {})}
 
 
-def record_outputs(sc: Path, method: str, options: dict, max_range: float = 50.0) -> dict:
-    """Run a detector over session B once; keep what the decision and the map update need."""
+def record_outputs(
+    sc: Path, method: str, options: dict, max_range: float = 50.0, fusion: bool = False
+) -> dict:
+    """Run a detector over session B once; keep what the decision and the map update need (with
+    ``fusion``, the visibility detector's outputs on the same frames too: keys ending in ``_v``)."""
     prior = read_pcd(sc / "prior_map.pcd")
     det = get_detector(method, **options)
-    proc = FrameProcessor(prior, det, DetectConfig(method=method, max_range=max_range))
+    cfg = DetectConfig(method=method, max_range=max_range, fuse_map=1.0 if fusion else 0.0)
+    proc = FrameProcessor(prior, det, cfg)
     frames = []
     for scan in open_session(sc / "session_b"):
         if scan.pose is None:
@@ -95,6 +107,9 @@ def record_outputs(sc: Path, method: str, options: dict, max_range: float = 50.0
             "p": out.p_change, "c": out.confidence, "idx": f.map_indices,
             "pr": out.p_removed, "mc": out.map_confidence,
         })  # fmt: skip
+        if proc.fusion is not None:
+            aux = proc.fusion.detect(f).check(f)
+            frames[-1].update({"p_v": aux.p_change, "pr_v": aux.p_removed, "mc_v": aux.map_confidence})
     return {
         "frames": frames,
         "map_gt": np.asarray(prior.fields["label"]).astype(np.int64),
@@ -109,14 +124,24 @@ def replay(
     prior: float = 0.4,
     obs: tuple[float, float] = (0.0, 1.0),
     tau_change: float = 0.5,
+    fuse_scan: float = 0.0,
+    fuse_map: float = 0.0,
 ) -> tuple[ScanCounts, MapCounts]:
-    """The pipeline's decision and map update on recorded outputs, for one setting."""
+    """The pipeline's decision and map update on recorded outputs, for one setting (the fusion
+    weights need outputs recorded with ``fusion``; see ``FrameProcessor.process``)."""
     sc = ScanCounts()
     cfg = MapUpdateConfig(prior=prior, tau_map=tau_map, obs_min=obs[0], obs_max=obs[1])
     lo = LogOddsMap(rec["n_map"], cfg)
     for f in rec["frames"]:
-        sc = sc + scan_counts(f["gt"], decide_scan(f["p"], f["c"], f["valid"], tau_scan, tau_change))
+        p = (
+            f["p"]
+            if fuse_scan == 0
+            else (1 - np.float32(fuse_scan)) * f["p"] + np.float32(fuse_scan) * f["p_v"]
+        )
+        sc = sc + scan_counts(f["gt"], decide_scan(p, f["c"], f["valid"], tau_scan, tau_change))
         lo.update(f["idx"], f["pr"], f["mc"])
+        if fuse_map > 0:
+            lo.update(f["idx"], f["pr_v"], f["mc_v"], weight=fuse_map, tau=FUSE_TAU_MAP, bounds=(0.0, 1.0))
     pred = np.where(lo.removed(), 2, 0)
     return sc, map_counts(rec["map_gt"], pred)
 
@@ -149,10 +174,12 @@ def sweep(args: argparse.Namespace) -> None:
     root = Path(args.out)
     recs = []
     for seed in (int(s) for s in args.seeds.split(",")):
-        for scene, sensor in SWEEP_FAMILIES:
+        for scene, sensor in FAMILIES:
             sc = _scenario(root, scene, sensor, args.frames, seed)
-            recs.append((f"{scene}/{sensor}/s{seed}", record_outputs(sc, "chamelion", _opts(args))))
+            rec = record_outputs(sc, "chamelion", _opts(args), fusion=not args.no_fusion)
+            recs.append((f"{scene}/{sensor}/s{seed}", rec))
             print(f"recorded {scene}/{sensor}/s{seed}", flush=True)
+    srecs = [(n, r) for n, r in recs if "/livox/" not in n]  # the scan stages' scenarios
     print(
         f"\n{_machine()}; {time.strftime('%Y-%m-%d')}; {args.frames} frames; scenarios: {', '.join(n for n, _ in recs)}"
     )
@@ -161,7 +188,7 @@ def sweep(args: argparse.Namespace) -> None:
     print("|---:|---:|---:|---:|---:|")
     results = {}
     for tau in TAUS:
-        s_tot = sum((replay(rec, tau, 0.5)[0] for _, rec in recs), ScanCounts())
+        s_tot = sum((replay(rec, tau, 0.5)[0] for _, rec in srecs), ScanCounts())
         m_tot = sum((replay(rec, 0.5, tau)[1] for _, rec in recs), MapCounts())
         results[tau] = (s_tot.iou, m_tot.pr, m_tot.rr, m_tot.f1)
         print(
@@ -171,7 +198,7 @@ def sweep(args: argparse.Namespace) -> None:
     # Stage 1b: the class threshold with the confidence gate, scored by the mean over scenarios of
     # their IoU_PC (each scenario family counts the same, as issue #7's targets do).
     def scan_cell(tc: float, ts: float) -> tuple[float, float]:
-        counts = [replay(rec, ts, 0.5, tau_change=tc)[0] for _, rec in recs]
+        counts = [replay(rec, ts, 0.5, tau_change=tc)[0] for _, rec in srecs]
         return float(np.mean([c.iou for c in counts])), sum(counts, ScanCounts()).iou
 
     print("\nStage 1b, mean IoU_PC over the scenarios (pooled in brackets); rows: tau_change:")
@@ -188,7 +215,7 @@ def sweep(args: argparse.Namespace) -> None:
     # among the settings that keep the static map about as well as the unbounded filter (PR_SLACK).
     def map_cell(obs: tuple[float, float], tau: float) -> tuple[float, float]:
         ms = [replay(rec, 0.5, tau, obs=obs)[1] for _, rec in recs]
-        return float(np.mean([m.f1 for m in ms])), float(np.mean([m.pr for m in ms]))
+        return float(np.nanmean([m.f1 for m in ms])), float(np.mean([m.pr for m in ms]))
 
     print("\nStage 2, mean map F1 over the scenarios (mean PR in brackets); rows: obs_min / obs_max:")
     grid = _grid_table(
@@ -204,11 +231,15 @@ def sweep(args: argparse.Namespace) -> None:
         f"PR {grid[(best_obs, best_m)][1]:.3f})"
     )
     chosen = {"tau_scan": best_s, "tau_change": best_c, "tau_map": best_m, "obs_min": best_obs[0],
-              "obs_max": best_obs[1]}  # fmt: skip
+              "obs_max": best_obs[1], "fuse_scan": 0.0, "fuse_map": 0.0}  # fmt: skip
     record = {**chosen, "chosen_by": f"bench/chamelion.py sweep --seeds {args.seeds} --frames {args.frames}",
               "scenarios": [n for n, _ in recs], "stage1": {str(k): v for k, v in results.items()},
               "stage1b": [[tc, ts, *v] for (tc, ts), v in scan_grid.items()],
               "stage2": [[*obs, tau, *v] for (obs, tau), v in grid.items()]}  # fmt: skip
+    if not args.no_fusion:
+        record["network_only"] = dict(chosen)  # the network's own best values, fusion off
+        chosen.update(_sweep_fusion(srecs, recs, chosen, record))
+        record.update(chosen)
     if args.json:
         Path(args.json).write_text(json.dumps(record, indent=1))
     if args.apply:
@@ -220,6 +251,42 @@ def sweep(args: argparse.Namespace) -> None:
         print(f"recorded in {metadata_path(target)}: {chosen}")
 
 
+def _sweep_fusion(srecs: list, recs: list, chosen: dict, record: dict) -> dict:
+    """Stage 3: evidence fusion. The scan's fusion weight with tau_change (tau_scan as chosen), then
+    the map's fusion weight with the observation bounds (tau_map as chosen); ties go to less fusion
+    and, for the bounds, to the setting nearest none. Records the grids in ``record``."""
+    ts, tm = chosen["tau_scan"], chosen["tau_map"]
+
+    def scan_cell(fs: float, tc: float) -> tuple[float, float]:
+        counts = [replay(rec, ts, 0.5, tau_change=tc, fuse_scan=fs)[0] for _, rec in srecs]
+        return float(np.mean([c.iou for c in counts])), sum(counts, ScanCounts()).iou
+
+    print(f"\nStage 3a, evidence fusion: mean IoU_PC (pooled in brackets), tau_scan {ts}; rows: fuse_scan:")
+    sg = _grid_table(FUSE_SCANS, CHANGE_TAUS, "fuse_scan", "tau_change", lambda f: f"{f:g}", scan_cell)
+    fs, tc = _pick(sg, lambda k: (k[0], abs(k[1] - 0.5)))
+
+    def map_cell(fm: float, obs: tuple[float, float]) -> tuple[float, float]:
+        ms = [replay(rec, 0.5, tm, obs=obs, fuse_map=fm)[1] for _, rec in recs]
+        return float(np.nanmean([m.f1 for m in ms])), float(np.mean([m.pr for m in ms]))
+
+    print(f"\nStage 3b, evidence fusion: mean map F1 (mean PR in brackets), tau_map {tm}; rows: fuse_map:")
+    cols = [(o, i) for i, o in enumerate(OBS_BOUNDS)]  # _grid_table prints columns as numbers
+    mg = _grid_table(FUSE_MAPS, [i for _, i in cols], "fuse_map", "bounds #", lambda f: f"{f:g}",
+                     lambda fm, i: map_cell(fm, OBS_BOUNDS[int(i)]))  # fmt: skip
+    print("bounds #: " + ", ".join(f"{i} = {o[0]:g} / {o[1]:g}" for o, i in cols))
+    plain_pr = mg[(0.0, OBS_BOUNDS.index((chosen["obs_min"], chosen["obs_max"])))][1]
+    eligible = {k: v for k, v in mg.items() if v[1] >= plain_pr - PR_SLACK}
+    fm, bi = _pick(eligible, lambda k: (k[0], OBS_BOUNDS[int(k[1])][0] + 1.0 - OBS_BOUNDS[int(k[1])][1]))
+    obs = OBS_BOUNDS[int(bi)]
+    print(
+        f"\nbest fuse_scan {fs:g} with tau_change {tc} (mean IoU_PC {sg[(fs, tc)][0]:.3f}); best fuse_map {fm:g} "
+        f"with obs bounds {obs[0]:g} / {obs[1]:g} (mean F1 {mg[(fm, bi)][0]:.3f}, PR {mg[(fm, bi)][1]:.3f})"
+    )
+    record["stage3a"] = [[f, t, *v] for (f, t), v in sg.items()]
+    record["stage3b"] = [[f, *OBS_BOUNDS[int(i)], *v] for (f, i), v in mg.items()]
+    return {"tau_change": tc, "fuse_scan": fs, "fuse_map": fm, "obs_min": obs[0], "obs_max": obs[1]}
+
+
 def _taus(method: str, options: dict) -> dict:
     """The thresholds ``chamelion detect`` uses by default for this method (the CLI's rule)."""
     if method != "chamelion":
@@ -227,6 +294,16 @@ def _taus(method: str, options: dict) -> dict:
     from chamelion_cli.detect.detectors.learned import recommended_thresholds
 
     return recommended_thresholds(options.get("model") or None)
+
+
+def _network_only(options: dict) -> dict:
+    """The network's own swept values with evidence fusion off (the sweep's ``network_only``)."""
+    from chamelion_cli.detect.detectors.learned import default_weights_path
+    from chamelion_cli.model.checkpoint import read_metadata
+
+    meta = read_metadata(options.get("model") or default_weights_path())
+    values = meta.get("training", {}).get("threshold_sweep", {}).get("network_only")
+    return {k: float(v) for k, v in (values or {"fuse_scan": 0.0, "fuse_map": 0.0}).items()}
 
 
 def _run_and_score(sc: Path, method: str, options: dict, tag: str = "", **cfg) -> tuple:
@@ -245,26 +322,35 @@ def compare(args: argparse.Namespace) -> None:
     fams = [f for f in FAMILIES if args.scene in ("", f[0]) and args.sensor in ("", f[1])]
     for scene, sensor in fams:
         sc = _scenario(root, scene, sensor, args.frames, args.seed)
-        for method in ("chamelion", "occupancy", "visibility"):
-            opts = _opts(args) if method == "chamelion" else {}
-            s, summ = _run_and_score(sc, method, opts)
+        # "network": the same model with evidence fusion off, at the network's own swept values.
+        for method in ("chamelion", "network", "occupancy", "visibility"):
+            opts = _opts(args) if method in ("chamelion", "network") else {}
+            if method == "network":
+                s, summ = _run_and_score(sc, "chamelion", opts, tag="_network", **_network_only(opts))
+            else:
+                s, summ = _run_and_score(sc, method, opts)
             rows.append(
                 (scene, sensor, method, s.scan.iou, s.map.pr, s.map.rr, s.map.f1, summ.scans_per_second)
             )
             print(f"{scene} {sensor} {method}: IoU {s.scan.iou:.3f} PR {s.map.pr:.3f} RR {s.map.rr:.3f} "
                   f"F1 {s.map.f1:.3f}", flush=True)  # fmt: skip
+    if args.json:
+        keys = ("scene", "sensor", "method", "iou", "pr", "rr", "f1", "scans_per_second")
+        Path(args.json).write_text(json.dumps([dict(zip(keys, r, strict=True)) for r in rows], indent=1))
     print(f"\n{_machine()}; {time.strftime('%Y-%m-%d')}; seed {args.seed}, {args.frames} frames per session")
     print("\n| scene | sensor | method | IoU_PC | PR | RR | F1 | scans/s |")
     print("|---|---|---|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r[0]} | {r[1]} | {r[2]} | " + " | ".join(f"{v:.3f}" for v in r[3:7]) + f" | {r[7]:.1f} |")
-    wins = []
-    for scene, sensor in fams:
-        got = {r[2]: r for r in rows if r[0] == scene and r[1] == sensor}
-        c = got["chamelion"]
-        wins.append((scene, sensor, all(c[3] > got[m][3] for m in ("occupancy", "visibility")),
-                     all(c[6] > got[m][6] for m in ("occupancy", "visibility"))))  # fmt: skip
-    print("\nchamelion beats both (IoU_PC, F1): " + ", ".join(f"{a}/{b} {i}/{f}" for a, b, i, f in wins))
+    for learned in ("chamelion", "network"):
+        wins = []
+        for scene, sensor in fams:
+            got = {r[2]: r for r in rows if r[0] == scene and r[1] == sensor}
+            c = got[learned]
+            wins.append((scene, sensor, all(c[3] > got[m][3] for m in ("occupancy", "visibility")),
+                         all(c[6] > got[m][6] for m in ("occupancy", "visibility"))))  # fmt: skip
+        print(f"\n{learned} beats both classical detectors (IoU_PC, F1): "
+              + ", ".join(f"{a}/{b} {i}/{f}" for a, b, i, f in wins))  # fmt: skip
 
 
 def robust(args: argparse.Namespace) -> None:
@@ -303,20 +389,22 @@ def speed(args: argparse.Namespace) -> None:
         return _orig(self, prior_map, config)
 
     learned.LearnedDetector.prepare = keep
-    for method in ("occupancy", "chamelion"):
+    # "network": the learned detector with evidence fusion off (what fusion costs, same process)
+    for name in ("occupancy", "chamelion", "network"):
+        method = "occupancy" if name == "occupancy" else "chamelion"
         opts = _opts(args) if method == "chamelion" else {}
-        run = sc / f"speed_{method}"
-        detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True, detector_options=opts)
+        cfg = {"fuse_scan": 0.0, "fuse_map": 0.0} if name == "network" else {}
+        run = sc / f"speed_{name}"
+        kw = {"method": method, "force": True, "detector_options": opts, **cfg}
+        detect(sc / "session_b", sc / "prior_map.pcd", run, **kw)
         w0 = time.perf_counter()
-        summ = detect(
-            sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True, detector_options=opts
-        )
+        summ = detect(sc / "session_b", sc / "prior_map.pcd", run, **kw)
         wall = time.perf_counter() - w0
         with (run / "frames.csv").open() as fh:
             rows = list(csv.DictReader(fh))
         stages = {k[2:]: 1000 * np.mean([float(r[k]) for r in rows]) for k in rows[0] if k.startswith("t_")}
         crop = np.mean([int(r["num_map_local"]) for r in rows])
-        line = (f"{method:10s} {summ.num_scans / wall:5.2f} scans/s end to end; {crop:,.0f} map points/crop; ms/scan "
+        line = (f"{name:10s} {summ.num_scans / wall:5.2f} scans/s end to end; {crop:,.0f} map points/crop; ms/scan "
                 + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))  # fmt: skip
         if method == "chamelion":
             t = captured["det"].timings
@@ -335,8 +423,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="/tmp/bench_chamelion")
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--seed", type=int, default=301)
-    p.add_argument("--seeds", default="201,202,203,204")
+    p.add_argument("--seeds", default="201,202,203,204,205,206,207,208")
     p.add_argument("--json", default="")
+    p.add_argument("--no-fusion", action="store_true", help="sweep: leave out stage 3 (evidence fusion)")
     p.add_argument(
         "--apply", action="store_true", help="sweep: record the chosen values in the model's metadata"
     )

@@ -5,8 +5,8 @@
 # --objects -> augment -> train. No second session and no ground truth enter training. The seeds
 # 101-112 are reserved for training; evaluation (bench/chamelion.py) uses seeds 201+.
 #
-# Stages: data (the 8 base sessions), train (1800 steps -> model.pt), sweep (thresholds and
-# map-update bounds on held-out seeds 201-204, written into model.json). Copy model.pt +
+# Stages: data (the 8 base sessions), train (1800 steps -> model.pt), sweep (thresholds,
+# map-update bounds and evidence-fusion weights on held-out seeds 201-208, written into model.json). Copy model.pt +
 # model.json into the package to ship. `finetune` (not in `all`): 600 more steps from model.pt on
 # all 12 sessions (it makes the 4 extra ones' data first) -> finetuned.pt; the previous shipped
 # model was made that way, and with today's augmentation it scored below the plain run on the
@@ -94,9 +94,10 @@ if [[ $STAGE == finetune ]]; then
 fi
 
 if [[ $STAGE == sweep || $STAGE == all ]]; then
-  # Decision thresholds and the map update's observation bounds, chosen on held-out seeds 201-204
+  # Decision thresholds, the map update's observation bounds and the evidence-fusion weights
+  # (fuse_scan / fuse_map), chosen on held-out seeds 201-208
   # (never used in training nor in `compare`) and recorded in the model's metadata, which
   # `chamelion detect` reads. Only the .json changes; the weights and their sha256 stay.
   $PY "$(dirname "$0")/chamelion.py" sweep --model "$WORK/model.pt" --out "$WORK/sweep" \
-    --seeds 201,202,203,204 --frames 40 --json "$WORK/sweep.json" --apply
+    --seeds 201,202,203,204,205,206,207,208 --frames 40 --json "$WORK/sweep.json" --apply
 fi

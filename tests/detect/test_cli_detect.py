@@ -168,6 +168,8 @@ def test_bad_inputs_fail_with_one_line(inputs, tmp_path, scene, capsys):
     assert "nope" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--method", "nope"))
     assert "unknown option" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--opt", "bogus=1"))
     assert "obs_min" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--obs-min", "0.45"))
+    assert "fuse_scan" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--fuse-scan", "1.5"))
+    assert "fuse_map" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--fuse-map", "-1"))
     code = run(
         ["detect", str(inputs / "session"), "--map", str(tmp_path / "missing.pcd"), "-o", str(tmp_path / "b")]
     )
@@ -270,7 +272,14 @@ class _Recommends:
     name = "test-recommends"
 
     def recommended_thresholds(self):
-        return {"tau_scan": 0.3, "tau_map": 0.8, "obs_min": 0.3, "obs_max": 0.9}
+        return {
+            "tau_scan": 0.3,
+            "tau_map": 0.8,
+            "obs_min": 0.3,
+            "obs_max": 0.9,
+            "fuse_scan": 0.5,
+            "fuse_map": 2.0,
+        }
 
     def prepare(self, prior_map, config):
         pass
@@ -297,7 +306,12 @@ def test_detector_recommended_thresholds_apply_unless_given(inputs, tmp_path):
     assert code == 0
     cfg = json.loads((tmp_path / "b" / "run.json").read_text())["config"]
     assert (cfg["obs_min"], cfg["obs_max"]) == (0.3, 0.95)
+    assert (cfg["fuse_scan"], cfg["fuse_map"]) == (0.5, 2.0)  # evidence fusion as recommended
+    code = _detect(inputs, "-o", str(tmp_path / "n"), "--method", "test-recommends", "--fuse-map", "0")
+    assert code == 0
+    cfg = json.loads((tmp_path / "n" / "run.json").read_text())["config"]
+    assert (cfg["fuse_scan"], cfg["fuse_map"]) == (0.5, 0.0)
     # A classical detector recommends nothing: observations are taken as they are.
     assert _detect(inputs, "-o", str(tmp_path / "o"), "--method", "occupancy") == 0
     cfg = json.loads((tmp_path / "o" / "run.json").read_text())["config"]
-    assert (cfg["obs_min"], cfg["obs_max"]) == (0.0, 1.0)
+    assert (cfg["obs_min"], cfg["obs_max"], cfg["fuse_scan"], cfg["fuse_map"]) == (0.0, 1.0, 0.0, 0.0)

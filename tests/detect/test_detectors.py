@@ -168,3 +168,94 @@ def test_learned_map_points_beyond_map_max_range_give_no_evidence(scene):
     np.testing.assert_array_equal(gated.map_confidence[~far], full.map_confidence[~far])
     np.testing.assert_array_equal(gated.p_removed, full.p_removed)
     np.testing.assert_array_equal(gated.p_change, full.p_change)
+
+
+@register_detector
+class _Blind:
+    """Sees nothing: every scan point static, every map point "still here" but never confident."""
+
+    name = "test-blind"
+
+    def prepare(self, prior_map, config):
+        pass
+
+    def detect(self, frame):
+        return DetectionOutput(
+            np.full(frame.num_points, 0.2),
+            np.zeros(frame.num_points),
+            np.zeros(frame.num_map_points),
+            np.zeros(frame.num_map_points),
+        )
+
+
+def test_evidence_fusion_adds_visibility_evidence(scene):
+    def run_with(**kw):
+        proc = FrameProcessor(
+            scene.prior, get_detector("test-blind"), DetectConfig(method="test-blind", **kw)
+        )
+        return proc, [proc.process(s) for s in scene.scans]
+
+    vis = FrameProcessor(scene.prior, get_detector("visibility"), DetectConfig(method="visibility"))
+    vis_res = [vis.process(s) for s in scene.scans]
+    off, off_res = run_with()
+    assert off.fusion is None
+    assert not any((r.change == Label.POSITIVE).any() for r in off_res) and not off.map_state.removed().any()
+    # Full scan fusion gives the visibility detector's P(change); half gives the mean of both.
+    full, full_res = run_with(fuse_scan=1.0)
+    _, half_res = run_with(fuse_scan=0.5, tau_change=0.3)
+    for v, f, h, s in zip(vis_res, full_res, half_res, scene.scans, strict=True):
+        valid = s.valid
+        np.testing.assert_allclose(f.p_change[valid], v.p_change[valid], atol=1e-6)
+        np.testing.assert_allclose(h.p_change[valid], 0.5 * 0.2 + 0.5 * v.p_change[valid], atol=1e-6)
+        # the confidence gate stays the main detector's (here 0 everywhere: never gated)
+        np.testing.assert_array_equal(f.change, decide_scan(v.p_change, np.zeros(len(valid)), valid, 0.5))
+        mean = 0.5 * 0.2 + 0.5 * v.p_change
+        np.testing.assert_array_equal(h.change, decide_scan(mean, np.zeros(len(valid)), valid, 0.5, 0.3))
+    assert not full.map_state.removed().any()  # scan fusion alone leaves the map to the main detector
+    # Map fusion: the visibility detector's see-through evidence removes the gone box, the static map stays.
+    fm, _ = run_with(fuse_map=1.0)
+    removed = fm.map_state.removed()
+    np.testing.assert_array_equal(removed, vis.map_state.removed())
+    assert removed[scene.role == "removed"].mean() > 0.5
+    assert removed[(scene.role == "ground") | (scene.role == "wall")].mean() < 0.001
+    # the visibility detector never fuses with itself
+    assert FrameProcessor(scene.prior, get_detector("visibility"), DetectConfig(fuse_map=1.0)).fusion is None
+
+
+@pytest.mark.skipif(not default_weights_path().is_file(), reason="shipped weights not built yet")
+def test_learned_map_points_outside_the_field_of_view_give_no_evidence(scene):
+    # A solid-state-like scan: only the returns within 35 degrees of the sensor's forward axis.
+    full_scan = scene.scans[0]
+    az = np.degrees(np.arctan2(full_scan.points[:, 1], full_scan.points[:, 0]))
+    keep = np.abs(az) < 35.0
+    scan = Scan(0, full_scan.stamp_ns, "lidar", full_scan.points[keep], pose=full_scan.pose)
+    cfg = DetectConfig(method="chamelion")
+    outs = {}
+    for res in (0.0, 1.0):
+        det = get_detector("chamelion", threads=1, cache_margin=0.0, fov_res=res)
+        proc = FrameProcessor(scene.prior, det, cfg)
+        frame = proc.make_frame(scan)
+        outs[res] = (frame, det.detect(frame).check(frame))
+    frame, free = outs[0.0]
+    _, gated = outs[1.0]
+    rel = (frame.map_points.astype(np.float64) - scan.pose[:3, 3]) @ scan.pose[:3, :3]
+    map_az = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]))
+    map_el = np.degrees(np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1])))
+    # the test sensor's beams span elevations -25..10 degrees (conftest.cast): below them, e.g. the
+    # floor right around the sensor, lies outside the field of view too
+    outside = np.abs(map_az) > 40.0
+    inside = (np.abs(map_az) < 30.0) & (map_el > -24.0) & (map_el < 9.0)
+    assert outside.sum() > 100 and inside.sum() > 100
+    # the network alone does take map points beside the cone as observed ...
+    assert (free.map_confidence[outside] > 0).any()
+    # ... the learned field of view gives them none, and leaves the cone's points as they were
+    assert (gated.map_confidence[outside] == 0).all()
+    assert (gated.map_confidence[map_el < -27.0] == 0).all()  # nor the floor under the lowest beam
+    np.testing.assert_array_equal(gated.map_confidence[inside], free.map_confidence[inside])
+    np.testing.assert_array_equal(gated.p_removed, free.p_removed)
+    np.testing.assert_array_equal(gated.p_change, free.p_change)
+
+
+def test_learned_fov_res_is_validated():
+    with pytest.raises(InputError):
+        get_detector("chamelion", fov_res=-1)

@@ -128,3 +128,27 @@ def test_bounded_votes_remove_a_point_an_unbounded_filter_keeps():
 def test_bad_options_rejected(kwargs):
     with pytest.raises(ValueError):
         MapUpdateConfig(**kwargs)
+
+
+def test_second_source_update_has_its_own_weight_gate_and_bounds():
+    # The pipeline's evidence fusion folds a second detector's observations in with a weight, its
+    # own gate and its own bounds; the config's gate and bounds apply only to the first call.
+    cfg = MapUpdateConfig(prior=0.4, tau_map=0.1, obs_min=0.38, obs_max=0.7, clamp_min=None, clamp_max=None)
+    l0 = float(logit(0.4))
+    m = LogOddsMap(3, cfg)
+    counted = m.update(
+        np.arange(3),
+        np.array([0.9, 0.9, 0.05]),
+        np.array([0.6, 0.4, 0.9]),
+        weight=2.0,
+        tau=0.5,
+        bounds=(0.0, 1.0),
+    )
+    assert counted == 2  # confidence 0.4 passes the config's gate (0.1) but not this call's (0.5)
+    assert m.log_odds[0] == pytest.approx(l0 + 2.0 * (float(logit(0.9)) - l0), abs=1e-5)  # unbounded
+    assert m.log_odds[1] == pytest.approx(l0, abs=1e-6)
+    assert m.log_odds[2] == pytest.approx(l0 + 2.0 * (float(logit(0.05)) - l0), abs=1e-5)
+    # the defaults are the config's: the same 0.9 is bounded to 0.7 and gated at 0.1
+    m2 = LogOddsMap(1, cfg)
+    assert m2.update(np.array([0]), np.array([0.9]), np.array([0.2])) == 1
+    assert m2.log_odds[0] == pytest.approx(float(logit(0.7)), abs=1e-5)

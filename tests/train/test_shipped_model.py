@@ -1,4 +1,5 @@
-"""The shipped default weights: they load, and detect with them beats both classical detectors.
+"""The shipped default weights: they load, and detect with them beats both classical detectors,
+with the recommended evidence fusion (the default) and with the network alone.
 
 The scenario is the shared ``small_scenario`` (simulated site, os1-32, seed 0): a seed never used
 to train the shipped model (training used seeds 101-108, see docs/model-card.md), with real
@@ -25,11 +26,16 @@ def test_shipped_weights_load():
     assert default_weights_path().stat().st_size < 20 * 1024 * 1024
     assert meta["training"]["data"]["train_samples"] > 0
     rec = recommended_thresholds()
-    assert set(rec) == {"tau_scan", "tau_change", "tau_map", "obs_min", "obs_max"}
-    assert all(0.0 <= v <= 1.0 for v in rec.values())
+    assert set(rec) == {"tau_scan", "tau_change", "tau_map", "obs_min", "obs_max", "fuse_scan", "fuse_map"}
+    assert all(
+        0.0 <= rec[k] <= 1.0 for k in ("tau_scan", "tau_change", "tau_map", "obs_min", "obs_max", "fuse_scan")
+    )
+    assert 0.0 <= rec["fuse_map"] <= 10.0
     assert rec["obs_min"] < 0.4 < rec["obs_max"]  # both kinds of vote count with the default prior
-    # the sweep that chose them is recorded with them
-    assert meta["training"]["threshold_sweep"]["tau_map"] == rec["tau_map"]
+    # the sweep that chose them is recorded with them, and with the network's own values
+    sweep = meta["training"]["threshold_sweep"]
+    assert sweep["tau_map"] == rec["tau_map"] and sweep["fuse_map"] == rec["fuse_map"]
+    assert sweep["network_only"]["fuse_scan"] == sweep["network_only"]["fuse_map"] == 0.0
 
 
 @pytest.fixture(scope="module")
@@ -38,12 +44,18 @@ def scores(small_scenario: Path, tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("shipped")
     session, prior = small_scenario / "session_b", small_scenario / "prior_map.pcd"
     rec = recommended_thresholds()
+    _, meta = load_checkpoint(default_weights_path())
+    network_only = meta["training"]["threshold_sweep"]["network_only"]
     result = {}
-    for method in ("chamelion", "occupancy", "visibility"):
-        cfg = rec if method == "chamelion" else {}
-        run = out / f"run_{method}"
+    for name, method, cfg in (
+        ("chamelion", "chamelion", rec),  # the default: network + evidence fusion
+        ("network", "chamelion", network_only),  # the network alone at its own swept values
+        ("occupancy", "occupancy", {}),
+        ("visibility", "visibility", {}),
+    ):
+        run = out / f"run_{name}"
         detect(session, prior, run, method=method, force=True, align=False, **cfg)
-        result[method] = score_run(run, session, prior, keep_bev=False)
+        result[name] = score_run(run, session, prior, keep_bev=False)
     return result
 
 
@@ -52,14 +64,16 @@ def _value(s, metric: str) -> float:
 
 
 @pytest.mark.slow
-def test_chamelion_beats_classical_detectors_on_scan_iou(scores):
-    ch = _value(scores["chamelion"], "scan_iou")
+@pytest.mark.parametrize("name", ["chamelion", "network"])
+def test_chamelion_beats_classical_detectors_on_scan_iou(scores, name):
+    ch = _value(scores[name], "scan_iou")
     for other in ("occupancy", "visibility"):
         assert ch > _value(scores[other], "scan_iou"), (other, ch, _value(scores[other], "scan_iou"))
 
 
 @pytest.mark.slow
-def test_chamelion_beats_classical_detectors_on_map_f1(scores):
-    ch = _value(scores["chamelion"], "map_f1")
+@pytest.mark.parametrize("name", ["chamelion", "network"])
+def test_chamelion_beats_classical_detectors_on_map_f1(scores, name):
+    ch = _value(scores[name], "map_f1")
     for other in ("occupancy", "visibility"):
         assert ch > _value(scores[other], "map_f1"), (other, ch, _value(scores[other], "map_f1"))

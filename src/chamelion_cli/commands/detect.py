@@ -92,6 +92,20 @@ def register(app: typer.Typer) -> None:
             "for chamelion, 1 otherwise.",
             show_default=False,
         ),
+        fuse_scan: float | None = typer.Option(
+            None,
+            "--fuse-scan",
+            help="Evidence fusion: weight in [0, 1] of the visibility detector's P(change) in each "
+            "scan point's P(change). Default: the model's recommended value for chamelion, 0 otherwise.",
+            show_default=False,
+        ),
+        fuse_map: float | None = typer.Option(
+            None,
+            "--fuse-map",
+            help="Evidence fusion: weight in [0, 10] of the visibility detector's map observations in "
+            "the log-odds update. Default: the model's recommended value for chamelion, 0 otherwise.",
+            show_default=False,
+        ),
         publish_every: int = typer.Option(
             0, "--publish-every", help="Also publish the updated map every K scans."
         ),
@@ -141,6 +155,8 @@ def register(app: typer.Typer) -> None:
             clamp_max=None if no_clamp else clamp_max,
             obs_min=obs_min,
             obs_max=obs_max,
+            fuse_scan=fuse_scan,
+            fuse_map=fuse_map,
             publish_every=publish_every,
             align=align,
             initial_pose=initial_pose,

@@ -13,7 +13,7 @@ __all__ = ["RECOMMENDABLE", "DetectConfig"]
 
 # The DetectConfig fields a detector may recommend values for (the learned model's checkpoint
 # records them); the pipeline uses them where the caller gave none.
-RECOMMENDABLE = ("tau_scan", "tau_change", "tau_map", "obs_min", "obs_max")
+RECOMMENDABLE = ("tau_scan", "tau_change", "tau_map", "obs_min", "obs_max", "fuse_scan", "fuse_map")
 
 
 @dataclass
@@ -27,6 +27,10 @@ class DetectConfig:
     paper's rule has ``tau_change`` 0.5, the class head's argmax). ``tau_map``, ``prior``,
     ``clamp_min``/``clamp_max``, ``obs_min``/``obs_max``: the log-odds map update
     (:mod:`chamelion_cli.detect.map_update`).
+    ``fuse_scan``, ``fuse_map``: evidence fusion with the ``visibility`` detector run on the same
+    frame (:mod:`chamelion_cli.detect.pipeline`): a scan point's P(change) becomes
+    ``(1 - fuse_scan) * p + fuse_scan * p_visibility``, and the visibility detector's confident map
+    observations are folded into the same log-odds filter with weight ``fuse_map`` (0, 0: off).
     ``publish_every``: also publish the updated map every K scans (0: only at the end).
     ``options``: detector-specific options, validated by the detector.
     """
@@ -44,6 +48,8 @@ class DetectConfig:
     clamp_max: float | None = 3.5
     obs_min: float = 0.0
     obs_max: float = 1.0
+    fuse_scan: float = 0.0
+    fuse_map: float = 0.0
     publish_every: int = 0
     options: dict[str, Any] = field(default_factory=dict)
 
@@ -56,6 +62,10 @@ class DetectConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise InputError(f"{name} must be in [0, 1], got {value}")
+        if not 0.0 <= self.fuse_scan <= 1.0:
+            raise InputError(f"fuse_scan must be in [0, 1], got {self.fuse_scan}")
+        if not (math.isfinite(self.fuse_map) and 0.0 <= self.fuse_map <= 10.0):
+            raise InputError(f"fuse_map must be in [0, 10], got {self.fuse_map}")
         if self.publish_every < 0:
             raise InputError("publish_every must be >= 0")
         try:

@@ -99,10 +99,21 @@ class LogOddsMap:
     def __len__(self) -> int:
         return int(self.log_odds.shape[0])
 
-    def update(self, indices: np.ndarray, p_removed: np.ndarray, confidence: np.ndarray) -> int:
+    def update(
+        self,
+        indices: np.ndarray,
+        p_removed: np.ndarray,
+        confidence: np.ndarray,
+        *,
+        weight: float = 1.0,
+        tau: float | None = None,
+        bounds: tuple[float, float] | None = None,
+    ) -> int:
         """Fold one frame's observations of the map points ``indices`` in; returns how many counted.
 
-        ``indices`` must be unique within one call (one observation per point per frame).
+        ``indices`` must be unique within one call (one observation per point per frame). A second
+        source of evidence for the same frame is a second call: ``weight`` scales its log-odds step,
+        ``tau`` and ``bounds`` replace the config's gate and observation bounds for that call.
         """
         idx = np.asarray(indices, dtype=np.int64)
         if idx.size == 0:
@@ -111,11 +122,14 @@ class LogOddsMap:
         c = np.asarray(confidence, dtype=np.float64)
         if p.shape != idx.shape or c.shape != idx.shape:
             raise ValueError("indices, p_removed and confidence must have the same shape")
-        gate = c > self.config.tau_map
+        gate = c > (self.config.tau_map if tau is None else tau)
         if not gate.any():
             return 0
         idx = idx[gate]
-        step = logit(np.clip(p[gate], self.config.obs_min, self.config.obs_max)) - self.l0
+        lo, hi = (self.config.obs_min, self.config.obs_max) if bounds is None else bounds
+        step = logit(np.clip(p[gate], lo, hi)) - self.l0
+        if weight != 1.0:
+            step = weight * step
         new = self.log_odds[idx].astype(np.float64) + step
         if self.config.clamp_min is not None or self.config.clamp_max is not None:
             new = np.clip(new, self.config.clamp_min, self.config.clamp_max)

@@ -10,6 +10,14 @@ renamed into place at the end, so a run that fails midway leaves nothing under t
 
 :class:`FrameProcessor` is the same loop body without any I/O, for callers that bring their own
 scans (tests, notebooks, a ROS node).
+
+Evidence fusion (``DetectConfig.fuse_scan`` / ``fuse_map``): the ``visibility`` detector also runs
+on every frame and its evidence is combined with the main detector's. A scan point's P(change) is
+the weighted mean of the two; the visibility detector's map observations (gated at
+:data:`FUSE_TAU_MAP`, unbounded) are a second update of the same log-odds filter with weight
+``fuse_map``. Why: the network judges each place from the local shape of scan and map, which a
+sparse sensor undersamples; explicit ray evidence (this scan saw through where the map has a
+surface) is what it lacks most there (docs/benchmarks.md, "Evidence fusion").
 """
 
 from __future__ import annotations
@@ -52,6 +60,10 @@ __all__ = [
 ]
 
 STAGES = ("read", "crop", "detect", "decide", "update", "write")
+# The gate and observation bounds of the fused visibility evidence: the visibility detector's own
+# defaults in a run of its own (DetectConfig's tau_map 0.5, bounds 0..1).
+FUSE_TAU_MAP = 0.5
+FUSE_METHOD = "visibility"
 # Frames at the start of a session that may miss the map before we call it "no overlap".
 _OVERLAP_PATIENCE = 10
 
@@ -122,6 +134,11 @@ class FrameProcessor:
         self._crop: tuple[np.ndarray, np.ndarray] | None = None
         self.map_state = LogOddsMap(prior_map.num_points, config.map_update())
         detector.prepare(prior_map, config)
+        # The second detector of evidence fusion (none when off or when it is the main one).
+        self.fusion: Detector | None = None
+        if (config.fuse_scan > 0 or config.fuse_map > 0) and detector.name != FUSE_METHOD:
+            self.fusion = get_detector(FUSE_METHOD)
+            self.fusion.prepare(prior_map, config)
 
     def _local_crop(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cfg, slack = self.config, self.crop_slack
@@ -174,16 +191,30 @@ class FrameProcessor:
         frame = self.make_frame(scan)
         t1 = time.perf_counter()
         out = self._run_detector(frame)
+        aux = None if self.fusion is None else self.fusion.detect(frame).check(frame)
         t2 = time.perf_counter()
+        p_fused = out.p_change
+        if aux is not None and self.config.fuse_scan > 0:
+            a = np.float32(self.config.fuse_scan)
+            p_fused = (1 - a) * out.p_change + a * aux.p_change
         change = decide_scan(
-            out.p_change, out.confidence, frame.valid, self.config.tau_scan, self.config.tau_change
+            p_fused, out.confidence, frame.valid, self.config.tau_scan, self.config.tau_change
         )
-        p_change = np.where(frame.valid, out.p_change, 0.0).astype(np.float32)
+        p_change = np.where(frame.valid, p_fused, 0.0).astype(np.float32)
         confidence = np.where(frame.valid, out.confidence, 0.0).astype(np.float32)
         t3 = time.perf_counter()
         observed = self.map_state.update(
             frame.map_indices, out.p_removed, out.map_confidence
         )  # work-map indices
+        if aux is not None and self.config.fuse_map > 0:
+            self.map_state.update(
+                frame.map_indices,
+                aux.p_removed,
+                aux.map_confidence,
+                weight=self.config.fuse_map,
+                tau=FUSE_TAU_MAP,
+                bounds=(0.0, 1.0),
+            )
         t4 = time.perf_counter()
         return FrameResult(
             change=change,
@@ -309,8 +340,9 @@ def detect(
     """Run change detection over a session against a prior map and write the run directory.
 
     ``config`` takes the :class:`DetectConfig` fields (max_range, tau_scan, tau_map, prior,
-    clamp_min, clamp_max, obs_min, obs_max, publish_every, ...); tau_scan / tau_change / tau_map /
-    obs_min / obs_max left out or None take the detector's recommended values (the learned model's
+    clamp_min, clamp_max, obs_min, obs_max, fuse_scan, fuse_map, publish_every, ...); tau_scan /
+    tau_change / tau_map / obs_min / obs_max / fuse_scan / fuse_map left out or None take the
+    detector's recommended values (the learned model's
     checkpoint), else DetectConfig's defaults. Any other keyword is a
     detector option (as are the entries of ``detector_options``). Raises typed errors
     (:mod:`chamelion_cli.errors`) for bad input.

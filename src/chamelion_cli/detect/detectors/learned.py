@@ -20,7 +20,10 @@ on crops of +-12 m (+-3 m jitter) around the sensor. A scan point whose map colu
 ``p_change`` 0: never a change, whatever ``tau_change`` (the classical detectors treat unknown
 places the same way). On the map side, points beyond ``map_max_range``
 (20 m) get confidence 0: measured on held-out seeds, the network's "still there" calls on gone
-points grow from under 0.1 % of its confident views within 10 m to 11-12 % at 10-20 m.
+points grow from under 0.1 % of its confident views within 10 m to 11-12 % at 10-20 m. Nor are
+map points outside the sensor's field of view (``fov_res``: learned from the session's returns,
+see :meth:`LearnedDetector._in_view`): on a solid-state sensor (70° cone) the network called
+about a third of the static map beside the cone gone (docs/benchmarks.md, "Evidence fusion").
 
 Map-side caching: everything of the network that depends only on the map (voxels at every
 stride, map-to-map kernel maps, the map half of the stem) is built once for a crop of radius
@@ -87,6 +90,9 @@ class LearnedOptions:
     known_cell: float = 2.0  # a scan point can be new only where the map has points in its column (m; 0: off)
     pc_max_range: float = 25.0  # scan points beyond this range are not called new (m; 0: no limit)
     map_max_range: float = 20.0  # map points beyond this range are no evidence for the update (m; 0: off)
+    fov_res: float = (
+        1.0  # bin (deg) of the learned field of view; map points outside it: no evidence (0: off)
+    )
 
     def __post_init__(self) -> None:
         if self.device not in ("auto", "cpu", "cuda"):
@@ -95,6 +101,8 @@ class LearnedOptions:
             raise ValueError("threads must be >= 0")
         if min(self.cache_margin, self.known_cell, self.pc_max_range, self.map_max_range) < 0:
             raise ValueError("cache_margin, known_cell, pc_max_range and map_max_range must be >= 0")
+        if not 0.0 <= self.fov_res <= 10.0:
+            raise ValueError("fov_res must be in [0, 10] degrees")
 
 
 @register_detector
@@ -149,6 +157,46 @@ class LearnedDetector:
         self._known: np.ndarray | None = None
         if opts.known_cell > 0 and len(self._prior):
             self._known = np.unique(self._cell_keys(self._prior[:, :2]))
+        self._fov: np.ndarray | None = None
+        if opts.fov_res > 0:
+            from chamelion_cli.geometry.range_image import RangeImageSpec
+
+            self._fov_spec = RangeImageSpec(opts.fov_res, opts.fov_res, -90.0, 90.0)
+            self._fov = np.zeros((self._fov_spec.height, self._fov_spec.width), bool)
+            self._seen = self._fov.copy()
+            self._fov_frames = 0
+
+    def _in_view(self, frame: FrameInput, valid: np.ndarray, which: np.ndarray) -> np.ndarray:
+        """Per local-map point of ``which``: does its direction from the sensor lie in the sensor's
+        field of view?
+
+        The field of view is learned from the data: every (elevation, azimuth) bin of the sensor
+        frame that a return of this session fell in so far, grown by one bin. The network has no
+        notion of where the sensor cannot look; without this a solid-state sensor's narrow cone
+        left every map point beside it looking unobserved-and-empty, i.e. gone.
+        """
+        from chamelion_cli.geometry.range_image import project
+
+        # float32 trigonometry: a 1-degree bin needs no more, and it halves the cost. Once the
+        # field of view has stopped growing, every 4th return is enough to keep growing it.
+        step = 1 if self._fov_frames < 10 else 4
+        self._fov_frames += 1
+        pts = frame.points[valid[::step]].astype(np.float32)
+        row, col, _, inside = project(pts, self._fov_spec)
+        row, col = row[inside], col[inside]
+        if not self._fov[row, col].all():  # the field of view grew: grow its one-bin margin too
+            self._fov_frames = 0
+            from scipy.ndimage import binary_dilation
+
+            self._fov[row, col] = True
+            seen = binary_dilation(np.pad(self._fov, ((1, 1), (0, 0))), np.ones((3, 3), bool))[1:-1]
+            seen[:, 0] |= self._fov[:, -1]  # azimuth wraps around
+            seen[:, -1] |= self._fov[:, 0]
+            self._seen = seen
+        rot, origin = frame.pose[:3, :3], frame.pose[:3, 3]
+        rel = (frame.map_points[which, :3] - origin.astype(np.float32)) @ rot.astype(np.float32)
+        row, col, _, inside = project(rel, self._fov_spec)  # map -> sensor frame, then bins
+        return inside & self._seen[row, col]
 
     def _cell_keys(self, xy: np.ndarray) -> np.ndarray:
         ij = np.floor(np.asarray(xy, dtype=np.float64) / self.options.known_cell).astype(np.int64)
@@ -238,6 +286,9 @@ class LearnedDetector:
         if self.options.map_max_range > 0:
             rel = frame.map_points[:, :3].astype(np.float64) - origin
             map_conf[np.einsum("ij,ij->i", rel, rel) > self.options.map_max_range**2] = 0.0
+        if self._fov is not None:
+            judged = np.flatnonzero(map_conf > 0)  # only these can still count as evidence
+            map_conf[judged[~self._in_view(frame, valid, judged)]] = 0.0
         t3 = time.perf_counter()
         self.timings["voxelize"] += t1 - t0
         self.timings["network"] += t2 - t1
