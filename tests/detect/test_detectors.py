@@ -148,18 +148,18 @@ def test_nan_map_points_are_kept_in_order_and_never_judged(scene):
         assert removed.sum() > 0.3 * np.count_nonzero(scene.role == "removed")
 
 
+def _learned_frame(scene, scan, **options):
+    """One frame through the shipped network (no map cache), with these detector options."""
+    det = get_detector("chamelion", threads=1, cache_margin=0.0, **options)
+    frame = FrameProcessor(scene.prior, det, DetectConfig(method="chamelion")).make_frame(scan)
+    return frame, det.detect(frame).check(frame)
+
+
 @pytest.mark.skipif(not default_weights_path().is_file(), reason="shipped weights not built yet")
 def test_learned_map_points_beyond_map_max_range_give_no_evidence(scene):
-    cfg = DetectConfig(method="chamelion")
     scan = scene.scans[0]
-    outs = {}
-    for reach in (0.0, 8.0):
-        det = get_detector("chamelion", threads=1, cache_margin=0.0, map_max_range=reach)
-        proc = FrameProcessor(scene.prior, det, cfg)
-        frame = proc.make_frame(scan)
-        outs[reach] = (frame, det.detect(frame).check(frame))
-    frame, full = outs[0.0]
-    _, gated = outs[8.0]
+    frame, full = _learned_frame(scene, scan, map_max_range=0.0)
+    _, gated = _learned_frame(scene, scan, map_max_range=8.0)
     far = np.linalg.norm(frame.map_points.astype(np.float64) - scan.pose[:3, 3], axis=1) > 8.0
     assert 0 < far.sum() < len(far)  # the reach splits this crop
     assert (full.map_confidence[far] > 0).any()  # without the limit far points do get evidence
@@ -229,15 +229,8 @@ def test_learned_map_points_outside_the_field_of_view_give_no_evidence(scene):
     az = np.degrees(np.arctan2(full_scan.points[:, 1], full_scan.points[:, 0]))
     keep = np.abs(az) < 35.0
     scan = Scan(0, full_scan.stamp_ns, "lidar", full_scan.points[keep], pose=full_scan.pose)
-    cfg = DetectConfig(method="chamelion")
-    outs = {}
-    for res in (0.0, 1.0):
-        det = get_detector("chamelion", threads=1, cache_margin=0.0, fov_res=res)
-        proc = FrameProcessor(scene.prior, det, cfg)
-        frame = proc.make_frame(scan)
-        outs[res] = (frame, det.detect(frame).check(frame))
-    frame, free = outs[0.0]
-    _, gated = outs[1.0]
+    frame, free = _learned_frame(scene, scan, fov_res=0.0)
+    _, gated = _learned_frame(scene, scan, fov_res=1.0)
     rel = (frame.map_points.astype(np.float64) - scan.pose[:3, 3]) @ scan.pose[:3, :3]
     map_az = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]))
     map_el = np.degrees(np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1])))
