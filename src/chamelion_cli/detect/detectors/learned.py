@@ -90,9 +90,7 @@ class LearnedOptions:
     known_cell: float = 2.0  # a scan point can be new only where the map has points in its column (m; 0: off)
     pc_max_range: float = 25.0  # scan points beyond this range are not called new (m; 0: no limit)
     map_max_range: float = 20.0  # map points beyond this range are no evidence for the update (m; 0: off)
-    fov_res: float = (
-        1.0  # bin (deg) of the learned field of view; map points outside it: no evidence (0: off)
-    )
+    fov_res: float = 1.0  # field-of-view bin (deg); map points outside the view: no evidence (0: off)
 
     def __post_init__(self) -> None:
         if self.device not in ("auto", "cpu", "cuda"):
@@ -189,10 +187,9 @@ class LearnedDetector:
             from scipy.ndimage import binary_dilation
 
             self._fov[row, col] = True
-            seen = binary_dilation(np.pad(self._fov, ((1, 1), (0, 0))), np.ones((3, 3), bool))[1:-1]
-            seen[:, 0] |= self._fov[:, -1]  # azimuth wraps around
-            seen[:, -1] |= self._fov[:, 0]
-            self._seen = seen
+            # azimuth wraps around (columns padded from the other side), elevation does not
+            padded = np.pad(np.pad(self._fov, ((0, 0), (1, 1)), mode="wrap"), ((1, 1), (0, 0)))
+            self._seen = binary_dilation(padded, np.ones((3, 3), bool))[1:-1, 1:-1]
         rot, origin = frame.pose[:3, :3], frame.pose[:3, 3]
         rel = (frame.map_points[which, :3] - origin.astype(np.float32)) @ rot.astype(np.float32)
         row, col, _, inside = project(rel, self._fov_spec)  # map -> sensor frame, then bins
