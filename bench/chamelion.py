@@ -37,7 +37,7 @@ import numpy as np
 from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors.base import get_detector
 from chamelion_cli.detect.map_update import LogOddsMap, MapUpdateConfig
-from chamelion_cli.detect.pipeline import FUSE_TAU_MAP, FrameProcessor, decide_scan, detect
+from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan, detect, fold_fused_map, fuse_p_change
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.io.session import open_session
 from chamelion_cli.score.compare import score_run
@@ -133,15 +133,11 @@ def replay(
     cfg = MapUpdateConfig(prior=prior, tau_map=tau_map, obs_min=obs[0], obs_max=obs[1])
     lo = LogOddsMap(rec["n_map"], cfg)
     for f in rec["frames"]:
-        p = (
-            f["p"]
-            if fuse_scan == 0
-            else (1 - np.float32(fuse_scan)) * f["p"] + np.float32(fuse_scan) * f["p_v"]
-        )
+        p = f["p"] if fuse_scan == 0 else fuse_p_change(f["p"], f["p_v"], fuse_scan)
         sc = sc + scan_counts(f["gt"], decide_scan(p, f["c"], f["valid"], tau_scan, tau_change))
         lo.update(f["idx"], f["pr"], f["mc"])
         if fuse_map > 0:
-            lo.update(f["idx"], f["pr_v"], f["mc_v"], weight=fuse_map, tau=FUSE_TAU_MAP, bounds=(0.0, 1.0))
+            fold_fused_map(lo, f["idx"], f["pr_v"], f["mc_v"], fuse_map)
     pred = np.where(lo.removed(), 2, 0)
     return sc, map_counts(rec["map_gt"], pred)
 

@@ -57,6 +57,8 @@ __all__ = [
     "RunSummary",
     "decide_scan",
     "detect",
+    "fold_fused_map",
+    "fuse_p_change",
 ]
 
 STAGES = ("read", "crop", "detect", "decide", "update", "write")
@@ -76,6 +78,26 @@ def decide_scan(
     change = np.where(is_new, Label.POSITIVE, Label.STATIC).astype(np.uint8)
     change[~np.asarray(valid, dtype=bool)] = Label.UNKNOWN
     return change
+
+
+def fuse_p_change(p_change: np.ndarray, p_fused: np.ndarray, weight: float) -> np.ndarray:
+    """Evidence fusion on the scan: ``(1 - weight) * p_change + weight * p_fused`` (float32)."""
+    if weight == 0:
+        return p_change
+    w = np.float32(weight)
+    return (1 - w) * p_change + w * p_fused
+
+
+def fold_fused_map(
+    map_state: LogOddsMap, indices: np.ndarray, p_removed: np.ndarray, confidence: np.ndarray, weight: float
+) -> int:
+    """Evidence fusion on the map: the fused detector's observations of ``indices`` as a second
+    update of ``map_state``, gated at :data:`FUSE_TAU_MAP`, unbounded, step scaled by ``weight``."""
+    if weight == 0:
+        return 0
+    return map_state.update(
+        indices, p_removed, confidence, weight=weight, tau=FUSE_TAU_MAP, bounds=(0.0, 1.0)
+    )
 
 
 @dataclass
@@ -193,10 +215,9 @@ class FrameProcessor:
         out = self._run_detector(frame)
         aux = None if self.fusion is None else self.fusion.detect(frame).check(frame)
         t2 = time.perf_counter()
-        p_fused = out.p_change
-        if aux is not None and self.config.fuse_scan > 0:
-            a = np.float32(self.config.fuse_scan)
-            p_fused = (1 - a) * out.p_change + a * aux.p_change
+        p_fused = (
+            out.p_change if aux is None else fuse_p_change(out.p_change, aux.p_change, self.config.fuse_scan)
+        )
         change = decide_scan(
             p_fused, out.confidence, frame.valid, self.config.tau_scan, self.config.tau_change
         )
@@ -206,14 +227,9 @@ class FrameProcessor:
         observed = self.map_state.update(
             frame.map_indices, out.p_removed, out.map_confidence
         )  # work-map indices
-        if aux is not None and self.config.fuse_map > 0:
-            self.map_state.update(
-                frame.map_indices,
-                aux.p_removed,
-                aux.map_confidence,
-                weight=self.config.fuse_map,
-                tau=FUSE_TAU_MAP,
-                bounds=(0.0, 1.0),
+        if aux is not None:
+            fold_fused_map(
+                self.map_state, frame.map_indices, aux.p_removed, aux.map_confidence, self.config.fuse_map
             )
         t4 = time.perf_counter()
         return FrameResult(

@@ -162,7 +162,6 @@ class LearnedDetector:
             self._fov_spec = RangeImageSpec(opts.fov_res, opts.fov_res, -90.0, 90.0)
             self._fov = np.zeros((self._fov_spec.height, self._fov_spec.width), bool)
             self._seen = self._fov.copy()
-            self._fov_frames = 0
 
     def _in_view(self, frame: FrameInput, valid: np.ndarray, which: np.ndarray) -> np.ndarray:
         """Per local-map point of ``which``: does its direction from the sensor lie in the sensor's
@@ -175,15 +174,10 @@ class LearnedDetector:
         """
         from chamelion_cli.geometry.range_image import project
 
-        # float32 trigonometry: a 1-degree bin needs no more, and it halves the cost. Once the
-        # field of view has stopped growing, every 4th return is enough to keep growing it.
-        step = 1 if self._fov_frames < 10 else 4
-        self._fov_frames += 1
-        pts = frame.points[valid[::step]].astype(np.float32)
-        row, col, _, inside = project(pts, self._fov_spec)
+        # float32 trigonometry: a 1-degree bin needs no more, and it halves the cost
+        row, col, _, inside = project(frame.points[valid].astype(np.float32), self._fov_spec)
         row, col = row[inside], col[inside]
         if not self._fov[row, col].all():  # the field of view grew: grow its one-bin margin too
-            self._fov_frames = 0
             from scipy.ndimage import binary_dilation
 
             self._fov[row, col] = True
