@@ -322,3 +322,37 @@ def test_pedestrians_walk_and_some_stand_still_for_a_while() -> None:
             if walking.sum() > 3:
                 assert np.median(step[walking]) == pytest.approx(a.speed / 10, rel=0.05)
     assert paused >= 1
+
+
+@pytest.mark.parametrize("scene", ["site", "office"])
+def test_solid_state_sessions_drive_the_same_way_and_see_their_changes(scene: str, tmp_path: Path) -> None:
+    # A forward-looking 70-degree cone: session B repeats A's route in A's direction, and the changes
+    # are where both sessions look, so a solid-state scenario has change points to score.
+    out = tmp_path / scene
+    summary = simulate_scenario(out, scene=scene, sensor="livox", seed=301, frames=40)
+    sc = build_scenario(scene=scene, sensor="livox", seed=301, frames=40)
+    fa, fb = sc.sessions["a"].poses[:, :2, 0], sc.sessions["b"].poses[:, :2, 0]
+    assert np.all(np.einsum("ij,ij->i", fa, fb) > 0.5)  # same heading, frame by frame
+    a, b = sc.sessions["a"].poses[:, :2, 3], sc.sessions["b"].poses[:, :2, 3]
+    assert np.linalg.norm(b[:, None, :] - a[None, :, :], axis=2).min(axis=1).max() < 2.0
+    ch = summary["changes"]
+    assert len(ch["removed"]) + len(ch["moved"]) >= 2 and len(ch["added"]) + len(ch["moved"]) >= 2
+    half = math.radians(get_sensor("livox").fov_deg / 2)
+    for session, ids in (("a", ch["removed"]), ("b", ch["removed"] + ch["added"])):
+        poses = sc.sessions[session].poses
+        for oid in ids:
+            inst = sc.world.instances[oid]
+            p = np.array([inst.x, inst.y, inst.z + 0.5 * inst.half_size[2]])
+            d = np.einsum("fji,fj->fi", poses[:, :3, :3], p - poses[:, :3, 3])
+            ang = np.arccos(d[:, 0] / np.linalg.norm(d, axis=1))
+            assert ang.min() < half, (session, inst.kind, oid)  # faced by some frame of the session
+    # and the ray-cast ground truth has them: new points in B, gone points in the prior map
+    labels = json.loads((out / "scenario.json").read_text())["labels"]
+    assert labels["session_b"].get("1", 0) > 100
+    assert labels["prior_map"].get("2", 0) > 100
+
+
+def test_spinning_sensors_keep_the_opposite_way_route() -> None:
+    sc = build_scenario(scene="site", sensor="vlp16", seed=301, frames=40)
+    fa, fb = sc.sessions["a"].poses[:, :2, 0], sc.sessions["b"].poses[:, :2, 0]
+    assert np.mean(np.einsum("ij,ij->i", fa, fb) < -0.5) > 0.5  # B mostly drives back along A

@@ -28,7 +28,14 @@ from chamelion_cli.sim import objects as lib
 from chamelion_cli.sim.agents import Agent, agent_rows, plan_agents
 from chamelion_cli.sim.scenes import SCENES, Scene, build_scene
 from chamelion_cli.sim.sensors import SensorModel, get_sensor
-from chamelion_cli.sim.trajectory import PLATFORMS, platform_poses, route_a, route_b, start_offset_b
+from chamelion_cli.sim.trajectory import (
+    PLATFORMS,
+    path_from_nodes,
+    platform_poses,
+    route_a,
+    route_b,
+    start_offset_b,
+)
 from chamelion_cli.sim.trajectory import Path as RoutePath
 from chamelion_cli.sim.world import GROUND, Instance, RayCaster, World
 from chamelion_cli.types import Label
@@ -133,6 +140,73 @@ def _near(points_xy: np.ndarray, x: float, y: float, radius: float) -> bool:
     return bool(np.min(np.hypot(points_xy[:, 0] - x, points_xy[:, 1] - y)) < radius)
 
 
+@dataclass(frozen=True)
+class _View:
+    """Where a sensor with a limited field of view looks during one session.
+
+    A point is seen when, from at least one of the session's poses, it lies within ``half_angle``
+    (radians) of the sensor's +x axis and between ``near`` and ``far`` metres away. Occlusion is
+    left to the ray caster: this only keeps changes out of places the sensor never faces.
+    """
+
+    poses: np.ndarray  # (F, 4, 4) sensor -> map
+    half_angle: float
+    near: float
+    far: float
+
+    def sees(self, p: np.ndarray) -> bool:
+        """Whether the map point ``p`` (3,) is in view from some pose."""
+        d = np.einsum("fji,fj->fi", self.poses[:, :3, :3], p[None, :] - self.poses[:, :3, 3])
+        r = np.linalg.norm(d, axis=1)
+        ok = (r > self.near) & (r < self.far)
+        return bool(np.any(ok & (d[:, 0] > r * math.cos(self.half_angle))))
+
+    def ahead(self, rng: np.random.Generator) -> tuple[float, float]:
+        """A random map (x, y) ahead of a random pose, within the cone's width (for :meth:`sees`)."""
+        k = int(rng.integers(len(self.poses)))
+        fwd = self.poses[k, :2, 0] / max(float(np.linalg.norm(self.poses[k, :2, 0])), 1e-9)
+        d = float(rng.uniform(self.near + 1.0, self.far - 1.0))
+        side = float(rng.uniform(-1.0, 1.0)) * d * math.tan(self.half_angle)
+        x, y = self.poses[k, :2, 3] + d * fwd + side * np.array([-fwd[1], fwd[0]])
+        return float(x), float(y)
+
+
+# A change for a limited-view sensor is kept where the sensor faces it squarely and sees it from close
+# enough to hit it with many rays: 8 degrees inside the cone's edge, 2-20 m away.
+_VIEW_MARGIN_DEG = 8.0
+_VIEW_NEAR, _VIEW_FAR = 2.0, 20.0
+
+
+def _views(model: SensorModel, poses_a: np.ndarray, poses_b: np.ndarray) -> tuple[_View, _View] | None:
+    if model.pattern == "spinning":
+        return None
+    half = math.radians(max(model.fov_deg / 2.0 - _VIEW_MARGIN_DEG, 1.0))
+    return (_View(poses_a, half, _VIEW_NEAR, _VIEW_FAR), _View(poses_b, half, _VIEW_NEAR, _VIEW_FAR))
+
+
+def _place_in_view(
+    scene: Scene,
+    rng: np.random.Generator,
+    view: _View,
+    kinds: list[str],
+    weights: np.ndarray,
+    centre: Callable[[float, float, float | None, float], np.ndarray],
+) -> Instance | None:
+    """Add one movable object at a free spot that ``view`` sees; None when 20 tries find none."""
+    kind = str(rng.choice(kinds, p=weights / weights.sum()))
+    parts, (hx, hy, h) = lib.build(kind, rng)
+    for _ in range(20):
+        x, y = view.ahead(rng)
+        yaw = float(rng.uniform(0, 2 * math.pi))
+        if view.sees(centre(x, y, None, h)) and scene.occupancy.is_free(
+            x, y, yaw, hx + scene.gap, hy + scene.gap
+        ):
+            return scene.put(
+                kind, "object", parts, (hx, hy, h), x, y, yaw, in_a=False, in_b=True, status="added"
+            )
+    return None
+
+
 def _make_changes(
     scene: Scene,
     rng: np.random.Generator,
@@ -140,16 +214,29 @@ def _make_changes(
     xy_b: np.ndarray,
     counts: tuple[int, int, int],
     radius: float,
+    views: tuple[_View, _View] | None = None,
 ) -> dict[str, list]:
-    """Remove, move and add objects close to both routes; returns the change lists (ids)."""
+    """Remove, move and add objects close to both routes; returns the change lists (ids).
+
+    With ``views`` (session A's and B's, for a sensor that does not see all round), a change must
+    also lie in the sensor's view: a removed or moved object in both sessions' views, an added
+    object or a move's new place in session B's.
+    """
     world = scene.world
     n_add, n_rem, n_move = counts
+
+    def centre(x: float, y: float, z: float | None, h: float) -> np.ndarray:
+        if z is None:
+            z = float(world.ground.height_at(np.array([x]), np.array([y]))[0])
+        return np.array([x, y, z + 0.5 * h])
+
     candidates = [
         inst
         for inst in world.instances
         if inst.category == "object"
         and _near(xy_a, inst.x, inst.y, radius)
         and _near(xy_b, inst.x, inst.y, radius)
+        and (views is None or all(v.sees(centre(inst.x, inst.y, inst.z, inst.half_size[2])) for v in views))
     ]
     order = rng.permutation(len(candidates))
     picked = [candidates[i] for i in order]
@@ -161,13 +248,15 @@ def _make_changes(
     for inst in picked:
         if len(moved) >= n_move:
             break
-        hx, hy, _h = inst.half_size
+        hx, hy, h = inst.half_size
         for _ in range(200):
             dist = float(rng.uniform(1.5, 8.0))
             ang = float(rng.uniform(0, 2 * math.pi))
             x, y = inst.x + dist * math.cos(ang), inst.y + dist * math.sin(ang)
             yaw = inst.yaw + float(rng.normal(0, 0.6))
             if not (_near(xy_a, x, y, radius) and _near(xy_b, x, y, radius)):
+                continue
+            if views is not None and not views[1].sees(centre(x, y, None, h)):
                 continue
             if scene.occupancy.is_free(x, y, yaw, hx + scene.gap, hy + scene.gap):
                 new = scene.put(inst.kind, inst.category, inst.parts, inst.half_size, x, y, yaw,
@@ -192,6 +281,11 @@ def _make_changes(
     tries = 0
     while len(added) < n_add and tries < 100 * max(n_add, 1):
         tries += 1
+        if views is not None:
+            inst = _place_in_view(scene, rng, views[1], kinds, weights, centre)
+            if inst is not None:
+                added.append(inst.id)
+            continue
         anchor = xy_b[int(rng.integers(len(xy_b)))]
         kind = str(rng.choice(kinds, p=weights / weights.sum()))
         r = radius * 0.8
@@ -258,15 +352,24 @@ def build_scenario(
     path_a, nodes_a = route_a(sc.layout, rr, plat, used_a)
     poses_a = platform_poses(path_a, sc.world.ground, plat, frames, rate, rr)
     used_b = plat.speed * (frames_b - 1) / rate
-    path_b, _, lead = route_b(sc.layout, rr, plat, used_b, nodes_a, path_a, used_a)
-    s0_b = start_offset_b(path_b, path_a, used_a, search=lead + 2 * plat.turn_radius + sc.layout.aisle)
+    if model.pattern == "spinning":
+        path_b, _, lead = route_b(sc.layout, rr, plat, used_b, nodes_a, path_a, used_a)
+        s0_b = start_offset_b(path_b, path_a, used_a, search=lead + 2 * plat.turn_radius + sc.layout.aisle)
+    else:
+        # A forward-looking sensor that came back the other way would look at the backs of what it
+        # saw before and share almost no view with session A; a repeated mission drives the same
+        # way. So B follows A's aisles in A's direction, nearer the aisle's middle, from A's start.
+        path_b = path_from_nodes(
+            sc.layout, nodes_a, 0.5 * plat.lateral * sc.layout.aisle / 2, plat.turn_radius
+        )
+        s0_b = 0.0
     poses_b = platform_poses(path_b, sc.world.ground, plat, frames_b, rate, rr, s0=s0_b)
 
     xy_a = poses_a[:, :2, 3]
     xy_b = poses_b[:, :2, 3]
     radius = 14.0 if scene == "site" else 8.0
     change_lists = (
-        _make_changes(sc, _rng(seed, _S_CHANGE), xy_a, xy_b, counts, radius)
+        _make_changes(sc, _rng(seed, _S_CHANGE), xy_a, xy_b, counts, radius, _views(model, poses_a, poses_b))
         if not single_session
         else {"added": [], "removed": [], "moved": []}
     )
