@@ -37,7 +37,14 @@ import numpy as np
 from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors.base import get_detector
 from chamelion_cli.detect.map_update import LogOddsMap, MapUpdateConfig
-from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan, detect, fold_fused_map, fuse_p_change
+from chamelion_cli.detect.pipeline import (
+    FrameProcessor,
+    decide_scan,
+    detect,
+    fold_fused_map,
+    fuse_p_change,
+    fused_map_confidence,
+)
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.io.session import open_session
 from chamelion_cli.score.compare import score_run
@@ -47,10 +54,9 @@ from chamelion_cli.sim import simulate_scenario
 TAUS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 FAMILIES = (("site", "vlp16"), ("site", "os1-32"), ("site", "hdl64"), ("site", "livox"),
             ("office", "vlp16"), ("office", "os1-32"), ("office", "hdl64"), ("office", "livox"))  # fmt: skip
-# The sweep's scan stages leave the solid-state pattern out: its scenarios have (almost) no new-object
-# point in view, so their IoU_PC is 0 or undefined whatever the setting. Its map stages keep it: the
-# gone objects are seen, and on seeds 201-208 tau_map 0.2 against 0.1 cost it 0.1 map F1.
-SWEEP_FAMILIES = tuple(f for f in FAMILIES if f[1] != "livox")
+# Every stage of the sweep uses every family. (Until 2026-12-20 the scan stages left the solid-state
+# pattern out: the simulator placed no change where its 70-degree cone looked.) A scenario with no
+# new point to find and none called has no IoU_PC and is left out of the means.
 MAP_TAUS = (0.1, 0.2, 0.3, 0.5, 0.7)
 CHANGE_TAUS = (0.1, 0.2, 0.3, 0.4, 0.5)
 TIE = 0.005  # mean scores closer than this to the best are a tie (see _pick)
@@ -109,7 +115,8 @@ def record_outputs(
         })  # fmt: skip
         if proc.fusion is not None:
             aux = proc.fusion.detect(f).check(f)
-            frames[-1].update({"p_v": aux.p_change, "pr_v": aux.p_removed, "mc_v": aux.map_confidence})
+            mc_v = fused_map_confidence(aux.map_confidence, f.map_points, f.pose[:3, 3], cfg.fuse_map_range)
+            frames[-1].update({"p_v": aux.p_change, "pr_v": aux.p_removed, "mc_v": mc_v})
     return {
         "frames": frames,
         "map_gt": np.asarray(prior.fields["label"]).astype(np.int64),
@@ -164,6 +171,12 @@ def _pick(grid: dict, departure) -> tuple:
     return min((k for k, v in grid.items() if v[0] >= top - TIE), key=lambda k: (departure(k), -grid[k][0]))
 
 
+def _mean_iou(counts: list[ScanCounts]) -> float:
+    """Mean IoU_PC over scenarios, leaving out those with no change to find and none called."""
+    values = [c.iou for c in counts if not np.isnan(c.iou)]
+    return float(np.mean(values)) if values else float("nan")
+
+
 def sweep(args: argparse.Namespace) -> None:
     """Stage 1: tau_scan and tau_map alone (the paper's Fig. 9); 1b: tau_change with tau_scan; 2: tau_map
     with observation bounds (see the module docstring)."""
@@ -175,7 +188,7 @@ def sweep(args: argparse.Namespace) -> None:
             rec = record_outputs(sc, "chamelion", _opts(args), fusion=not args.no_fusion)
             recs.append((f"{scene}/{sensor}/s{seed}", rec))
             print(f"recorded {scene}/{sensor}/s{seed}", flush=True)
-    srecs = [(n, r) for n, r in recs if "/livox/" not in n]  # the scan stages' scenarios
+    srecs = recs  # the scan stages' scenarios: all of them (see FAMILIES)
     print(
         f"\n{_machine()}; {time.strftime('%Y-%m-%d')}; {args.frames} frames; scenarios: {', '.join(n for n, _ in recs)}"
     )
@@ -195,7 +208,7 @@ def sweep(args: argparse.Namespace) -> None:
     # their IoU_PC (each scenario family counts the same, as issue #7's targets do).
     def scan_cell(tc: float, ts: float) -> tuple[float, float]:
         counts = [replay(rec, ts, 0.5, tau_change=tc)[0] for _, rec in srecs]
-        return float(np.mean([c.iou for c in counts])), sum(counts, ScanCounts()).iou
+        return _mean_iou(counts), sum(counts, ScanCounts()).iou
 
     print("\nStage 1b, mean IoU_PC over the scenarios (pooled in brackets); rows: tau_change:")
     scan_grid = _grid_table(
@@ -255,7 +268,7 @@ def _sweep_fusion(srecs: list, recs: list, chosen: dict, record: dict) -> dict:
 
     def scan_cell(fs: float, tc: float) -> tuple[float, float]:
         counts = [replay(rec, ts, 0.5, tau_change=tc, fuse_scan=fs)[0] for _, rec in srecs]
-        return float(np.mean([c.iou for c in counts])), sum(counts, ScanCounts()).iou
+        return _mean_iou(counts), sum(counts, ScanCounts()).iou
 
     print(f"\nStage 3a, evidence fusion: mean IoU_PC (pooled in brackets), tau_scan {ts}; rows: fuse_scan:")
     sg = _grid_table(FUSE_SCANS, CHANGE_TAUS, "fuse_scan", "tau_change", lambda f: f"{f:g}", scan_cell)

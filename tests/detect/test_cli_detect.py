@@ -170,6 +170,7 @@ def test_bad_inputs_fail_with_one_line(inputs, tmp_path, scene, capsys):
     assert "obs_min" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--obs-min", "0.45"))
     assert "fuse_scan" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--fuse-scan", "1.5"))
     assert "fuse_map" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--fuse-map", "-1"))
+    assert "fuse_map_range" in err(_detect(inputs, "-o", str(tmp_path / "a"), "--fuse-map-range", "-5"))
     code = run(
         ["detect", str(inputs / "session"), "--map", str(tmp_path / "missing.pcd"), "-o", str(tmp_path / "b")]
     )
@@ -307,6 +308,7 @@ def test_detector_recommended_thresholds_apply_unless_given(inputs, tmp_path):
     cfg = json.loads((tmp_path / "b" / "run.json").read_text())["config"]
     assert (cfg["obs_min"], cfg["obs_max"]) == (0.3, 0.95)
     assert (cfg["fuse_scan"], cfg["fuse_map"]) == (0.5, 2.0)  # evidence fusion as recommended
+    assert cfg["fuse_map_range"] == 20.0  # its reach: not a recommended value, the pipeline's default
     code = _detect(inputs, "-o", str(tmp_path / "n"), "--method", "test-recommends", "--fuse-map", "0")
     assert code == 0
     cfg = json.loads((tmp_path / "n" / "run.json").read_text())["config"]

@@ -19,7 +19,7 @@ from chamelion_cli.detect.detectors.base import (
     register_detector,
 )
 from chamelion_cli.detect.detectors.learned import default_weights_path
-from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan
+from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan, fused_map_confidence
 from chamelion_cli.errors import InputError
 from chamelion_cli.types import Label, PriorMap, Scan
 
@@ -220,6 +220,36 @@ def test_evidence_fusion_adds_visibility_evidence(scene):
     assert removed[(scene.role == "ground") | (scene.role == "wall")].mean() < 0.001
     # the visibility detector never fuses with itself
     assert FrameProcessor(scene.prior, get_detector("visibility"), DetectConfig(fuse_map=1.0)).fusion is None
+
+
+def test_fused_map_evidence_stops_at_its_reach(scene):
+    # The gone box's distance from the sensor over the session: a reach short of it keeps its points.
+    box = scene.prior.points[scene.role == "removed"].astype(np.float64)
+    dist = [np.linalg.norm(box - s.pose[:3, 3], axis=1) for s in scene.scans]
+    near, far = min(d.min() for d in dist), max(d.max() for d in dist)
+    assert far < 20.0  # the default reach covers it (the removal above)
+
+    def removed_with(reach):
+        cfg = DetectConfig(method="test-blind", fuse_map=1.0, fuse_map_range=reach)
+        proc = FrameProcessor(scene.prior, get_detector("test-blind"), cfg)
+        for s in scene.scans:
+            proc.process(s)
+        return proc.map_state.removed()
+
+    unlimited = removed_with(0.0)
+    assert unlimited[scene.role == "removed"].mean() > 0.5
+    assert not removed_with(0.9 * near)[scene.role == "removed"].any()
+    np.testing.assert_array_equal(
+        removed_with(far + 1.0)[scene.role == "removed"], unlimited[scene.role == "removed"]
+    )
+    # the helper itself: points beyond the reach lose their confidence, nearer ones keep it exactly
+    pts = np.array([[1.0, 0, 0], [0, 4.9, 0], [0, 0, 5.1], [30.0, 0, 0]], np.float32)
+    conf = np.array([0.3, 0.6, 0.9, 1.0], np.float32)
+    got = fused_map_confidence(conf, pts, np.zeros(3), 5.0)
+    np.testing.assert_array_equal(got, np.array([0.3, 0.6, 0.0, 0.0], np.float32))
+    np.testing.assert_array_equal(fused_map_confidence(conf, pts, np.zeros(3), 0.0), conf)
+    with pytest.raises(InputError):
+        DetectConfig(fuse_map_range=-1.0)
 
 
 @pytest.mark.skipif(not default_weights_path().is_file(), reason="shipped weights not built yet")

@@ -106,6 +106,12 @@ def register(app: typer.Typer) -> None:
             "the log-odds update. Default: the model's recommended value for chamelion, 0 otherwise.",
             show_default=False,
         ),
+        fuse_map_range: float = typer.Option(
+            20.0,
+            "--fuse-map-range",
+            help="Evidence fusion: the visibility detector's map observations count only within this "
+            "many metres of the sensor (0: no limit).",
+        ),
         publish_every: int = typer.Option(
             0, "--publish-every", help="Also publish the updated map every K scans."
         ),
@@ -157,6 +163,7 @@ def register(app: typer.Typer) -> None:
             obs_max=obs_max,
             fuse_scan=fuse_scan,
             fuse_map=fuse_map,
+            fuse_map_range=fuse_map_range,
             publish_every=publish_every,
             align=align,
             initial_pose=initial_pose,

@@ -30,7 +30,8 @@ class DetectConfig:
     ``fuse_scan``, ``fuse_map``: evidence fusion with the ``visibility`` detector run on the same
     frame (:mod:`chamelion_cli.detect.pipeline`): a scan point's P(change) becomes
     ``(1 - fuse_scan) * p + fuse_scan * p_visibility``, and the visibility detector's confident map
-    observations are folded into the same log-odds filter with weight ``fuse_map`` (0, 0: off).
+    observations are folded into the same log-odds filter with weight ``fuse_map`` (0, 0: off),
+    only for map points within ``fuse_map_range`` of the sensor (0: no limit).
     ``publish_every``: also publish the updated map every K scans (0: only at the end).
     ``options``: detector-specific options, validated by the detector.
     """
@@ -50,6 +51,7 @@ class DetectConfig:
     obs_max: float = 1.0
     fuse_scan: float = 0.0
     fuse_map: float = 0.0
+    fuse_map_range: float = 20.0
     publish_every: int = 0
     options: dict[str, Any] = field(default_factory=dict)
 
@@ -66,6 +68,8 @@ class DetectConfig:
             raise InputError(f"fuse_scan must be in [0, 1], got {self.fuse_scan}")
         if not (math.isfinite(self.fuse_map) and 0.0 <= self.fuse_map <= 10.0):
             raise InputError(f"fuse_map must be in [0, 10], got {self.fuse_map}")
+        if not (math.isfinite(self.fuse_map_range) and self.fuse_map_range >= 0.0):
+            raise InputError(f"fuse_map_range must be >= 0 m (0: no limit), got {self.fuse_map_range}")
         if self.publish_every < 0:
             raise InputError("publish_every must be >= 0")
         try:

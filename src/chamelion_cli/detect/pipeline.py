@@ -59,6 +59,7 @@ __all__ = [
     "detect",
     "fold_fused_map",
     "fuse_p_change",
+    "fused_map_confidence",
 ]
 
 STAGES = ("read", "crop", "detect", "decide", "update", "write")
@@ -88,11 +89,30 @@ def fuse_p_change(p_change: np.ndarray, p_fused: np.ndarray, weight: float) -> n
     return (1 - w) * p_change + w * p_fused
 
 
+def fused_map_confidence(
+    confidence: np.ndarray, map_points: np.ndarray, origin: np.ndarray, reach: float
+) -> np.ndarray:
+    """The fused detector's map confidence with the points farther than ``reach`` metres from the
+    sensor ``origin`` set to 0 (``reach`` 0: unchanged).
+
+    Why: a ray's verdict on a map point is only as good as the pose, and an angular pose error
+    moves a far point by range x angle. At ``--pose-noise 1`` (1 degree) the see-through evidence
+    on the 20-50 m ring cost the site 0.08 of map F1 (docs/benchmarks.md, "Pose error and the fused
+    map evidence"); the network's own map evidence already stops at 20 m (``map_max_range``).
+    """
+    if reach <= 0:
+        return confidence
+    rel = np.asarray(map_points)[:, :3].astype(np.float64) - np.asarray(origin, dtype=np.float64)
+    far = np.einsum("ij,ij->i", rel, rel) > reach * reach
+    return np.where(far, np.float32(0), confidence).astype(np.float32)
+
+
 def fold_fused_map(
     map_state: LogOddsMap, indices: np.ndarray, p_removed: np.ndarray, confidence: np.ndarray, weight: float
 ) -> int:
     """Evidence fusion on the map: the fused detector's observations of ``indices`` as a second
-    update of ``map_state``, gated at :data:`FUSE_TAU_MAP`, unbounded, step scaled by ``weight``."""
+    update of ``map_state``, gated at :data:`FUSE_TAU_MAP`, unbounded, step scaled by ``weight``
+    (``confidence`` already limited to the fusion's reach, see :func:`fused_map_confidence`)."""
     if weight == 0:
         return 0
     return map_state.update(
@@ -228,9 +248,10 @@ class FrameProcessor:
             frame.map_indices, out.p_removed, out.map_confidence
         )  # work-map indices
         if aux is not None:
-            fold_fused_map(
-                self.map_state, frame.map_indices, aux.p_removed, aux.map_confidence, self.config.fuse_map
+            conf_v = fused_map_confidence(
+                aux.map_confidence, frame.map_points, frame.pose[:3, 3], self.config.fuse_map_range
             )
+            fold_fused_map(self.map_state, frame.map_indices, aux.p_removed, conf_v, self.config.fuse_map)
         t4 = time.perf_counter()
         return FrameResult(
             change=change,
