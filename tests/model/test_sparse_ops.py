@@ -379,3 +379,29 @@ def test_deterministic_batchnorm_and_linear_match_torch():
     )
     for u, v in zip(a, b, strict=True):
         torch.testing.assert_close(u, v)
+
+
+@pytest.mark.parametrize("stride", [1, 2, 4])
+def test_compiled_search_gives_the_torch_search_pieces(make_coords, rng, stride):
+    from chamelion_cli.model.sparse import search_numba
+    from chamelion_cli.model.sparse.kernel_map import search_pieces
+
+    if not search_numba.available():
+        pytest.skip("numba not installed")
+    fine = make_coords(900, 12, t_values=(-1, 0))
+    ref = fine if stride == 1 else fine.downsample(stride)[0]
+    # sorted and shuffled queries: another coordinate set's keys (stride 1) or the set's own
+    q_sorted = make_coords(500, 12, t_values=(0,)).keys if stride == 1 else ref.keys
+    perm = torch.randperm(len(q_sorted), generator=torch.Generator().manual_seed(3))
+    queries = [q_sorted, q_sorted[perm]]
+    offs = kernel_offsets((3, 3, 3, 3), stride)
+    for q in queries:
+        for select in (None, offs[:, 4] == -1):
+            a = search_pieces(q, ref, offs, select=select, engine="torch")
+            b = search_pieces(q, ref, offs, select=select, engine="numba")
+            assert a.keys() == b.keys() and len(a) > 3
+            for k in a:
+                assert torch.equal(a[k][0], b[k][0]) and torch.equal(a[k][1], b[k][1]), k
+                assert bool((b[k][1][1:] > b[k][1][:-1]).all())  # ascending query order
+    with pytest.raises(ValueError):
+        search_pieces(q_sorted, ref, offs, engine="cuda-magic")

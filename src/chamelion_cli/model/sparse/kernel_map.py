@@ -18,6 +18,7 @@ from __future__ import annotations
 import itertools
 import warnings
 
+import numpy as np
 import torch
 
 from chamelion_cli.model.sparse.coords import _MULT, Coords, key_delta
@@ -188,12 +189,19 @@ Pieces = dict[int, tuple[torch.Tensor, torch.Tensor]]
 
 
 def search_pieces(
-    out_keys: torch.Tensor, ref: Coords, offsets: torch.Tensor, select: torch.Tensor | None = None
+    out_keys: torch.Tensor,
+    ref: Coords,
+    offsets: torch.Tensor,
+    select: torch.Tensor | None = None,
+    engine: str = "auto",
 ) -> Pieces:
     """For each offset ``k``: all (in, out) with ``ref.keys[in] == out_keys[out] + key(offsets[k])``.
 
     ``select`` (K,) bool limits the search to some offsets. Pairs come out grouped by offset
-    (no global sort: a per-column mask over a handful of offsets is cheaper).
+    (no global sort: a per-column mask over a handful of offsets is cheaper), in ascending ``out``
+    order within an offset. ``engine``: ``torch`` (tensor ops, any device), ``numba`` (one compiled
+    loop, CPU; :mod:`~chamelion_cli.model.sparse.search_numba`) or ``auto`` (numba for CPU tensors
+    when it imports); both give the same pieces.
     """
     pieces: Pieces = {}
     dev = out_keys.device
@@ -211,6 +219,14 @@ def search_pieces(
     columns: dict[tuple[int, int, int], list[int]] = {}
     for k in ks.tolist():
         columns.setdefault(tuple(off_cpu[k, :3].tolist()), []).append(k)
+    if engine == "auto":
+        from chamelion_cli.model.sparse import search_numba
+
+        engine = "numba" if dev.type == "cpu" and search_numba.available() else "torch"
+    if engine == "numba":
+        return _search_pieces_numba(out_keys, sk, order, identity, zt, columns)
+    if engine != "torch":
+        raise ValueError(f"engine must be auto, torch or numba, got {engine!r}")
     n_q = out_keys.shape[0]
     q_idx = torch.arange(n_q, device=dev)
     for col, members in columns.items():
@@ -277,6 +293,49 @@ def search_pieces(
                     qm, o = torch.sort(qm)
                     pm = pm[o]
                 pieces[m] = (pm, qm)
+    return pieces
+
+
+def _search_pieces_numba(
+    out_keys: torch.Tensor,
+    sk: torch.Tensor,
+    order: torch.Tensor,
+    identity: bool,
+    zt: torch.Tensor,
+    columns: dict[tuple[int, int, int], list[int]],
+) -> Pieces:
+    """:func:`search_pieces` on CPU through the compiled column walk (same pieces, same order)."""
+    from chamelion_cli.model.sparse.search_numba import search_columns
+
+    col_lo, col_span, col_tab, tabs, slot_k = [], [], [], [], []
+    start = 0
+    for col, members in columns.items():
+        base = int(key_delta(torch.tensor([[*col, 0, 0]]))[0])
+        mz = zt[members]
+        lo, hi = int(mz.min()), int(mz.max())
+        tab = torch.full((hi - lo + 1,), -1, dtype=torch.int64)
+        tab[mz - lo] = torch.arange(len(slot_k), len(slot_k) + len(members))
+        slot_k.extend(members)
+        col_lo.append(base + lo)
+        col_span.append(hi - lo)
+        col_tab.append(start)
+        tabs.append(tab)
+        start += hi - lo + 1
+    pos, qi, cnt = search_columns(
+        sk.numpy(),
+        out_keys.numpy(),
+        np.asarray(col_lo, dtype=np.int64),
+        np.asarray(col_span, dtype=np.int64),
+        np.asarray(col_tab, dtype=np.int64),
+        torch.cat(tabs).numpy(),
+        len(slot_k),
+    )
+    pieces: Pieces = {}
+    for m, k in enumerate(slot_k):
+        n = int(cnt[m])
+        if n:
+            p = torch.from_numpy(pos[m, :n].copy())
+            pieces[k] = (p if identity else order[p], torch.from_numpy(qi[m, :n].copy()))
     return pieces
 
 
