@@ -18,7 +18,9 @@ own swept values), occupancy and visibility end to end (the CLI's code path), sc
 ``robust``: F1 at ``--pose-noise`` 0 and 1 (same scene and seed), and with the prior map
 accumulated at 0.05-0.3 m (site only; the simulator builds the same scenario's map at that voxel).
 ``speed``: a 32-beam site session, 50 m crop: scans/s and ms per stage for chamelion and occupancy
-in the same process, plus the learned detector's own split (voxelize / network / slice).
+in the same process, plus the learned detector's own split (voxelize / network / slice); also the
+network alone (fusion off) and the default with the kernel-map search in torch ops (the baseline
+of the compiled search).
 """
 
 from __future__ import annotations
@@ -398,12 +400,17 @@ def speed(args: argparse.Namespace) -> None:
         return _orig(self, prior_map, config)
 
     learned.LearnedDetector.prepare = keep
-    # "network": the learned detector with evidence fusion off (what fusion costs, same process)
-    for name in ("occupancy", "chamelion", "network"):
+    # "network": the learned detector with evidence fusion off (what fusion costs, same process);
+    # "torch search": the default again with the kernel-map search in torch ops instead of the
+    # compiled loop (the baseline of that optimisation, same process; same outputs)
+    from chamelion_cli.model.sparse import kernel_map
+
+    for name in ("occupancy", "chamelion", "network", "torch search"):
         method = "occupancy" if name == "occupancy" else "chamelion"
         opts = _opts(args) if method == "chamelion" else {}
         cfg = {"fuse_scan": 0.0, "fuse_map": 0.0} if name == "network" else {}
-        run = sc / f"speed_{name}"
+        kernel_map.SEARCH_ENGINE = "torch" if name == "torch search" else "auto"
+        run = sc / f"speed_{name.replace(' ', '_')}"
         kw = {"method": method, "force": True, "detector_options": opts, **cfg}
         detect(sc / "session_b", sc / "prior_map.pcd", run, **kw)
         w0 = time.perf_counter()
@@ -413,7 +420,7 @@ def speed(args: argparse.Namespace) -> None:
             rows = list(csv.DictReader(fh))
         stages = {k[2:]: 1000 * np.mean([float(r[k]) for r in rows]) for k in rows[0] if k.startswith("t_")}
         crop = np.mean([int(r["num_map_local"]) for r in rows])
-        line = (f"{name:10s} {summ.num_scans / wall:5.2f} scans/s end to end; {crop:,.0f} map points/crop; ms/scan "
+        line = (f"{name:12s} {summ.num_scans / wall:5.2f} scans/s end to end; {crop:,.0f} map points/crop; ms/scan "
                 + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))  # fmt: skip
         if method == "chamelion":
             t = captured["det"].timings
@@ -423,6 +430,38 @@ def speed(args: argparse.Namespace) -> None:
                 + ")"
             )
         print(line, flush=True)
+    kernel_map.SEARCH_ENGINE = "auto"
+    learned.LearnedDetector.prepare = orig
+    _search_ab(sc, args)
+
+
+def _search_ab(sc: Path, args: argparse.Namespace, rounds: int = 3) -> None:
+    """The learned detector alone on the same 40 frames, the kernel-map search engine alternating
+    between rounds (same process, same inputs): median ms a scan of detect and of its voxelize."""
+    from chamelion_cli.model.sparse import kernel_map
+
+    prior = read_pcd(sc / "prior_map.pcd")
+    det = get_detector("chamelion", **_opts(args))
+    proc = FrameProcessor(prior, det, DetectConfig(method="chamelion", max_range=50.0))
+    frames = [proc.make_frame(s) for s in open_session(sc / "session_b") if s.pose is not None]
+    res: dict[str, list[tuple[float, float]]] = {"auto": [], "torch": []}
+    for _ in range(rounds):
+        for engine in ("auto", "torch"):
+            kernel_map.SEARCH_ENGINE = engine
+            det.detect(frames[0])  # warm (compilation, the map cache)
+            det.timings["voxelize"] = 0.0
+            t0 = time.perf_counter()
+            for f in frames:
+                det.detect(f)
+            res[engine].append(
+                ((time.perf_counter() - t0) / len(frames), det.timings["voxelize"] / len(frames))
+            )
+    kernel_map.SEARCH_ENGINE = "auto"
+    med = {e: (1000 * float(np.median([a for a, _ in v])), 1000 * float(np.median([b for _, b in v])))
+           for e, v in res.items()}  # fmt: skip
+    print(f"kernel-map search, learned detector alone, {rounds} alternating rounds, median ms/scan: "
+          f"compiled detect {med['auto'][0]:.1f} (voxelize {med['auto'][1]:.1f}), torch detect {med['torch'][0]:.1f} "
+          f"(voxelize {med['torch'][1]:.1f}); ratio {med['torch'][0] / med['auto'][0]:.2f}x", flush=True)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,7 +26,8 @@ def ring_scan(n_az: int = 900, rings: int = 16, fov: tuple[float, float] = (-15.
     fwd = d[:, 0] > 1e-6
     tw = np.full(len(d), np.inf)
     tw[fwd] = WALL_X / d[fwd, 0]
-    hit = d * tw[:, None]
+    with np.errstate(invalid="ignore"):  # 0 * inf on rays parallel to the wall: masked by fwd below
+        hit = d * tw[:, None]
     on_wall = (
         fwd & (np.abs(hit[:, 1]) < 6.0) & (hit[:, 2] + SENSOR_HEIGHT > 0) & (hit[:, 2] + SENSOR_HEIGHT < 3)
     )

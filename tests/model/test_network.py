@@ -179,7 +179,7 @@ def test_tiny_overfit_lowers_the_loss(rng):
         opt.zero_grad()
         terms.total.backward()
         opt.step()
-        losses.append(float(terms.total))
+        losses.append(float(terms.total.detach()))
     assert losses[-1] < 0.5 * losses[0]
     assert all(math.isfinite(v) for v in losses)
 

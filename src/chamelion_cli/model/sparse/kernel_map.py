@@ -10,7 +10,9 @@ Search: both the queries ``key + delta`` and the reference keys are sorted and p
 the offsets that differ only in ``z, t`` (one "column" ``(dx, dy)``) fall into one contiguous key
 range. One pair of ``searchsorted`` calls per column finds every candidate in it; a small table maps
 the key difference back to the offset. Submanifold maps search only half the columns and mirror
-the rest (offset ``-o`` pairs are offset ``o`` pairs with input and output swapped).
+the rest (offset ``-o`` pairs are offset ``o`` pairs with input and output swapped). On CPU the
+same column walk runs as one compiled loop (:mod:`~chamelion_cli.model.sparse.search_numba`),
+which gives the same pairs in the same order without the per-call overhead of small tensor ops.
 """
 
 from __future__ import annotations
@@ -187,13 +189,17 @@ class KernelMap:
 Pieces = dict[int, tuple[torch.Tensor, torch.Tensor]]
 """Pairs of a kernel map by offset: ``k -> (in_idx, out_idx)``."""
 
+SEARCH_ENGINE = "auto"
+"""The engine :func:`search_pieces` uses when none is given (``auto``, ``torch`` or ``numba``);
+benchmarks set ``torch`` to time the baseline in the same process."""
+
 
 def search_pieces(
     out_keys: torch.Tensor,
     ref: Coords,
     offsets: torch.Tensor,
     select: torch.Tensor | None = None,
-    engine: str = "auto",
+    engine: str | None = None,
 ) -> Pieces:
     """For each offset ``k``: all (in, out) with ``ref.keys[in] == out_keys[out] + key(offsets[k])``.
 
@@ -201,7 +207,7 @@ def search_pieces(
     (no global sort: a per-column mask over a handful of offsets is cheaper), in ascending ``out``
     order within an offset. ``engine``: ``torch`` (tensor ops, any device), ``numba`` (one compiled
     loop, CPU; :mod:`~chamelion_cli.model.sparse.search_numba`) or ``auto`` (numba for CPU tensors
-    when it imports); both give the same pieces.
+    when it imports); None: :data:`SEARCH_ENGINE`. Both engines give the same pieces.
     """
     pieces: Pieces = {}
     dev = out_keys.device
@@ -219,6 +225,7 @@ def search_pieces(
     columns: dict[tuple[int, int, int], list[int]] = {}
     for k in ks.tolist():
         columns.setdefault(tuple(off_cpu[k, :3].tolist()), []).append(k)
+    engine = engine or SEARCH_ENGINE
     if engine == "auto":
         from chamelion_cli.model.sparse import search_numba
 
