@@ -17,12 +17,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from chamelion_cli.model.sparse._lazy import LazyKernel
 from chamelion_cli.model.sparse.kernel_map import KernelMap
 
 __all__ = ["available", "fused_conv"]
-
-_kernel = None
-_checked = False
 
 
 def _build():
@@ -58,16 +56,12 @@ def _build():
     return conv_rows
 
 
+_KERNEL = LazyKernel(_build)
+
+
 def available() -> bool:
     """Whether Numba imports (the fused kernel can be used)."""
-    global _checked, _kernel
-    if not _checked:
-        _checked = True
-        try:
-            _kernel = _build()
-        except ImportError:
-            _kernel = None
-    return _kernel is not None
+    return _KERNEL.get() is not None
 
 
 def _csr_arrays(km: KernelMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -91,7 +85,7 @@ def _run(x: np.ndarray, w: np.ndarray, km: KernelMap, out: np.ndarray) -> None:
     if km.num_pairs == 0:
         return
     crow, src, koff = _csr_arrays(km)
-    _kernel(x, w, crow, src, koff, out)
+    _KERNEL.get()(x, w, crow, src, koff, out)
 
 
 def fused_conv(

@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["available", "search_columns"]
+from chamelion_cli.model.sparse._lazy import LazyKernel
 
-_kernel = None
-_checked = False
+__all__ = ["available", "search_columns"]
 
 
 def _build():
@@ -77,16 +76,12 @@ def _build():
     return search
 
 
+_KERNEL = LazyKernel(_build)
+
+
 def available() -> bool:
     """Whether Numba imports (the compiled search can be used)."""
-    global _checked, _kernel
-    if not _checked:
-        _checked = True
-        try:
-            _kernel = _build()
-        except ImportError:
-            _kernel = None
-    return _kernel is not None
+    return _KERNEL.get() is not None
 
 
 def search_columns(
@@ -106,4 +101,4 @@ def search_columns(
     """
     if not available():
         raise RuntimeError("numba is not available")
-    return _kernel(sorted_keys, queries, col_lo, col_span, col_table, table, int(n_slots))
+    return _KERNEL.get()(sorted_keys, queries, col_lo, col_span, col_table, table, int(n_slots))
