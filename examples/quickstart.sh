@@ -11,7 +11,7 @@ OUT=${OUT:-out/quickstart}
 
 "$BIN/chamelion" simulate "$OUT/scenario" --scene site --frames 40 --seed 1 --force
 "$BIN/chamelion" info "$OUT/scenario/session_b"
-"$BIN/chamelion" build-map "$OUT/scenario/session_a" -o "$OUT/prior.pcd" --objects "$OUT/objects"
+"$BIN/chamelion" build-map "$OUT/scenario/session_a" -o "$OUT/prior.pcd" --objects "$OUT/objects" --force
 "$BIN/chamelion" score-map "$OUT/prior.pcd" --raw "$OUT/scenario/prior_map_raw.pcd"
 "$BIN/chamelion" detect "$OUT/scenario/session_b" --map "$OUT/prior.pcd" -o "$OUT/run" --force
 "$BIN/chamelion" score "$OUT/run" --session "$OUT/scenario/session_b" --map "$OUT/scenario/prior_map.pcd"
