@@ -279,6 +279,34 @@ def test_learned_map_points_outside_the_field_of_view_give_no_evidence(scene):
     np.testing.assert_array_equal(gated.p_change, free.p_change)
 
 
+@pytest.mark.skipif(not default_weights_path().is_file(), reason="shipped weights not built yet")
+def test_learned_field_of_view_is_the_frames_own(scene):
+    # A rosette covers its cone only partly in one frame: the view is this frame's returns, not
+    # every direction an earlier frame of the session looked in.
+    full_scan = scene.scans[0]
+    az = np.degrees(np.arctan2(full_scan.points[:, 1], full_scan.points[:, 0]))
+
+    def cone(lo, hi):
+        keep = (az > lo) & (az < hi)
+        return Scan(0, full_scan.stamp_ns, "lidar", full_scan.points[keep], pose=full_scan.pose)
+
+    det = get_detector("chamelion", threads=1, cache_margin=0.0)
+    proc = FrameProcessor(scene.prior, det, DetectConfig(method="chamelion"))
+    wide = proc.make_frame(cone(-35.0, 35.0))
+    det.detect(wide)  # an earlier frame that looked at the whole cone
+    half = proc.make_frame(cone(-35.0, 0.0))
+    out = det.detect(half).check(half)
+    rel = (half.map_points.astype(np.float64) - full_scan.pose[:3, 3]) @ full_scan.pose[:3, :3]
+    map_az = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]))
+    right = (map_az > 5.0) & (map_az < 30.0)
+    assert right.sum() > 100
+    assert (out.map_confidence[right] == 0).all()  # not looked at by this frame: no evidence
+    _, free = _learned_frame(scene, cone(-35.0, 0.0), fov_res=0.0)
+    left = (map_az < -5.0) & (map_az > -30.0)
+    assert (free.map_confidence[right] > 0).any()  # what the network alone would have counted
+    assert (out.map_confidence[left] > 0).any()
+
+
 def test_learned_fov_res_is_validated():
     with pytest.raises(InputError):
         get_detector("chamelion", fov_res=-1)

@@ -21,7 +21,7 @@ on crops of +-12 m (+-3 m jitter) around the sensor. A scan point whose map colu
 places the same way). On the map side, points beyond ``map_max_range``
 (20 m) get confidence 0: measured on held-out seeds, the network's "still there" calls on gone
 points grow from under 0.1 % of its confident views within 10 m to 11-12 % at 10-20 m. Nor are
-map points outside the sensor's field of view (``fov_res``: learned from the session's returns,
+map points outside the sensor's view (``fov_res``: the bins this frame's returns fall in,
 see :meth:`LearnedDetector._in_view`): on a solid-state sensor (70° cone) the network called
 about a third of the static map beside the cone gone (docs/benchmarks.md, "Evidence fusion").
 
@@ -155,39 +155,41 @@ class LearnedDetector:
         self._known: np.ndarray | None = None
         if opts.known_cell > 0 and len(self._prior):
             self._known = np.unique(self._cell_keys(self._prior[:, :2]))
-        self._fov: np.ndarray | None = None
+        self._fov_spec: Any = None
         if opts.fov_res > 0:
             from chamelion_cli.geometry.range_image import RangeImageSpec
 
             self._fov_spec = RangeImageSpec(opts.fov_res, opts.fov_res, -90.0, 90.0)
-            self._fov = np.zeros((self._fov_spec.height, self._fov_spec.width), bool)
-            self._seen = self._fov.copy()
 
     def _in_view(self, frame: FrameInput, valid: np.ndarray, which: np.ndarray) -> np.ndarray:
-        """Per local-map point of ``which``: does its direction from the sensor lie in the sensor's
-        field of view?
+        """Per local-map point of ``which``: does its direction from the sensor lie where this
+        frame's returns are?
 
-        The field of view is learned from the data: every (elevation, azimuth) bin of the sensor
-        frame that a return of this session fell in so far, grown by one bin. The network has no
-        notion of where the sensor cannot look; without this a solid-state sensor's narrow cone
-        left every map point beside it looking unobserved-and-empty, i.e. gone.
+        The view is this frame's own: every (elevation, azimuth) bin of the sensor frame that one
+        of its returns fell in, grown by one bin. The network has no notion of where the sensor
+        cannot look; without this a solid-state sensor's narrow cone left every map point beside
+        it looking unobserved-and-empty, i.e. gone. Per frame rather than accumulated over the
+        session: a rosette covers its cone only partly in one frame (the pattern never repeats).
+        On site/livox tuning seeds 201-203 the accumulated view still let the network erase
+        1-10 % of the static map (map PR 0.90-0.99; per frame 0.96-0.99; docs/benchmarks.md,
+        "Solid-state changes in view").
+        A spinning sensor covers its whole view every frame, so there nothing changes.
         """
+        from scipy.ndimage import binary_dilation
+
         from chamelion_cli.geometry.range_image import project
 
         # float32 trigonometry: a 1-degree bin needs no more, and it halves the cost
         row, col, _, inside = project(frame.points[valid].astype(np.float32), self._fov_spec)
-        row, col = row[inside], col[inside]
-        if not self._fov[row, col].all():  # the field of view grew: grow its one-bin margin too
-            from scipy.ndimage import binary_dilation
-
-            self._fov[row, col] = True
-            # azimuth wraps around (columns padded from the other side), elevation does not
-            padded = np.pad(np.pad(self._fov, ((0, 0), (1, 1)), mode="wrap"), ((1, 1), (0, 0)))
-            self._seen = binary_dilation(padded, np.ones((3, 3), bool))[1:-1, 1:-1]
+        hit = np.zeros((self._fov_spec.height, self._fov_spec.width), bool)
+        hit[row[inside], col[inside]] = True
+        # a one-bin margin; azimuth wraps around (columns padded from the other side), elevation does not
+        padded = np.pad(np.pad(hit, ((0, 0), (1, 1)), mode="wrap"), ((1, 1), (0, 0)))
+        seen = binary_dilation(padded, np.ones((3, 3), bool))[1:-1, 1:-1]
         rot, origin = frame.pose[:3, :3], frame.pose[:3, 3]
         rel = (frame.map_points[which, :3] - origin.astype(np.float32)) @ rot.astype(np.float32)
         row, col, _, inside = project(rel, self._fov_spec)  # map -> sensor frame, then bins
-        return inside & self._seen[row, col]
+        return inside & seen[row, col]
 
     def _cell_keys(self, xy: np.ndarray) -> np.ndarray:
         ij = np.floor(np.asarray(xy, dtype=np.float64) / self.options.known_cell).astype(np.int64)
@@ -277,7 +279,7 @@ class LearnedDetector:
         if self.options.map_max_range > 0:
             rel = frame.map_points[:, :3].astype(np.float64) - origin
             map_conf[np.einsum("ij,ij->i", rel, rel) > self.options.map_max_range**2] = 0.0
-        if self._fov is not None:
+        if self._fov_spec is not None:
             judged = np.flatnonzero(map_conf > 0)  # only these can still count as evidence
             map_conf[judged[~self._in_view(frame, valid, judged)]] = 0.0
         t3 = time.perf_counter()
