@@ -173,7 +173,8 @@ class LearnedDetector:
         On site/livox tuning seeds 201-203 the accumulated view still let the network erase
         1-10 % of the static map (map PR 0.90-0.99; per frame 0.96-0.99; docs/benchmarks.md,
         "Solid-state changes in view").
-        A spinning sensor covers its whole view every frame, so there nothing changes.
+        A spinning sensor covers its whole view every frame, so there little changes (held-out
+        map F1 within 0.0025, IoU_PC identical).
         """
         from scipy.ndimage import binary_dilation
 
