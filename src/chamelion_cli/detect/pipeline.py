@@ -96,9 +96,11 @@ def fused_map_confidence(
     sensor ``origin`` set to 0 (``reach`` 0: unchanged).
 
     Why: a ray's verdict on a map point is only as good as the pose, and an angular pose error
-    moves a far point by range x angle. At ``--pose-noise 1`` (1 degree) the see-through evidence
-    on the 20-50 m ring cost the site 0.08 of map F1 (docs/benchmarks.md, "Pose error and the fused
-    map evidence"); the network's own map evidence already stops at 20 m (``map_max_range``).
+    moves a far point by range x angle. At ``--pose-noise 1`` the site's map F1 (seed 311) fell by
+    0.100 with the see-through evidence of the whole 50 m crop, by 0.082 with it cut at 20 m, at
+    a cost of 0.0004 without pose noise (docs/benchmarks.md, "Solid-state changes in view, the
+    fused map evidence's reach, ..."). The network's own map evidence stops at 20 m too
+    (``map_max_range``).
     """
     if reach <= 0:
         return confidence
