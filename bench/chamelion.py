@@ -46,9 +46,16 @@ from chamelion_cli.detect.pipeline import (
     fold_fused_map,
     fuse_p_change,
     fused_map_confidence,
+    gate_unobserved,
 )
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.io.session import open_session
+from chamelion_cli.mapping.free_space import (
+    free_space_from_scans,
+    free_space_path,
+    read_free_space,
+    write_free_space,
+)
 from chamelion_cli.score.compare import score_run
 from chamelion_cli.score.metrics import MapCounts, ScanCounts, map_counts, scan_counts
 from chamelion_cli.sim import simulate_scenario
@@ -87,6 +94,10 @@ def _scenario(
         simulate_scenario(
             out, scene=scene, sensor=sensor, seed=seed, frames=frames, pose_noise=pose_noise, voxel=voxel
         )
+    free = free_space_path(out / "prior_map.pcd")
+    if not free.is_file():
+        # scenarios simulated before simulate wrote it: the same record from session A's bag
+        write_free_space(free, free_space_from_scans(open_session(out / "session_a")))
     return out
 
 
@@ -104,6 +115,8 @@ def record_outputs(
     det = get_detector(method, **options)
     cfg = DetectConfig(method=method, max_range=max_range, fuse_map=1.0 if fusion else 0.0)
     proc = FrameProcessor(prior, det, cfg)
+    free_file = free_space_path(sc / "prior_map.pcd")
+    free = read_free_space(free_file) if free_file.is_file() else None
     frames = []
     for scan in open_session(sc / "session_b"):
         if scan.pose is None:
@@ -114,6 +127,7 @@ def record_outputs(
             "gt": np.asarray(scan.fields["label"]).astype(np.int64), "valid": f.valid,
             "p": out.p_change, "c": out.confidence, "idx": f.map_indices,
             "pr": out.p_removed, "mc": out.map_confidence,
+            "free": None if free is None else free.contains(f.points_map),
         })  # fmt: skip
         if proc.fusion is not None:
             aux = proc.fusion.detect(f).check(f)
@@ -135,15 +149,20 @@ def replay(
     tau_change: float = 0.5,
     fuse_scan: float = 0.0,
     fuse_map: float = 0.0,
+    gate: bool = True,
 ) -> tuple[ScanCounts, MapCounts]:
     """The pipeline's decision and map update on recorded outputs, for one setting (the fusion
-    weights need outputs recorded with ``fusion``; see ``FrameProcessor.process``)."""
+    weights need outputs recorded with ``fusion``; see ``FrameProcessor.process``). ``gate``: the
+    free-space gate, as ``detect`` applies it when the prior map has its free space beside it."""
     sc = ScanCounts()
     cfg = MapUpdateConfig(prior=prior, tau_map=tau_map, obs_min=obs[0], obs_max=obs[1])
     lo = LogOddsMap(rec["n_map"], cfg)
     for f in rec["frames"]:
         p = f["p"] if fuse_scan == 0 else fuse_p_change(f["p"], f["p_v"], fuse_scan)
-        sc = sc + scan_counts(f["gt"], decide_scan(p, f["c"], f["valid"], tau_scan, tau_change))
+        change = decide_scan(p, f["c"], f["valid"], tau_scan, tau_change)
+        if gate and f.get("free") is not None:
+            gate_unobserved(change, f["free"])
+        sc = sc + scan_counts(f["gt"], change)
         lo.update(f["idx"], f["pr"], f["mc"])
         if fuse_map > 0:
             fold_fused_map(lo, f["idx"], f["pr_v"], f["mc_v"], fuse_map)
@@ -246,7 +265,8 @@ def sweep(args: argparse.Namespace) -> None:
     record = {**chosen, "chosen_by": f"bench/chamelion.py sweep --seeds {args.seeds} --frames {args.frames}",
               "scenarios": [n for n, _ in recs], "stage1": {str(k): v for k, v in results.items()},
               "stage1b": [[tc, ts, *v] for (tc, ts), v in scan_grid.items()],
-              "stage2": [[*obs, tau, *v] for (obs, tau), v in grid.items()]}  # fmt: skip
+              "stage2": [[*obs, tau, *v] for (obs, tau), v in grid.items()],
+              "free_space_gate": True}  # fmt: skip
     if not args.no_fusion:
         record["network_only"] = dict(chosen)  # the network's own best values, fusion off
         chosen.update(_sweep_fusion(srecs, recs, chosen, record))
@@ -263,18 +283,29 @@ def sweep(args: argparse.Namespace) -> None:
 
 
 def _sweep_fusion(srecs: list, recs: list, chosen: dict, record: dict) -> dict:
-    """Stage 3: evidence fusion. The scan's fusion weight with tau_change (tau_scan as chosen), then
-    the map's fusion weight with the observation bounds (tau_map as chosen); ties go to less fusion
-    and, for the bounds, to the setting nearest none. Records the grids in ``record``."""
-    ts, tm = chosen["tau_scan"], chosen["tau_map"]
+    """Stage 3: evidence fusion. The scan's fusion weight with tau_change and tau_scan, then the
+    map's fusion weight with the observation bounds (tau_map as chosen); ties go to less fusion,
+    tau_change nearer 0.5, tau_scan nearer the network's own choice and, for the bounds, to the
+    setting nearest none. Records the grids in ``record``.
 
-    def scan_cell(fs: float, tc: float) -> tuple[float, float]:
+    tau_scan is searched again here: with the free-space gate the network alone does best at 0.9,
+    where the fused rule loses ~0.01 mean IoU_PC against 1.0 (docs/benchmarks.md, "Free space of
+    the mapping session")."""
+    ts0, tm = chosen["tau_scan"], chosen["tau_map"]
+
+    def scan_cell(ts: float, fs: float, tc: float) -> tuple[float, float]:
         counts = [replay(rec, ts, 0.5, tau_change=tc, fuse_scan=fs)[0] for _, rec in srecs]
         return _mean_iou(counts), sum(counts, ScanCounts()).iou
 
-    print(f"\nStage 3a, evidence fusion: mean IoU_PC (pooled in brackets), tau_scan {ts}; rows: fuse_scan:")
-    sg = _grid_table(FUSE_SCANS, CHANGE_TAUS, "fuse_scan", "tau_change", lambda f: f"{f:g}", scan_cell)
-    fs, tc = _pick(sg, lambda k: (k[0], abs(k[1] - 0.5)))
+    sg = {}
+    for ts in SCAN_TAUS:
+        print(
+            f"\nStage 3a, evidence fusion: mean IoU_PC (pooled in brackets), tau_scan {ts}; rows: fuse_scan:"
+        )
+        grid = _grid_table(FUSE_SCANS, CHANGE_TAUS, "fuse_scan", "tau_change", lambda f: f"{f:g}",
+                           lambda fs, tc, ts=ts: scan_cell(ts, fs, tc))  # fmt: skip
+        sg.update({(ts, fs, tc): v for (fs, tc), v in grid.items()})
+    ts, fs, tc = _pick(sg, lambda k: (k[1], abs(k[2] - 0.5), abs(k[0] - ts0)))
 
     def map_cell(fm: float, obs: tuple[float, float]) -> tuple[float, float]:
         ms = [replay(rec, 0.5, tm, obs=obs, fuse_map=fm)[1] for _, rec in recs]
@@ -290,12 +321,22 @@ def _sweep_fusion(srecs: list, recs: list, chosen: dict, record: dict) -> dict:
     fm, bi = _pick(eligible, lambda k: (k[0], OBS_BOUNDS[int(k[1])][0] + 1.0 - OBS_BOUNDS[int(k[1])][1]))
     obs = OBS_BOUNDS[int(bi)]
     print(
-        f"\nbest fuse_scan {fs:g} with tau_change {tc} (mean IoU_PC {sg[(fs, tc)][0]:.3f}); best fuse_map {fm:g} "
+        f"\nbest fuse_scan {fs:g} with tau_change {tc}, tau_scan {ts} (mean IoU_PC {sg[(ts, fs, tc)][0]:.3f}); "
+        f"best fuse_map {fm:g} "
         f"with obs bounds {obs[0]:g} / {obs[1]:g} (mean F1 {mg[(fm, bi)][0]:.3f}, PR {mg[(fm, bi)][1]:.3f})"
     )
-    record["stage3a"] = [[f, t, *v] for (f, t), v in sg.items()]
+    record["stage3a"] = [
+        [f, t, *v, s] for (s, f, t), v in sg.items()
+    ]  # fuse_scan, tau_change, mean, pooled, tau_scan
     record["stage3b"] = [[f, *OBS_BOUNDS[int(i)], *v] for (f, i), v in mg.items()]
-    return {"tau_change": tc, "fuse_scan": fs, "fuse_map": fm, "obs_min": obs[0], "obs_max": obs[1]}
+    return {
+        "tau_scan": ts,
+        "tau_change": tc,
+        "fuse_scan": fs,
+        "fuse_map": fm,
+        "obs_min": obs[0],
+        "obs_max": obs[1],
+    }
 
 
 def _taus(method: str, options: dict) -> dict:

@@ -89,3 +89,25 @@ def test_map_ground_share_option(mapped, capsys):
     assert _augment(mapped, mapped["root"] / "share_bad", 3, "--map-ground-share", "1.5") == 2
     assert "map-ground-share" in capsys.readouterr().err
     assert not (mapped["root"] / "share_bad").exists()
+
+
+def test_place_min_range_option(mapped, capsys):
+    # The manifest records the distance floor, and every object's base keeps beyond it.
+    assert TrainingSet(mapped["root"] / "a2").manifest["config"]["min_range"] == 3.0
+    for floor in ("3", "4.5"):
+        a = mapped["root"] / f"near{floor}"
+        assert _augment(mapped, a, 4, "--place-min-range", floor) == 0
+        ta = TrainingSet(a)
+        assert ta.manifest["config"]["min_range"] == float(floor)
+        placed = 0
+        for i, e in enumerate(ta.manifest["samples"]):
+            sensor = ta[i].pose[:2, 3]
+            for o in e["objects"]:
+                assert np.hypot(*(np.asarray(o["xyz"][:2]) - sensor)) >= float(floor) - 1e-3
+                placed += 1
+        assert placed > 0
+    capsys.readouterr()
+    for bad in ("-1", "20", "25"):
+        assert _augment(mapped, mapped["root"] / "near_bad", 4, "--place-min-range", bad) == 2
+        assert "place-min-range" in capsys.readouterr().err
+        assert not (mapped["root"] / "near_bad").exists()

@@ -241,9 +241,53 @@ def test_map_floor_placement_reaches_where_the_scan_sees_no_ground(scene):
         # On the floor, and labels still match geometry: the pasted points are the label-1 points.
         for p in s.placements:
             assert p.position[2] == pytest.approx(ORIGIN[2] - SENSOR_HEIGHT, abs=0.11)
-        # (a later pasted object may hide a few points of an earlier one)
+        # a placement counts the points the sample finally holds, after later pastes hid some
         pasted = sum(p.num_points for p in s.placements if p.kind == "pc")
-        assert 0.9 * pasted <= (s.scan_labels == 1).sum() <= pasted
+        assert (s.scan_labels == 1).sum() == pasted
     off = ComposeConfig(map_ground_share=0.0)
     again = compose_sample(scan, pose, ground, nn, objects, np.random.default_rng(0), off, map_points=m)
     np.testing.assert_array_equal(again.scan_points, scan_only[0].scan_points)
+
+
+def test_objects_stand_beside_the_sensor_but_clear_of_it(scene):
+    scan, pose, scan_map, objects = scene
+    ground = scan[:, 2] < -SENSOR_HEIGHT + 0.05
+    g = np.arange(-20.0, 20.0, 0.2)
+    xx, yy = np.meshgrid(g, g)
+    floor = np.stack(
+        [xx.ravel() + ORIGIN[0], yy.ravel() + ORIGIN[1], np.full(xx.size, ORIGIN[2] - SENSOR_HEIGHT)], 1
+    )
+    floor = floor[floor[:, 0] < ORIGIN[0] + WALL_X - 0.5]
+    m = np.concatenate([scan_map, floor])
+    nn = NearestNeighbors(m)
+    cfg = ComposeConfig(map_ground_share=1.0, pc_per_sample=(4, 5), nc_per_sample=(4, 5), min_range=1.5)
+    samples = [
+        compose_sample(scan, pose, ground, nn, objects, np.random.default_rng(k), cfg, map_points=m)
+        for k in range(12)
+    ]
+    near = 0
+    for s in samples:
+        for p in s.placements:
+            d = np.hypot(*(p.position[:2] - ORIGIN[:2]))
+            assert d >= cfg.min_range - 1e-6
+            near += d < 3.0
+        assert (s.scan_labels == 1).sum() == sum(p.num_points for p in s.placements if p.kind == "pc")
+    # With no distance floor at all, an object's footprint still never reaches the robot.
+    bare = ComposeConfig(map_ground_share=1.0, min_range=0.0, pc_per_sample=(4, 5), nc_per_sample=(4, 5))
+    closest = []
+    for k in range(12):
+        s = compose_sample(scan, pose, ground, nn, objects, np.random.default_rng(k), bare, map_points=m)
+        for p in s.placements:
+            body = _placed(objects[p.object_id].accumulated, p)
+            closest.append(np.hypot(*(body[:, :2] - ORIGIN[:2]).T).min())
+    assert min(closest) >= bare.sensor_clearance - 1e-6
+    assert min(closest) < 1.5  # and they do come close
+    # Within 3 m, where the default 3 m floor never puts anything (about 1 in 12 expected).
+    assert near >= 4
+    # The default bound holds.
+    old = ComposeConfig(map_ground_share=1.0)
+    far = [
+        compose_sample(scan, pose, ground, nn, objects, np.random.default_rng(k), old, map_points=m)
+        for k in range(6)
+    ]
+    assert min(np.hypot(*(p.position[:2] - ORIGIN[:2])) for s in far for p in s.placements) >= 3.0 - 1e-6

@@ -117,7 +117,7 @@ def test_decoder_matches_reference(layout):
     ref = reference_decode(bytes(data), height, width, fields, point_step, row_step, big)
     n = height * width
     assert points.shape == (n, 3) and points.dtype == np.float32 and points.flags.c_contiguous
-    with np.errstate(over="ignore"):  # float64 beyond float32 range becomes inf, as in the decoder
+    with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 range: inf, as the decoder
         ref_xyz = (
             np.stack([ref[c].astype(np.float32) for c in "xyz"], axis=1)
             if n

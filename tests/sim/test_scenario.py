@@ -15,6 +15,7 @@ from chamelion_cli.errors import InputError, OutputExistsError
 from chamelion_cli.geometry.transforms import invert, rotation_angle_deg
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.io.session import open_session
+from chamelion_cli.mapping.free_space import read_free_space
 from chamelion_cli.sim import build_scenario, get_sensor, sensor_names, simulate_scenario, simulate_session
 
 
@@ -57,6 +58,10 @@ def test_written_files_are_identical_for_the_same_arguments(tmp_path: Path) -> N
     s2 = simulate_scenario(tmp_path / "two", **kw)
     for name in ("prior_map.pcd", "prior_map_raw.pcd", "poses_a.tum", "poses_b.tum", "poses_b_published.tum"):
         assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
+    # session A's free space beside the prior map (an .npz, whose zip entries carry a time stamp)
+    f1, f2 = (read_free_space(tmp_path / d / "prior_map.free.npz") for d in ("one", "two"))
+    assert len(f1) > 0 and f1.voxel == 0.5 and f1.scans == 3
+    np.testing.assert_array_equal(f1.keys, f2.keys)
     for sess in ("session_a", "session_b"):
         with open_session(tmp_path / "one" / sess) as x, open_session(tmp_path / "two" / sess) as y:
             for sx, sy in zip(x, y, strict=True):

@@ -51,6 +51,7 @@ def run_augment(
     ground: str,
     force: bool,
     map_ground_share: float = 0.5,
+    min_range: float = 3.0,
 ) -> dict[str, Any]:
     """Read the inputs, compose, write, and print the summary table; returns the manifest."""
     import tempfile
@@ -69,6 +70,12 @@ def run_augment(
     console = Console(stderr=True)
     pc = parse_range(pc_range, "--pc")
     nc = parse_range(nc_range, "--nc")
+    if not 0.0 <= map_ground_share <= 1.0:
+        raise InputError(f"--map-ground-share must be in [0, 1], got {map_ground_share}")
+    if not 0.0 <= min_range < max_range:
+        raise InputError(
+            f"--place-min-range must be >= 0 and below --place-range ({max_range}), got {min_range}"
+        )
     output = Path(output)
     _prepare_output(output, force)
     prior = read_pcd(map_path)
@@ -83,10 +90,12 @@ def run_augment(
     scans = [s for s in sess if s.pose is not None]
     if not scans:
         raise InputError(f"{session}: no scan has a pose")
-    if not 0.0 <= map_ground_share <= 1.0:
-        raise InputError(f"--map-ground-share must be in [0, 1], got {map_ground_share}")
     cfg = ComposeConfig(
-        pc_per_sample=pc, nc_per_sample=nc, max_range=max_range, map_ground_share=map_ground_share
+        pc_per_sample=pc,
+        nc_per_sample=nc,
+        min_range=min_range,
+        max_range=max_range,
+        map_ground_share=map_ground_share,
     )
     segmenter = make_ground_segmenter(ground)
     source = {

@@ -39,8 +39,13 @@ class ComposeConfig:
 
     pc_per_sample: tuple[int, int] = (2, 5)  # inclusive range of snapshots pasted into the scan
     nc_per_sample: tuple[int, int] = (2, 5)  # inclusive range of objects added to the map
-    min_range: float = 3.0  # metres from the sensor (horizontal) of a placement
+    # Metres from the sensor (horizontal) of a placement's base. Real changes stand nearer too (a
+    # shelf 2.5 m from the aisle the robot drives down), but a model trained with 1.5 m scored
+    # below the shipped one on the tuning seeds (docs/benchmarks.md, "Free space of the mapping
+    # session"), so 3 m stays the default.
+    min_range: float = 3.0
     max_range: float = 20.0
+    sensor_clearance: float = 0.5  # metres between the sensor and an inserted object's footprint
     clearance: float = 0.3  # metres between an inserted object and structure or other objects
     base_skip: float = 0.35  # object points this low above the base are not collision-tested (ground)
     min_visible_points: int = 15  # a pasted snapshot that leaves fewer visible points is refused
@@ -194,6 +199,9 @@ def compose_sample(
     collider = _Collider([map_index, NearestNeighbors(scan_map)], cfg)
     spacing = beam_spacing_deg(scan)
     cur_pts, cur_lab = scan, labels
+    # which placement each point came from (-1: the scan's own): a later paste may hide part of an
+    # earlier one, and a placement's count must be what the sample finally holds
+    cur_own = np.full(len(scan), -1, dtype=np.int32)
     nc_parts: list[np.ndarray] = []
 
     def draw_base(obj: ObjectTemplate) -> np.ndarray:
@@ -202,6 +210,10 @@ def compose_sample(
         else:
             ground_pt = scan_map[cand[rng.integers(len(cand))]]
         return ground_pt + np.array([0.0, 0.0, obj.elevation])
+
+    def clear_of_sensor(obj: ObjectTemplate, base: np.ndarray) -> bool:
+        # the robot stands where the sensor is: no object may enclose or touch it
+        return bool(np.hypot(*(base[:2] - sensor_pos[:2])) >= obj.radius + cfg.sensor_clearance)
 
     def test_points(obj: ObjectTemplate) -> np.ndarray:
         pts = obj.accumulated[obj.accumulated[:, 2] > cfg.base_skip]
@@ -214,6 +226,8 @@ def compose_sample(
         probe = test_points(obj)
         for _ in range(cfg.tries_per_object):
             base = draw_base(obj)
+            if not clear_of_sensor(obj, base):
+                continue
             j = snaps[int(rng.integers(len(snaps)))]
             view = obj.views[j] if j < len(obj.views) else None
             jitter = np.radians(rng.uniform(-cfg.yaw_jitter_deg, cfg.yaw_jitter_deg))
@@ -233,6 +247,9 @@ def compose_sample(
                 continue
             cur_pts = np.concatenate([cur_pts[~hidden], snap_sensor[visible]])
             cur_lab = np.concatenate([cur_lab[~hidden], np.ones(int(visible.sum()), np.uint8)])
+            cur_own = np.concatenate(
+                [cur_own[~hidden], np.full(int(visible.sum()), len(placements), np.int32)]
+            )
             collider.add(obj, base)
             placements.append(Placement(obj.object_id, "pc", base, float(yaw), int(visible.sum())))
             break
@@ -241,6 +258,8 @@ def compose_sample(
         probe = test_points(obj)
         for _ in range(cfg.tries_per_object):
             base = draw_base(obj)
+            if not clear_of_sensor(obj, base):
+                continue
             yaw = rng.uniform(-np.pi, np.pi)
             if not collider.free(obj, _place(probe, yaw, base), base):
                 continue
@@ -249,6 +268,10 @@ def compose_sample(
             placements.append(Placement(obj.object_id, "nc", base, float(yaw), len(obj.accumulated)))
             break
 
+    held = np.bincount(cur_own[cur_own >= 0], minlength=len(placements))
+    for i, pl in enumerate(placements):
+        if pl.kind == "pc":
+            pl.num_points = int(held[i])
     nc = np.concatenate(nc_parts) if nc_parts else np.zeros((0, 3))
     return Sample(
         cur_pts.astype(np.float32),

@@ -50,6 +50,12 @@ def register(app: typer.Typer) -> None:
         max_range: float = typer.Option(
             20.0, "--place-range", help="Objects are placed at most this far from the sensor (m)."
         ),
+        min_range: float = typer.Option(
+            3.0,
+            "--place-min-range",
+            help="Objects are placed at least this far from the sensor (m); an object's footprint"
+            " also stays 0.5 m clear of the sensor.",
+        ),
         ground: str = typer.Option(
             "travel", "--ground", help="Ground segmentation for placement: travel or patchwork."
         ),
@@ -77,6 +83,7 @@ def register(app: typer.Typer) -> None:
             pc_range=pc_range,
             nc_range=nc_range,
             max_range=max_range,
+            min_range=min_range,
             ground=ground,
             map_ground_share=map_ground_share,
             force=force,

@@ -71,6 +71,12 @@ def register(app: typer.Typer) -> None:
         max_scans: int | None = typer.Option(None, "--max-scans", help="Use only the first N scans."),
         every: int = typer.Option(1, "--every", help="Use every N-th scan."),
         compressed: bool = typer.Option(False, "--compressed", help="Write binary_compressed PCD."),
+        free_voxel: float = typer.Option(
+            0.5,
+            "--free-voxel",
+            help="Also write the session's free space (voxels its rays crossed) at this voxel size"
+            " beside the map, as MAP.free.npz; detect calls points new only there (0: none).",
+        ),
         json_out: Path | None = typer.Option(None, "--summary-json", help="Also write the summary as JSON."),
         force: bool = typer.Option(False, "--force", "-f", help="Overwrite existing outputs."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary."),
@@ -99,6 +105,7 @@ def run_build_map(
     max_scans: int | None = None,
     every: int = 1,
     compressed: bool = False,
+    free_voxel: float = 0.5,
     json_out: Path | None = None,
     force: bool = False,
     quiet: bool = False,
@@ -160,6 +167,7 @@ def run_build_map(
                 object_min_points=object_min_points,
                 object_max_side=object_max_side,
                 compressed=compressed,
+                free_voxel=free_voxel,
                 progress=progress,
                 source=str(session),
                 map_frame=map_frame,

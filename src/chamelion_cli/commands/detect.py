@@ -112,6 +112,16 @@ def register(app: typer.Typer) -> None:
             help="Evidence fusion: the visibility detector's map observations count only within this "
             "many metres of the sensor (0: no limit).",
         ),
+        free_space: Path | None = typer.Option(
+            None,
+            "--free-space",
+            help="The mapping session's free space (from build-map); a point is called new only where "
+            "that session's rays passed. Default: the .free.npz beside the map when there is one.",
+            show_default=False,
+        ),
+        no_free_space: bool = typer.Option(
+            False, "--no-free-space", help="No free-space gate, even with a .free.npz beside the map."
+        ),
         publish_every: int = typer.Option(
             0, "--publish-every", help="Also publish the updated map every K scans."
         ),
@@ -132,10 +142,13 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         from chamelion_cli.detect.pipeline import detect
+        from chamelion_cli.errors import InputError
 
         def notice(text: str) -> None:
             Console(stderr=True, quiet=quiet).print(f"[yellow]notice:[/yellow] {text}")
 
+        if free_space is not None and no_free_space:
+            raise InputError("--free-space and --no-free-space exclude each other")
         options = _parse_opts(opt)
         if model is not None:
             options["model"] = str(model)
@@ -168,6 +181,7 @@ def register(app: typer.Typer) -> None:
             align=align,
             initial_pose=initial_pose,
             notice=notice,
+            free_space=False if no_free_space else free_space,
         )
         if not quiet:
             print_summary(Console(), summary)
@@ -187,6 +201,8 @@ def print_summary(console: object, summary: object) -> None:
     )
     table.add_row("scan points (judged)", f"{s.num_points:,} ({s.num_valid:,})")
     table.add_row("positive-change points", f"{s.num_pc:,}")
+    if s.free_space is not None:
+        table.add_row("kept static: outside the map's free space", f"{s.num_pc_unseen:,}")
     table.add_row("map points observed", f"{s.num_map_observed:,} of {s.num_map_points:,}")
     table.add_row("map points removed", f"{s.num_removed:,}")
     table.add_row("speed", f"{s.scans_per_second:.1f} scans/s ({s.seconds:.1f} s)")

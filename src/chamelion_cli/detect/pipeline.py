@@ -48,6 +48,7 @@ from chamelion_cli.detect.detectors.base import (
 from chamelion_cli.detect.local_map import LocalMapIndex
 from chamelion_cli.detect.map_update import LogOddsMap
 from chamelion_cli.errors import InputError, NoOverlapError, OutputExistsError, PoseError
+from chamelion_cli.mapping.free_space import FreeSpace, free_space_path, read_free_space
 from chamelion_cli.types import Label, PriorMap, Scan
 
 __all__ = [
@@ -60,6 +61,8 @@ __all__ = [
     "fold_fused_map",
     "fuse_p_change",
     "fused_map_confidence",
+    "gate_unobserved",
+    "resolve_free_space",
 ]
 
 STAGES = ("read", "crop", "detect", "decide", "update", "write")
@@ -79,6 +82,24 @@ def decide_scan(
     change = np.where(is_new, Label.POSITIVE, Label.STATIC).astype(np.uint8)
     change[~np.asarray(valid, dtype=bool)] = Label.UNKNOWN
     return change
+
+
+def gate_unobserved(change: np.ndarray, in_free_space: np.ndarray) -> int:
+    """The free-space gate, in place: a point called new that lies outside the mapping session's
+    free space becomes static (nothing says it was not there). Returns how many were turned.
+
+    ``in_free_space`` is either a mask over all points or over the positive ones only, in order.
+    Why: the prior map lists surfaces, not where the first session looked; a surface it never saw
+    (behind a container that has since gone, outside a narrow solid-state cone) is no change
+    (:mod:`chamelion_cli.mapping.free_space`; docs/benchmarks.md, "Free space of the mapping session").
+    """
+    new = np.flatnonzero(change == Label.POSITIVE)
+    inside = np.asarray(in_free_space, dtype=bool)
+    if inside.shape[0] == change.shape[0]:
+        inside = inside[new]
+    turned = new[~inside]
+    change[turned] = Label.STATIC
+    return int(turned.size)
 
 
 def fuse_p_change(p_change: np.ndarray, p_fused: np.ndarray, weight: float) -> np.ndarray:
@@ -133,6 +154,7 @@ class FrameResult:
     output: DetectionOutput
     num_valid: int
     num_observed: int
+    num_unseen: int = 0  # called new but outside the mapping session's free space, so kept static
     timings: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -151,10 +173,13 @@ class FrameProcessor:
         config: DetectConfig,
         cell: float = 5.0,
         crop_slack: float = 1.5,
+        free_space: FreeSpace | None = None,
     ) -> None:
         self.prior_map = prior_map
         self.detector = detector
         self.config = config
+        # The mapping session's free space (None: no gate): see gate_unobserved.
+        self.free_space = free_space
         # Non-finite map points can never be observed: the detectors and the filter work on the
         # finite ones ("work map"); map_change() puts the results back in prior order (NaN points kept).
         finite = np.isfinite(prior_map.points).all(axis=1)
@@ -243,6 +268,10 @@ class FrameProcessor:
         change = decide_scan(
             p_fused, out.confidence, frame.valid, self.config.tau_scan, self.config.tau_change
         )
+        unseen = 0
+        if self.free_space is not None:
+            new = change == Label.POSITIVE
+            unseen = gate_unobserved(change, self.free_space.contains(frame.points_map[new]))
         p_change = np.where(frame.valid, p_fused, 0.0).astype(np.float32)
         confidence = np.where(frame.valid, out.confidence, 0.0).astype(np.float32)
         t3 = time.perf_counter()
@@ -265,6 +294,7 @@ class FrameProcessor:
             output=out,
             num_valid=int(np.count_nonzero(frame.valid)),
             num_observed=observed,
+            num_unseen=unseen,
             timings={"crop": t1 - t0, "detect": t2 - t1, "decide": t3 - t2, "update": t4 - t3},
         )
 
@@ -297,6 +327,8 @@ class RunSummary:
     num_points: int
     num_valid: int
     num_pc: int
+    num_pc_unseen: int  # called new outside the mapping session's free space: kept static
+    free_space: str | None  # the free-space file used (None: no gate)
     num_map_points: int
     num_map_observed: int
     num_removed: int
@@ -374,6 +406,7 @@ def detect(
     align: bool | None = None,
     initial_pose: str | None = None,
     notice: Any = None,
+    free_space: str | os.PathLike[str] | bool | None = None,
     **config: Any,
 ) -> RunSummary:
     """Run change detection over a session against a prior map and write the run directory.
@@ -383,8 +416,9 @@ def detect(
     tau_change / tau_map / obs_min / obs_max / fuse_scan / fuse_map left out or None take the
     detector's recommended values (the learned model's
     checkpoint), else DetectConfig's defaults. Any other keyword is a
-    detector option (as are the entries of ``detector_options``). Raises typed errors
-    (:mod:`chamelion_cli.errors`) for bad input.
+    detector option (as are the entries of ``detector_options``). ``free_space``: the mapping
+    session's free space (:func:`resolve_free_space`; default: the file beside the map when there is
+    one). Raises typed errors (:mod:`chamelion_cli.errors`) for bad input.
     """
     from chamelion_cli.io.session import open_session
 
@@ -407,6 +441,7 @@ def detect(
     if out.exists() and not force:
         raise OutputExistsError(f"{out} exists; pass --force to overwrite it")
     prior = _load_map(map_path, map_frame)
+    free, free_path = resolve_free_space(map_path, free_space)
     session = open_session(session_path, topic=topic, poses=poses, pose_topic=pose_topic, map_frame=map_frame)
     pose_source = str(getattr(session, "pose_source", "none") or "none")
     # Multi-session alignment (issue #8, see chamelion_cli.align.hook): poses aligned to the prior
@@ -441,6 +476,8 @@ def detect(
             pose_topic,
             map_frame,
             aligner,
+            free,
+            free_path,
         )
     finally:
         session.close()
@@ -463,12 +500,14 @@ def _run(
     pose_topic: str | None,
     map_frame: str,
     aligner: Any = None,
+    free: FreeSpace | None = None,
+    free_path: Path | None = None,
 ) -> RunSummary:
     from chamelion_cli.align.hook import ALIGN_COLUMNS
     from chamelion_cli.io.runbag import BAG_DIRNAME, RunBagWriter
 
     t_start = time.perf_counter()
-    processor = FrameProcessor(prior, detector, cfg)
+    processor = FrameProcessor(prior, detector, cfg, free_space=free)
     t_prepare = time.perf_counter() - t_start
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
@@ -476,7 +515,7 @@ def _run(
     os.umask(umask)
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the final run dir should not be
     stage_total = dict.fromkeys(STAGES, 0.0)
-    totals = {"scans": 0, "points": 0, "valid": 0, "pc": 0, "overlap": 0}
+    totals = {"scans": 0, "points": 0, "valid": 0, "pc": 0, "unseen": 0, "overlap": 0}
     try:
         with (
             RunBagWriter(tmp / BAG_DIRNAME, map_frame=map_frame) as bag,
@@ -491,6 +530,7 @@ def _run(
                     "num_points",
                     "num_valid",
                     "num_pc",
+                    "num_pc_unseen",
                     "num_map_local",
                     "num_map_observed",
                 ]
@@ -543,6 +583,7 @@ def _run(
                         scan.num_points,
                         res.num_valid,
                         res.num_pc,
+                        res.num_unseen,
                         int(res.map_indices.size),
                         res.num_observed,
                     ]
@@ -553,6 +594,7 @@ def _run(
                 totals["points"] += scan.num_points
                 totals["valid"] += res.num_valid
                 totals["pc"] += res.num_pc
+                totals["unseen"] += res.num_unseen
                 if bar is not None:
                     elapsed = time.perf_counter() - t_start
                     bar.update(task, advance=1, rate=totals["scans"] / max(elapsed, 1e-9))
@@ -575,6 +617,8 @@ def _run(
                 num_points=totals["points"],
                 num_valid=totals["valid"],
                 num_pc=totals["pc"],
+                num_pc_unseen=totals["unseen"],
+                free_space=None if free_path is None else str(free_path),
                 num_map_points=prior.num_points,
                 num_map_observed=int(np.count_nonzero(processor.map_state.observed())),
                 num_removed=int(np.count_nonzero(change == Label.NEGATIVE)),
@@ -589,6 +633,7 @@ def _run(
                 "inputs": {
                     "session": str(Path(session_path).resolve()),
                     "map": str(Path(map_path).resolve()),
+                    "free_space": None if free_path is None else str(free_path.resolve()),
                     "topic": topic,
                     "poses": str(poses) if poses else None,
                     "pose_topic": pose_topic,
@@ -613,6 +658,25 @@ def _run(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return summary
+
+
+def resolve_free_space(
+    map_path: str | os.PathLike[str], free_space: str | os.PathLike[str] | bool | None
+) -> tuple[FreeSpace | None, Path | None]:
+    """The free space a run gates with, and its file: ``None`` takes the file beside the map
+    (``prior.free.npz`` for ``prior.pcd``, see :func:`~chamelion_cli.mapping.free_space.free_space_path`)
+    when there is one, ``False`` none, ``True`` that file (it must exist), a path that file."""
+    if free_space is False:
+        return None, None
+    if free_space is None or free_space is True:
+        path = free_space_path(map_path)
+        if not path.is_file():
+            if free_space is True:
+                raise InputError(f"no free-space file beside the map: {path} does not exist")
+            return None, None
+    else:
+        path = Path(free_space)
+    return read_free_space(path), path
 
 
 def _no_overlap_message(processor: FrameProcessor, scan: Scan | None, frames: int, map_frame: str) -> str:

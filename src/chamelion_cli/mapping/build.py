@@ -3,6 +3,7 @@
 Each scan is transformed to the map frame with its pose, cropped by range and height around the
 sensor, handed to the chosen high-dynamic removal method, and reduced into a voxel hash (one
 centroid per voxel). Memory holds the voxel hash and the method's small state, never the scans.
+The voxels the scans' rays crossed (the session's free space) are written beside the map.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 from chamelion_cli.errors import InputError, OutputExistsError, PoseError
 from chamelion_cli.mapping.accumulator import UNLABELLED, VoxelAccumulator
+from chamelion_cli.mapping.free_space import FreeSpaceBuilder, free_space_path, write_free_space
 from chamelion_cli.mapping.removal import MapFrame, make_removal
 from chamelion_cli.types import Scan
 
@@ -51,6 +53,8 @@ class BuildMapSummary:
     static_tracks: int = 0
     objects: int = 0
     labels_carried: bool = False
+    free_space: str | None = None  # the free-space file written beside the map
+    free_voxels: int = 0
     seconds: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -86,6 +90,8 @@ class BuildMapSummary:
             rows.append(("objects in database", f"{self.objects:,} -> {self.objects_dir}"))
         if self.labels_carried:
             rows.append(("label field", "carried (majority per voxel)"))
+        if self.free_space is not None:
+            rows.append(("free space (voxels seen empty)", f"{self.free_voxels:,} -> {self.free_space}"))
         rows.append(("time", f"{self.seconds:.2f} s ({self.scans_per_second:.1f} scans/s)"))
         return rows
 
@@ -168,6 +174,7 @@ def build_map(
     compressed: bool = False,
     progress: Callable[[int], None] | None = None,
     source: str | None = None,
+    free_voxel: float = 0.5,
 ) -> BuildMapSummary:
     """Build ``output`` (binary PCD: x y z, ``observations``, and ``label`` with ``carry_labels``).
 
@@ -176,14 +183,23 @@ def build_map(
     (``tracking``, ``dufomap``, ``none``); ``removal_options`` go to its constructor. With
     ``objects_dir`` the static tracked objects are written there (``docs/object-db.md``); that needs
     ``tracking``. ``progress`` is called with the number of scans done; ``source`` names the
-    session in the object database's index when ``session`` is not a path.
+    session in the object database's index when ``session`` is not a path. ``free_voxel`` > 0 also
+    writes the session's free space at that voxel size beside the map (``prior.free.npz`` for
+    ``prior.pcd``, :mod:`chamelion_cli.mapping.free_space`), which ``detect`` gates with; 0 writes
+    none (and removes a stale one under ``force``).
     """
     t0 = time.perf_counter()
     if not voxel > 0:
         raise InputError(f"voxel size must be positive, got {voxel}")
+    if not (free_voxel >= 0 and np.isfinite(free_voxel)):
+        raise InputError(f"free-space voxel must be >= 0 (0: none), got {free_voxel}")
     output = Path(output)
     objects_path = None if objects_dir is None else Path(objects_dir)
     _check_outputs(output, objects_path, force)
+    free_out = free_space_path(output)
+    if free_out.exists() and not force:
+        raise OutputExistsError(f"{free_out} exists (use --force to overwrite)")
+    free = FreeSpaceBuilder(free_voxel) if free_voxel > 0 else None
     crop = crop or CropOptions()
 
     if isinstance(session, (str, os.PathLike)):
@@ -227,6 +243,8 @@ def build_map(
         summary.points_in += int(np.count_nonzero(scan.valid)) if scan.valid is not None else scan.num_points
         summary.points_mapped += len(frame.points_map)
         method.add(frame)
+        if free is not None:
+            free.add(frame.origin, frame.points_map)
         if progress is not None:
             progress(summary.scans)
     if summary.scans == 0:
@@ -262,6 +280,13 @@ def build_map(
         write_object_db(objects_path, objects, meta=meta, force=force)
         summary.objects = len(objects)
     write_pcd(output, points, fields, compressed=compressed)
+    if free is not None:
+        fs = free.result()
+        write_free_space(free_out, fs)
+        summary.free_space = str(free_out)
+        summary.free_voxels = len(fs)
+    else:
+        free_out.unlink(missing_ok=True)  # a stale one would gate the new map's runs
 
     st = method.stats
     summary.points_removed = st.points_removed

@@ -625,6 +625,7 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
     from scipy.spatial import cKDTree
 
     from chamelion_cli.io.pcd import write_pcd
+    from chamelion_cli.mapping.free_space import FreeSpaceBuilder, free_space_path, write_free_space
 
     world = sc.world
     voxel = sc.voxel
@@ -645,6 +646,8 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
     if "b" not in sc.sessions:
         gone[:] = False
     acc = _MapAccumulator(voxel)
+    # the free space of session A beside the prior map, as build-map writes it (detect gates with it)
+    free = FreeSpaceBuilder()
     per_obj_a = np.zeros(len(world.instances), np.int64)
     tally_a = np.zeros(256, np.int64)
     tick_a = tick("session A", len(plan_a.poses))
@@ -653,7 +656,9 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
         # map classes: 0 static, 2 on objects gone in B (checked against B's world below), 251
         cls = fr.label.copy()
         cls[(cls == Label.STATIC) & gone[fr.instance]] = Label.NEGATIVE
-        acc.add(fr.points_in_map(), cls, fr.intensity)
+        pm = fr.points_in_map()
+        acc.add(pm, cls, fr.intensity)
+        free.add(fr.pose[:3, 3], pm)
         per_obj_a[:] += np.bincount(fr.instance, minlength=len(per_obj_a))
         tally_a[:] += np.bincount(fr.label, minlength=256)
         tick_a(fr)
@@ -678,6 +683,7 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
     write_pcd(
         tmp / "prior_map.pcd", prior_pts, {"intensity": mint[static], "label": prior_lab.astype(np.uint8)}
     )
+    write_free_space(free_space_path(tmp / "prior_map.pcd"), free.result())
     timing["maps_s"] = time.perf_counter() - t0
     _write_tum(tmp / "poses_a.tum", plan_a.stamps_ns, plan_a.poses)
 
@@ -733,7 +739,14 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
         if "b" in sc.sessions:
             j["points_b"] = int(per_obj_b[inst.id])
         objects.append(j)
-    files = ["session_a", "prior_map.pcd", "prior_map_raw.pcd", "poses_a.tum", "scenario.json"]
+    files = [
+        "session_a",
+        "prior_map.pcd",
+        "prior_map.free.npz",
+        "prior_map_raw.pcd",
+        "poses_a.tum",
+        "scenario.json",
+    ]
     if "b" in sc.sessions:
         files += ["session_b", "poses_b.tum"] + (["poses_b_published.tum"] if sc.pose_noise > 0 else [])
     summary = {

@@ -1,0 +1,208 @@
+"""The space the mapping session saw empty: voxels its rays crossed before their returns.
+
+A prior map lists surfaces, not what was looked at. A point of a later scan that lies far from
+every map point is new only if the first session could have seen something there: its rays must
+have passed through that place. Where they never did (behind an object that has since gone, a
+corner the route never faced, the edge of a narrow solid-state cone) nothing is known, and calling
+such a point new is a guess. ``build-map`` writes this record beside the prior map
+(``prior.free.npz`` for ``prior.pcd``); ``detect`` reads it and calls a scan point new only inside
+it (``docs/benchmarks.md``, "Free space of the mapping session").
+
+File format (``.npz``, numpy's zip of arrays), version 1:
+
+- ``format``: the string ``chamelion-free-space``; ``version``: 1;
+- ``voxel``: the voxel edge in metres (float64 scalar);
+- ``keys``: sorted unique int64 voxel keys of the free voxels, as
+  :func:`chamelion_cli.geometry.voxels.pack_keys` packs ``floor(xyz / voxel)`` (map frame);
+- ``margin``: how far short of each return a ray stopped (metres); ``scans``: scans recorded.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from chamelion_cli.errors import InputError
+from chamelion_cli.geometry.voxels import pack_keys, voxel_coords
+
+if TYPE_CHECKING:
+    from chamelion_cli.types import Scan
+
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "FreeSpace",
+    "FreeSpaceBuilder",
+    "free_space_from_scans",
+    "free_space_path",
+    "read_free_space",
+    "write_free_space",
+]
+
+_RAYS_PER_CHUNK = 4096
+FORMAT = "chamelion-free-space"
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class FreeSpace:
+    """Voxels (edge ``voxel`` m, map frame) that the mapping session's rays crossed."""
+
+    voxel: float
+    keys: np.ndarray  # (M,) sorted unique int64
+    margin: float = 0.3
+    scans: int = 0
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def contains(self, points_map: np.ndarray) -> np.ndarray:
+        """(N,) bool: which map-frame points lie in a free voxel (non-finite points: False)."""
+        pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
+        out = np.zeros(len(pts), dtype=bool)
+        ok = np.isfinite(pts).all(axis=1)
+        if not ok.any() or len(self.keys) == 0:
+            return out
+        try:
+            k = pack_keys(voxel_coords(pts[ok], self.voxel))
+        except ValueError:
+            # beyond the packable range: judge point by point what can be packed
+            c = voxel_coords(pts[ok], self.voxel)
+            inside = np.all(np.abs(c) < (1 << 20) - 1, axis=1)
+            sub = np.zeros(len(c), dtype=bool)
+            sub[inside] = self._has(pack_keys(c[inside]))
+            out[ok] = sub
+            return out
+        out[ok] = self._has(k)
+        return out
+
+    def _has(self, k: np.ndarray) -> np.ndarray:
+        pos = np.minimum(np.searchsorted(self.keys, k), len(self.keys) - 1)
+        return self.keys[pos] == k
+
+
+@dataclass
+class FreeSpaceBuilder:
+    """Collects the free voxels of posed scans, one scan at a time.
+
+    Each scan's returns are thinned to one per ``voxel / 2`` cell first: rays to neighbouring
+    returns cross the same voxels, and a 64-beam scan has ~10^5 of them.
+    """
+
+    voxel: float = 0.5
+    margin: float = 0.3
+    max_reach: float = 60.0  # a longer ray counts as free this far only (bounds memory and time)
+    scans: int = 0
+    _parts: list[np.ndarray] = field(default_factory=list)
+    _merged: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    def __post_init__(self) -> None:
+        if not self.voxel > 0:
+            raise InputError(f"free-space voxel must be positive, got {self.voxel}")
+        if not self.margin >= 0:
+            raise InputError(f"free-space margin must be >= 0, got {self.margin}")
+
+    def add(self, origin: np.ndarray, points_map: np.ndarray) -> None:
+        """Record one scan: sensor ``origin`` and its returns (N, 3), both in the map frame."""
+        from chamelion_cli.geometry.raymarch import crossed_voxels
+
+        pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        self.scans += 1
+        if len(pts) == 0:
+            return
+        fine = pack_keys(voxel_coords(pts, 0.5 * self.voxel))
+        _, first = np.unique(fine, return_index=True)
+        ends = pts[first]
+        # in chunks of rays: a ray's voxel list is up to 2 * max_reach / voxel long
+        for lo in range(0, len(ends), _RAYS_PER_CHUNK):
+            crossed = crossed_voxels(
+                origin, ends[lo : lo + _RAYS_PER_CHUNK], self.voxel, self.margin, self.max_reach
+            )
+            self._parts.append(np.unique(pack_keys(crossed)))
+        if len(self._parts) >= 64:
+            self._merge()
+
+    def _merge(self) -> None:
+        if self._parts:
+            self._merged = np.unique(np.concatenate([self._merged, *self._parts]))
+            self._parts = []
+
+    def result(self) -> FreeSpace:
+        """The free voxels recorded so far."""
+        self._merge()
+        return FreeSpace(float(self.voxel), self._merged.copy(), float(self.margin), self.scans)
+
+
+def free_space_from_scans(
+    scans: Iterable[Scan], voxel: float = 0.5, max_range: float = np.inf, margin: float = 0.3
+) -> FreeSpace:
+    """The free space of posed scans (valid returns within ``max_range`` of the sensor; defaults as
+    ``build-map`` and ``simulate`` write it); scans without a pose are skipped."""
+    builder = FreeSpaceBuilder(voxel, margin)
+    for scan in scans:
+        if scan.pose is None:
+            continue
+        pose = np.asarray(scan.pose, dtype=np.float64)
+        pts = np.asarray(scan.points, dtype=np.float64)[:, :3]
+        ok = np.asarray(scan.valid, dtype=bool) & np.isfinite(pts).all(axis=1)
+        ok &= np.linalg.norm(np.nan_to_num(pts), axis=1) <= max_range
+        builder.add(pose[:3, 3], pts[ok] @ pose[:3, :3].T + pose[:3, 3])
+    return builder.result()
+
+
+def free_space_path(prior_path: str | os.PathLike) -> Path:
+    """Where the free space of a prior map lives: ``prior.pcd`` -> ``prior.free.npz``."""
+    p = Path(prior_path)
+    return p.with_name(p.stem + ".free.npz")
+
+
+def write_free_space(path: str | os.PathLike, free: FreeSpace) -> Path:
+    """Write ``free`` to ``path`` (through a temp file renamed into place)."""
+    from chamelion_cli.io.atomic import atomic_path
+
+    path = Path(path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez_compressed(
+            tmp,
+            format=np.array(FORMAT),
+            version=np.array(VERSION),
+            voxel=np.array(free.voxel, dtype=np.float64),
+            margin=np.array(free.margin, dtype=np.float64),
+            scans=np.array(free.scans, dtype=np.int64),
+            keys=np.asarray(free.keys, dtype=np.int64),
+        )
+    return path
+
+
+def read_free_space(path: str | os.PathLike) -> FreeSpace:
+    """Read a free-space file; :class:`InputError` if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"free-space file {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            fmt = str(z["format"]) if "format" in z.files else ""
+            if fmt != FORMAT:
+                raise InputError(f"{path} is not a chamelion free-space file")
+            version = int(z["version"])
+            if version != VERSION:
+                raise InputError(
+                    f"{path}: free-space format version {version}, this chamelion reads {VERSION}"
+                )
+            voxel = float(z["voxel"])
+            keys = np.asarray(z["keys"], dtype=np.int64)
+            margin = float(z["margin"])
+            scans = int(z["scans"])
+    except InputError:
+        raise
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(f"cannot read free-space file {path}: {exc}") from None
+    if not voxel > 0 or keys.ndim != 1 or (len(keys) > 1 and np.any(np.diff(keys) <= 0)):
+        raise InputError(f"{path}: malformed free-space file (voxel {voxel}, keys not sorted and unique)")
+    return FreeSpace(voxel, keys, margin, scans)
