@@ -10,8 +10,10 @@ nor in ``compare``), keeps its per-frame outputs, and replays the scan decision 
 map update: every tau_scan, tau_map in {0.3, ..., 0.9} alone (the paper's Fig. 9), then tau_scan
 with the class threshold tau_change, and tau_map with the update's observation bounds (obs_min /
 obs_max); then (stage 3) evidence fusion with the visibility detector run on the same frames
-(``fuse_scan`` with tau_change, ``fuse_map`` with the bounds); prints IoU_PC and PR/RR/F1 and the
-values it recommends.
+(``fuse_scan`` with tau_change and tau_scan, ``fuse_map`` with the bounds); prints IoU_PC and
+PR/RR/F1 and the values it recommends. Every scan decision passes the free-space gate, as in
+``detect`` (each scenario's ``prior_map.free.npz``; made from session A where a cached scenario
+lacks it).
 ``compare``: chamelion (the default: network + evidence fusion), the network alone (fusion off, its
 own swept values), occupancy and visibility end to end (the CLI's code path), scored with
 ``chamelion score``'s code, on site and office scenarios with 16/32/64-beam and solid-state sensors.

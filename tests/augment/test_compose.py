@@ -208,20 +208,24 @@ def test_raised_objects_are_placed_at_their_elevation(scene):
     assert raised_floor >= 4 and raised_floor > 3 * np.mean([floor_under(plain, p) for p in plain_pc])
 
 
-def test_map_floor_placement_reaches_where_the_scan_sees_no_ground(scene):
-    scan, pose, scan_map, objects = scene
-    ground = scan[:, 2] < -SENSOR_HEIGHT + 0.05
-    horiz = np.hypot(*(scan_map[ground, :2] - ORIGIN[:2]).T)
-    blind = horiz.min()  # the lowest beam meets the floor here (~6.3 m for 15 degrees at 1.7 m)
-    assert blind > 5.5
-    # The map: the scan plus a mapped floor all around (what other scans of the session saw).
+def _scan_and_floor(scan_map: np.ndarray) -> np.ndarray:
+    """A map: the scan plus a mapped floor all around (what other scans of the session saw)."""
     g = np.arange(-20.0, 20.0, 0.2)
     xx, yy = np.meshgrid(g, g)
     floor = np.stack(
         [xx.ravel() + ORIGIN[0], yy.ravel() + ORIGIN[1], np.full(xx.size, ORIGIN[2] - SENSOR_HEIGHT)], 1
     )
     floor = floor[floor[:, 0] < ORIGIN[0] + WALL_X - 0.5]
-    m = np.concatenate([scan_map, floor])
+    return np.concatenate([scan_map, floor])
+
+
+def test_map_floor_placement_reaches_where_the_scan_sees_no_ground(scene):
+    scan, pose, scan_map, objects = scene
+    ground = scan[:, 2] < -SENSOR_HEIGHT + 0.05
+    horiz = np.hypot(*(scan_map[ground, :2] - ORIGIN[:2]).T)
+    blind = horiz.min()  # the lowest beam meets the floor here (~6.3 m for 15 degrees at 1.7 m)
+    assert blind > 5.5
+    m = _scan_and_floor(scan_map)
 
     def dists(samples):
         return np.array([np.hypot(*(p.position[:2] - ORIGIN[:2])) for s in samples for p in s.placements])
@@ -252,13 +256,7 @@ def test_map_floor_placement_reaches_where_the_scan_sees_no_ground(scene):
 def test_objects_stand_beside_the_sensor_but_clear_of_it(scene):
     scan, pose, scan_map, objects = scene
     ground = scan[:, 2] < -SENSOR_HEIGHT + 0.05
-    g = np.arange(-20.0, 20.0, 0.2)
-    xx, yy = np.meshgrid(g, g)
-    floor = np.stack(
-        [xx.ravel() + ORIGIN[0], yy.ravel() + ORIGIN[1], np.full(xx.size, ORIGIN[2] - SENSOR_HEIGHT)], 1
-    )
-    floor = floor[floor[:, 0] < ORIGIN[0] + WALL_X - 0.5]
-    m = np.concatenate([scan_map, floor])
+    m = _scan_and_floor(scan_map)
     nn = NearestNeighbors(m)
     cfg = ComposeConfig(map_ground_share=1.0, pc_per_sample=(4, 5), nc_per_sample=(4, 5), min_range=1.5)
     samples = [
