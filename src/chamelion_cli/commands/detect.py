@@ -202,7 +202,7 @@ def print_summary(console: object, summary: object) -> None:
     table.add_row("scan points (judged)", f"{s.num_points:,} ({s.num_valid:,})")
     table.add_row("positive-change points", f"{s.num_pc:,}")
     if s.free_space is not None:
-        table.add_row("kept static: outside the map's free space", f"{s.num_pc_unseen:,}")
+        table.add_row("kept static: unseen when mapped", f"{s.num_pc_unseen:,}")
     table.add_row("map points observed", f"{s.num_map_observed:,} of {s.num_map_points:,}")
     table.add_row("map points removed", f"{s.num_removed:,}")
     table.add_row("speed", f"{s.scans_per_second:.1f} scans/s ({s.seconds:.1f} s)")
