@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from chamelion_cli.geometry.voxels import VoxelIndex, pack_keys, voxelize
+from chamelion_cli.geometry.voxels import VoxelIndex, lookup_keys, pack_keys, voxelize
 from chamelion_cli.mapping.accumulator import UNLABELLED, VoxelAccumulator
 
 
@@ -177,3 +177,13 @@ def test_streamed_equals_batch_voxelize(points, voxel):
     by_key = dict(zip(acc.voxel_keys(ids).tolist(), acc.centroids(ids), strict=True))
     for key, c in zip(grid.keys.tolist(), batch_c, strict=True):
         np.testing.assert_allclose(by_key[key], c, atol=1e-9)
+
+
+def test_lookup_keys_finds_present_keys_and_marks_absent_ones():
+    table = pack_keys(np.array([[0, 0, 0], [1, 2, 3], [-5, 4, 0]]))
+    table.sort()
+    query = pack_keys(np.array([[1, 2, 3], [9, 9, 9], [-5, 4, 0], [0, 0, 0], [-6, 0, 0]]))
+    idx = lookup_keys(table, query)
+    assert (idx >= 0).tolist() == [True, False, True, True, False]
+    np.testing.assert_array_equal(table[idx[idx >= 0]], query[idx >= 0])
+    assert lookup_keys(np.zeros(0, np.int64), query).tolist() == [-1] * 5

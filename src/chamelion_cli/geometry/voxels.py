@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["VoxelGrid", "VoxelIndex", "pack_keys", "unpack_keys", "voxel_coords", "voxelize"]
+__all__ = ["VoxelGrid", "VoxelIndex", "lookup_keys", "pack_keys", "unpack_keys", "voxel_coords", "voxelize"]
 
 # 21 bits per axis: +-1,048,575 voxels, i.e. +-104 km at 0.1 m. Packed keys sort like (x, y, z).
 _BITS = 21
@@ -23,6 +23,14 @@ def pack_keys(coords: np.ndarray) -> np.ndarray:
     if c.size and (c.min() < 0 or c.max() > _MASK):
         raise ValueError("voxel coordinates exceed the packable range (+-2^20 voxels per axis)")
     return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
+
+
+def lookup_keys(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """Index of each of ``keys`` in the sorted unique ``sorted_keys`` (-1 where absent)."""
+    if sorted_keys.size == 0:
+        return np.full(np.shape(keys), -1, dtype=np.int64)
+    pos = np.minimum(np.searchsorted(sorted_keys, keys), sorted_keys.size - 1)
+    return np.where(sorted_keys[pos] == keys, pos, -1)
 
 
 def unpack_keys(keys: np.ndarray) -> np.ndarray:

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from chamelion_cli.errors import InputError
-from chamelion_cli.geometry.voxels import pack_keys, voxel_coords
+from chamelion_cli.geometry.voxels import lookup_keys, pack_keys, voxel_coords
 
 if TYPE_CHECKING:
     from chamelion_cli.types import Scan
@@ -75,15 +75,11 @@ class FreeSpace:
             c = voxel_coords(pts[ok], self.voxel)
             inside = np.all(np.abs(c) < (1 << 20) - 1, axis=1)
             sub = np.zeros(len(c), dtype=bool)
-            sub[inside] = self._has(pack_keys(c[inside]))
+            sub[inside] = lookup_keys(self.keys, pack_keys(c[inside])) >= 0
             out[ok] = sub
             return out
-        out[ok] = self._has(k)
+        out[ok] = lookup_keys(self.keys, k) >= 0
         return out
-
-    def _has(self, k: np.ndarray) -> np.ndarray:
-        pos = np.minimum(np.searchsorted(self.keys, k), len(self.keys) - 1)
-        return self.keys[pos] == k
 
 
 @dataclass

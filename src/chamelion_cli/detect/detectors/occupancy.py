@@ -29,7 +29,7 @@ from chamelion_cli.detect.detectors._ground import MapGround
 from chamelion_cli.detect.detectors._kernels import SEEN, frame_ray_pass
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
 from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec
-from chamelion_cli.geometry.voxels import pack_keys, unpack_keys, voxel_coords
+from chamelion_cli.geometry.voxels import lookup_keys, pack_keys, unpack_keys, voxel_coords
 
 if TYPE_CHECKING:
     from chamelion_cli.detect.config import DetectConfig
@@ -68,15 +68,6 @@ class OccupancyOptions:
             raise ValueError("dilate must be 0 or 1")
 
 
-def _lookup(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
-    """Index of each key in ``sorted_keys`` (-1 where absent)."""
-    if sorted_keys.size == 0:
-        return np.full(keys.shape, -1, dtype=np.int64)
-    pos = np.searchsorted(sorted_keys, keys)
-    pos = np.minimum(pos, sorted_keys.size - 1)
-    return np.where(sorted_keys[pos] == keys, pos, -1)
-
-
 @register_detector
 class OccupancyDetector:
     """Voxel occupancy comparison with a ray free-space test (see the module docstring)."""
@@ -107,11 +98,11 @@ class OccupancyDetector:
 
     def _neighbour_hits(self, coords: np.ndarray, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For voxel coords: found in ``table`` as is, and found in a face neighbour."""
-        own = _lookup(table, pack_keys(coords)) >= 0
+        own = lookup_keys(table, pack_keys(coords)) >= 0
         near = np.zeros_like(own)
         if self.options.dilate:
             for off in _FACES[1:]:
-                near |= _lookup(table, pack_keys(coords + off)) >= 0
+                near |= lookup_keys(table, pack_keys(coords + off)) >= 0
         return own, near
 
     def detect(self, frame: FrameInput) -> DetectionOutput:
@@ -134,7 +125,7 @@ class OccupancyDetector:
         ucoords = unpack_keys(skeys)
         own, near = self._neighbour_hits(ucoords, self._map_keys)
         cells = np.floor(ucoords[:, :2] * o.voxel / o.known_cell + 1e-9).astype(np.int64)
-        known = _lookup(self._known, pack_keys(np.c_[cells, np.zeros(len(cells), np.int64)])) >= 0
+        known = lookup_keys(self._known, pack_keys(np.c_[cells, np.zeros(len(cells), np.int64)])) >= 0
         vox_p = np.where(own, 0.05, np.where(near, 0.2, np.where(known, 0.9, 0.5)))
         vox_c = np.where(own, 1.0, np.where(near, 0.7, 0.0))
         p_change[vi] = vox_p[sinv]
@@ -161,7 +152,7 @@ class OccupancyDetector:
             occupied = np.zeros(nvox, dtype=bool)
             offsets = _FACES if o.dilate else _FACES[:1]
             for off in offsets:
-                idx = _lookup(self._map_keys, pack_keys(ucoords + off))
+                idx = lookup_keys(self._map_keys, pack_keys(ucoords + off))
                 occupied[idx[idx >= 0]] = True
             free = np.bincount(local_vox[seen], minlength=nvox) > 0
             v_occ = occupied[local_vox]

@@ -42,7 +42,7 @@ from chamelion_cli.detect.detectors._ground import MapGround
 from chamelion_cli.detect.detectors._kernels import frame_ray_pass, observation, zbuffer
 from chamelion_cli.detect.detectors.base import DetectionOutput, FrameInput, build_options, register_detector
 from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec, project
-from chamelion_cli.geometry.voxels import pack_keys, voxel_coords
+from chamelion_cli.geometry.voxels import lookup_keys, pack_keys, voxel_coords
 
 if TYPE_CHECKING:
     from chamelion_cli.detect.config import DetectConfig
@@ -187,9 +187,8 @@ class VisibilityDetector:
                 # whose voxel holds scan points of this frame is not gone, whatever its own ray says
                 vkeys, vox, flag = self._support
                 skeys = pack_keys(voxel_coords(frame.points_map[valid], o.support_voxel))
-                pos = np.searchsorted(vkeys, skeys)
-                pos = np.minimum(pos, len(vkeys) - 1)
-                touched = pos[vkeys[pos] == skeys]
+                touched = lookup_keys(vkeys, skeys)
+                touched = touched[touched >= 0]
                 flag[touched] = True
                 supported = flag[vox[frame.map_indices]]
                 flag[touched] = False
