@@ -151,18 +151,17 @@ def replay(
     tau_change: float = 0.5,
     fuse_scan: float = 0.0,
     fuse_map: float = 0.0,
-    gate: bool = True,
 ) -> tuple[ScanCounts, MapCounts]:
     """The pipeline's decision and map update on recorded outputs, for one setting (the fusion
-    weights need outputs recorded with ``fusion``; see ``FrameProcessor.process``). ``gate``: the
-    free-space gate, as ``detect`` applies it when the prior map has its free space beside it."""
+    weights need outputs recorded with ``fusion``; see ``FrameProcessor.process``), with the
+    free-space gate where the scenario had its free space recorded, as ``detect`` applies it."""
     sc = ScanCounts()
     cfg = MapUpdateConfig(prior=prior, tau_map=tau_map, obs_min=obs[0], obs_max=obs[1])
     lo = LogOddsMap(rec["n_map"], cfg)
     for f in rec["frames"]:
         p = f["p"] if fuse_scan == 0 else fuse_p_change(f["p"], f["p_v"], fuse_scan)
         change = decide_scan(p, f["c"], f["valid"], tau_scan, tau_change)
-        if gate and f.get("free") is not None:
+        if f["free"] is not None:
             gate_unobserved(change, f["free"])
         sc = sc + scan_counts(f["gt"], change)
         lo.update(f["idx"], f["pr"], f["mc"])
@@ -291,8 +290,8 @@ def _sweep_fusion(srecs: list, recs: list, chosen: dict, record: dict) -> dict:
     setting nearest none. Records the grids in ``record``.
 
     tau_scan is searched again here: with the free-space gate the network alone does best at 0.9,
-    where the fused rule loses ~0.01 mean IoU_PC against 1.0 (docs/benchmarks.md, "Free space of
-    the mapping session")."""
+    where the fused rule's choice scored 0.850 mean IoU_PC against 0.865 at 1.0 on the tuning
+    seeds (docs/benchmarks.md, "Free space of the mapping session")."""
     ts0, tm = chosen["tau_scan"], chosen["tau_map"]
 
     def scan_cell(ts: float, fs: float, tc: float) -> tuple[float, float]:

@@ -85,9 +85,10 @@ def test_free_space_sees_in_front_of_the_container_not_behind_it():
             [10.1, 0.0, 1.5],  # the hidden wall's place
             [7.0, 0.0, 1.0],  # right behind the container
             [np.nan, 0.0, 0.0],
+            [1e7, 0.0, 1.0],  # beyond what a voxel key can hold: in no recorded voxel
         ]
     )
-    assert free.contains(probe).tolist() == [True, True, False, False, False]
+    assert free.contains(probe).tolist() == [True, True, False, False, False, False]
 
 
 def test_free_space_file_round_trip_and_errors(tmp_path):
@@ -116,11 +117,7 @@ def test_gate_turns_only_new_points_outside_free_space():
     change = np.array([1, 1, 0, 255, 1], dtype=np.uint8)
     inside = np.array([True, False, False, False, True])
     assert gate_unobserved(change, inside) == 1
-    assert change.tolist() == [1, 0, 0, 255, 1]
-    # a mask over the positive points only, in order
-    change = np.array([1, 0, 1], dtype=np.uint8)
-    assert gate_unobserved(change, np.array([False, True])) == 1
-    assert change.tolist() == [0, 0, 1]
+    assert change.tolist() == [1, 0, 0, 255, 1]  # static and unknown points stay as they were
 
 
 def _prior() -> PriorMap:

@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from chamelion_cli.geometry.voxels import VoxelIndex, lookup_keys, pack_keys, voxelize
+from chamelion_cli.geometry.voxels import VoxelIndex, lookup_keys, pack_keys, packable, voxelize
 from chamelion_cli.mapping.accumulator import UNLABELLED, VoxelAccumulator
 
 
@@ -187,3 +187,7 @@ def test_lookup_keys_finds_present_keys_and_marks_absent_ones():
     assert (idx >= 0).tolist() == [True, False, True, True, False]
     np.testing.assert_array_equal(table[idx[idx >= 0]], query[idx >= 0])
     assert lookup_keys(np.zeros(0, np.int64), query).tolist() == [-1] * 5
+    # what pack_keys can hold: +-2^20 voxels per axis
+    edge = np.array([[-(1 << 20), 0, 0], [(1 << 20) - 1, 0, 0], [1 << 20, 0, 0], [0, 0, -(1 << 20) - 1]])
+    assert packable(edge).tolist() == [True, True, False, False]
+    pack_keys(edge[:2])

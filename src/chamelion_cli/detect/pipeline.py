@@ -33,7 +33,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -88,18 +88,13 @@ def gate_unobserved(change: np.ndarray, in_free_space: np.ndarray) -> int:
     """The free-space gate, in place: a point called new that lies outside the mapping session's
     free space becomes static (nothing says it was not there). Returns how many were turned.
 
-    ``in_free_space`` is either a mask over all points or over the positive ones only, in order.
-    Why: the prior map lists surfaces, not where the first session looked; a surface it never saw
+    ``in_free_space``: per point, whether it lies in that free space. Why: the prior map lists surfaces, not where the first session looked; a surface it never saw
     (behind a container that has since gone, outside a narrow solid-state cone) is no change
     (:mod:`chamelion_cli.mapping.free_space`; docs/benchmarks.md, "Free space of the mapping session").
     """
-    new = np.flatnonzero(change == Label.POSITIVE)
-    inside = np.asarray(in_free_space, dtype=bool)
-    if inside.shape[0] == change.shape[0]:
-        inside = inside[new]
-    turned = new[~inside]
+    turned = (change == Label.POSITIVE) & ~np.asarray(in_free_space, dtype=bool)
     change[turned] = Label.STATIC
-    return int(turned.size)
+    return int(np.count_nonzero(turned))
 
 
 def fuse_p_change(p_change: np.ndarray, p_fused: np.ndarray, weight: float) -> np.ndarray:
@@ -270,8 +265,11 @@ class FrameProcessor:
         )
         unseen = 0
         if self.free_space is not None:
+            # looked up for the points called new only: a few percent of the scan
             new = change == Label.POSITIVE
-            unseen = gate_unobserved(change, self.free_space.contains(frame.points_map[new]))
+            inside = np.ones(len(change), dtype=bool)
+            inside[new] = self.free_space.contains(frame.points_map[new])
+            unseen = gate_unobserved(change, inside)
         p_change = np.where(frame.valid, p_fused, 0.0).astype(np.float32)
         confidence = np.where(frame.valid, out.confidence, 0.0).astype(np.float32)
         t3 = time.perf_counter()
@@ -406,7 +404,7 @@ def detect(
     align: bool | None = None,
     initial_pose: str | None = None,
     notice: Any = None,
-    free_space: str | os.PathLike[str] | bool | None = None,
+    free_space: str | os.PathLike[str] | Literal[False] | None = None,
     **config: Any,
 ) -> RunSummary:
     """Run change detection over a session against a prior map and write the run directory.
@@ -661,18 +659,16 @@ def _run(
 
 
 def resolve_free_space(
-    map_path: str | os.PathLike[str], free_space: str | os.PathLike[str] | bool | None
+    map_path: str | os.PathLike[str], free_space: str | os.PathLike[str] | Literal[False] | None
 ) -> tuple[FreeSpace | None, Path | None]:
     """The free space a run gates with, and its file: ``None`` takes the file beside the map
     (``prior.free.npz`` for ``prior.pcd``, see :func:`~chamelion_cli.mapping.free_space.free_space_path`)
-    when there is one, ``False`` none, ``True`` that file (it must exist), a path that file."""
+    when there is one, ``False`` none, a path that file (it must exist)."""
     if free_space is False:
         return None, None
-    if free_space is None or free_space is True:
+    if free_space is None:
         path = free_space_path(map_path)
         if not path.is_file():
-            if free_space is True:
-                raise InputError(f"no free-space file beside the map: {path} does not exist")
             return None, None
     else:
         path = Path(free_space)

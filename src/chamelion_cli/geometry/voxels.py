@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["VoxelGrid", "VoxelIndex", "lookup_keys", "pack_keys", "unpack_keys", "voxel_coords", "voxelize"]
+__all__ = [
+    "VoxelGrid",
+    "VoxelIndex",
+    "lookup_keys",
+    "pack_keys",
+    "packable",
+    "unpack_keys",
+    "voxel_coords",
+    "voxelize",
+]
 
 # 21 bits per axis: +-1,048,575 voxels, i.e. +-104 km at 0.1 m. Packed keys sort like (x, y, z).
 _BITS = 21
@@ -23,6 +32,12 @@ def pack_keys(coords: np.ndarray) -> np.ndarray:
     if c.size and (c.min() < 0 or c.max() > _MASK):
         raise ValueError("voxel coordinates exceed the packable range (+-2^20 voxels per axis)")
     return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
+
+
+def packable(coords: np.ndarray) -> np.ndarray:
+    """(N,) bool: which rows of (N, 3) voxel coordinates :func:`pack_keys` can pack."""
+    c = np.asarray(coords, dtype=np.int64) + _OFFSET
+    return np.all((c >= 0) & (c <= _MASK), axis=1)
 
 
 def lookup_keys(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:

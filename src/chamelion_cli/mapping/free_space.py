@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from chamelion_cli.errors import InputError
-from chamelion_cli.geometry.voxels import lookup_keys, pack_keys, voxel_coords
+from chamelion_cli.geometry.voxels import lookup_keys, pack_keys, packable, voxel_coords
 
 if TYPE_CHECKING:
     from chamelion_cli.types import Scan
@@ -65,20 +65,13 @@ class FreeSpace:
         """(N,) bool: which map-frame points lie in a free voxel (non-finite points: False)."""
         pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
         out = np.zeros(len(pts), dtype=bool)
-        ok = np.isfinite(pts).all(axis=1)
-        if not ok.any() or len(self.keys) == 0:
+        ok = np.flatnonzero(np.isfinite(pts).all(axis=1))
+        if len(ok) == 0 or len(self.keys) == 0:
             return out
-        try:
-            k = pack_keys(voxel_coords(pts[ok], self.voxel))
-        except ValueError:
-            # beyond the packable range: judge point by point what can be packed
-            c = voxel_coords(pts[ok], self.voxel)
-            inside = np.all(np.abs(c) < (1 << 20) - 1, axis=1)
-            sub = np.zeros(len(c), dtype=bool)
-            sub[inside] = lookup_keys(self.keys, pack_keys(c[inside])) >= 0
-            out[ok] = sub
-            return out
-        out[ok] = lookup_keys(self.keys, k) >= 0
+        c = voxel_coords(pts[ok], self.voxel)
+        # a point beyond the packable range lies in no recorded voxel
+        fits = packable(c)
+        out[ok[fits]] = lookup_keys(self.keys, pack_keys(c[fits])) >= 0
         return out
 
 
