@@ -21,7 +21,7 @@ _API = {
     "write_pcd": "chamelion_cli.io.pcd",
     "build_map": "chamelion_cli.mapping.build",
     "BuildMapSummary": "chamelion_cli.mapping.build",
-    "load_object_db": "chamelion_cli.mapping.objects",
+    "load_object_db": "chamelion_cli.mapping.object_db",
     "score_map_cleaning": "chamelion_cli.score.map_cleaning",
     "detect": "chamelion_cli.detect.pipeline",
     "RunSummary": "chamelion_cli.detect.pipeline",

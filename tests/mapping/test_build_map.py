@@ -10,7 +10,7 @@ import pytest
 from chamelion_cli.errors import InputError, OutputExistsError, PoseError
 from chamelion_cli.io.pcd import read_pcd, write_pcd
 from chamelion_cli.mapping.build import CropOptions, build_map
-from chamelion_cli.mapping.objects import load_object_db
+from chamelion_cli.mapping.object_db import load_object_db
 from chamelion_cli.score.map_cleaning import score_map_cleaning
 
 from .scene import Box, Scene, session

@@ -9,7 +9,7 @@ import pytest
 
 from chamelion_cli.cli import run
 from chamelion_cli.io.pcd import read_pcd, write_pcd
-from chamelion_cli.mapping.objects import load_object_db
+from chamelion_cli.mapping.object_db import load_object_db
 
 
 @pytest.fixture(scope="module")

@@ -65,7 +65,7 @@ def run_augment(
     from chamelion_cli.geometry.ground import make_ground_segmenter
     from chamelion_cli.io.pcd import read_pcd
     from chamelion_cli.io.session import open_session
-    from chamelion_cli.mapping.objects import load_object_db
+    from chamelion_cli.mapping.object_db import load_object_db
 
     console = Console(stderr=True)
     pc = parse_range(pc_range, "--pc")

@@ -46,7 +46,7 @@ def templates_from_db(
     min_points: int = 50,
     map_points: np.ndarray | None = None,
 ) -> list[ObjectTemplate]:
-    """Object templates from an :class:`~chamelion_cli.mapping.objects.ObjectDatabase`.
+    """Object templates from an :class:`~chamelion_cli.mapping.object_db.ObjectDatabase`.
 
     Objects larger than ``max_side`` (horizontal) or ``max_height``, or with fewer than
     ``min_points`` accumulated points, are left out: a wall fragment or a few stray returns make

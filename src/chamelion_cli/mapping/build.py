@@ -268,7 +268,7 @@ def build_map(
 
     objects = method.objects()
     if objects_path is not None:
-        from chamelion_cli.mapping.objects import write_object_db
+        from chamelion_cli.mapping.object_db import write_object_db
 
         meta = {
             "voxel": voxel,

@@ -52,7 +52,7 @@ from chamelion_cli.geometry.cluster import Cluster, cluster_points, describe_clu
 from chamelion_cli.geometry.ground import GroundGrid, make_ground_segmenter
 from chamelion_cli.geometry.tracking import MultiObjectTracker, Track, TrackerConfig
 from chamelion_cli.mapping.accumulator import VoxelAccumulator
-from chamelion_cli.mapping.objects import ObjectRecord, ObjectSnapshot
+from chamelion_cli.mapping.object_db import ObjectRecord, ObjectSnapshot
 from chamelion_cli.mapping.removal import HighDynamicRemoval, MapFrame, register_removal
 
 __all__ = ["TrackingRemoval"]
