@@ -11,7 +11,7 @@ __all__ = ["Label", "PriorMap", "Scan", "as_pose"]
 
 
 class Label(IntEnum):
-    """Per-point label codes (``shared/docs/data-contract.md``)."""
+    """Per-point label codes (``docs/data-contract.md``)."""
 
     STATIC = 0
     POSITIVE = 1  # present now, absent from the prior map (scans)

@@ -1,6 +1,6 @@
 """The detect output bag (a rosbag2 directory with MCAP storage, built on :class:`BagWriter`).
 
-Layout of a run directory (``shared/docs/data-contract.md``)::
+Layout of a run directory (``docs/data-contract.md``)::
 
     RUN_DIR/
       bag/                 rosbag2 (metadata.yaml + .mcap): ros2 bag play RUN_DIR/bag, or open in Foxglove
