@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 from typing import Any
 
 from chamelion_cli.errors import InputError, OutputExistsError
+from chamelion_cli.io.atomic import atomic_dir
 
 __all__ = ["parse_range", "run_augment"]
 
@@ -33,7 +33,6 @@ def _prepare_output(output: Path, force: bool) -> None:
                 raise OutputExistsError(f"{output} exists and is not empty (use --force)")
             if not (output / "manifest.json").is_file() and not (output / "shards").is_dir():
                 raise InputError(f"refusing to replace {output}: it is not a training directory")
-            shutil.rmtree(output)
 
 
 def run_augment(
@@ -54,8 +53,6 @@ def run_augment(
     min_range: float = 3.0,
 ) -> dict[str, Any]:
     """Read the inputs, compose, write, and print the summary table; returns the manifest."""
-    import tempfile
-
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
@@ -105,32 +102,26 @@ def run_augment(
         "scans": len(scans),
         "ground": ground,
     }
-    output.parent.mkdir(parents=True, exist_ok=True)
     # Compose into a temporary sibling and rename: an interrupted run leaves no half-written set.
-    tmp = Path(tempfile.mkdtemp(prefix=f".{output.name}.partial-", dir=output.parent))
-    try:
-        with Progress(
+    with (
+        atomic_dir(output, force=force, empty_ok=True) as tmp,
+        Progress(
             TextColumn("composing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
-        ) as bar:
-            task = bar.add_task("compose", total=samples)
-            result = augment_session(
-                scans,
-                prior.points,
-                templates,
-                tmp,
-                samples=samples,
-                seed=seed,
-                config=cfg,
-                ground=segmenter,
-                source=source,
-                progress=lambda done, total: bar.update(task, completed=done),
-            )
-        if output.exists():
-            output.rmdir()
-        tmp.rename(output)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        ) as bar,
+    ):
+        task = bar.add_task("compose", total=samples)
+        result = augment_session(
+            scans,
+            prior.points,
+            templates,
+            tmp,
+            samples=samples,
+            seed=seed,
+            config=cfg,
+            ground=segmenter,
+            source=source,
+            progress=lambda done, total: bar.update(task, completed=done),
+        )
     c = result.counts
     table = Table(title=f"augment → {output}", show_header=True)
     table.add_column("item")

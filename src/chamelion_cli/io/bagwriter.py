@@ -13,16 +13,14 @@ and, because rosbags embeds the same YAML in the MCAP file, in the MCAP metadata
 ``open_session(...).metadata`` gives it back.
 
 The bag is written into a hidden temp directory beside the target and renamed into place on a
-successful close; if the ``with`` block raises, the temp directory is removed and nothing appears
-under the final name.
+successful close (:func:`chamelion_cli.io.atomic.atomic_dir`); if the ``with`` block raises, the
+temp directory is removed and nothing appears under the final name.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import shutil
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -30,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from chamelion_cli.errors import OutputExistsError
 from chamelion_cli.geometry.transforms import quat_from_matrix
+from chamelion_cli.io.atomic import atomic_dir
 from chamelion_cli.io.cdr import serialize_pointcloud2
 from chamelion_cli.io.pointcloud2 import pack_pointcloud2
 
@@ -67,12 +65,10 @@ class BagWriter:
         """
         self.path = Path(path)
         self.overwrite = overwrite
-        if self.path.exists() and not overwrite:
-            raise OutputExistsError(f"{self.path} exists already (use --force to overwrite)")
+        self._out = atomic_dir(self.path, force=overwrite)
         if compression not in (None, "zstd"):
             raise ValueError(f"unknown compression {compression!r} (None or 'zstd')")
         self.compression = compression
-        self._tmpdir: Path | None = None
         self._writer: Any = None
         self._ts: Any = None
         self._connections: dict[str, tuple[str, Any]] = {}
@@ -84,12 +80,10 @@ class BagWriter:
         """Open the temp directory and the underlying writer (``with`` does this)."""
         from rosbags.rosbag2 import StoragePlugin, Writer
 
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmpdir = Path(
-            tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent)
-        )
-        # The inner directory carries the final name so that the .mcap file inside is named after it.
-        self._writer = Writer(self._tmpdir / self.path.name, version=9, storage_plugin=StoragePlugin.MCAP)
+        tmp = self._out.open()
+        # rosbags' Writer makes its directory itself and names the .mcap after it: the bag is built
+        # one level down under the final name and lifted into the temporary on close.
+        self._writer = Writer(tmp / self.path.name, version=9, storage_plugin=StoragePlugin.MCAP)
         if self.compression == "zstd":
             from rosbags.rosbag2 import CompressionFormat, CompressionMode
 
@@ -102,24 +96,17 @@ class BagWriter:
         """Finish the bag and move it to its final name."""
         if self._writer is None:
             return
-        assert self._tmpdir is not None
+        tmp = self._out.tmp
+        assert tmp is not None
         for key, value in self._custom.items():
             self._writer.set_custom_data(key, value)
         self._writer.close()
         self._writer = None
-        built = self._tmpdir / self.path.name
-        if self.path.exists() or self.path.is_symlink():
-            if not self.overwrite:
-                self._discard()
-                raise OutputExistsError(f"{self.path} appeared while writing; not overwriting it")
-            # Move the old one aside first so the final name is never half-populated.
-            trash = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".old", dir=self.path.parent))
-            os.replace(self.path, trash / "old")
-            os.replace(built, self.path)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(built, self.path)
-        self._discard()
+        built = tmp / self.path.name
+        for entry in built.iterdir():
+            os.replace(entry, tmp / entry.name)
+        built.rmdir()
+        self._out.commit()
 
     def abort(self) -> None:
         """Drop everything written so far; nothing is left under the final name."""
@@ -127,12 +114,7 @@ class BagWriter:
             with contextlib.suppress(Exception):  # aborting must not mask the original error
                 self._writer.abort()
             self._writer = None
-        self._discard()
-
-    def _discard(self) -> None:
-        if self._tmpdir is not None:
-            shutil.rmtree(self._tmpdir, ignore_errors=True)
-            self._tmpdir = None
+        self._out.discard()
 
     def __enter__(self) -> BagWriter:
         return self.open()

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from chamelion_cli.errors import InputError, OutputExistsError
+from chamelion_cli.io.atomic import atomic_dir
 
 __all__ = [
     "FORMAT",
@@ -131,10 +130,9 @@ def write_object_db(
                 raise OutputExistsError(f"objects directory {final} exists and is not empty (use --force)")
             if not (final / "index.json").is_file():
                 raise InputError(f"refusing to replace {final}: it is not an object database (no index.json)")
-    parent = final.parent
+    out = atomic_dir(final, force=force, empty_ok=True)
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.partial-", dir=parent))
+        tmp = out.open()
     except OSError as exc:
         raise InputError(f"cannot create objects directory {final}: {exc.strerror or exc}") from None
     try:
@@ -161,11 +159,9 @@ def write_object_db(
             )
         index = {"format": FORMAT, "version": VERSION, **(meta or {}), "objects": entries}
         (tmp / "index.json").write_text(json.dumps(index, indent=1) + "\n")
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
+        out.commit()
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        out.discard()
         raise
     return final
 

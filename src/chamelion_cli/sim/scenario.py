@@ -13,8 +13,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -24,6 +22,7 @@ import numpy as np
 
 from chamelion_cli.errors import InputError, OutputExistsError
 from chamelion_cli.geometry.transforms import quat_from_matrix
+from chamelion_cli.io.atomic import atomic_dir, check_output_dir
 from chamelion_cli.sim import objects as lib
 from chamelion_cli.sim.agents import Agent, agent_rows, plan_agents
 from chamelion_cli.sim.scenes import SCENES, Scene, build_scene
@@ -590,8 +589,7 @@ def simulate_scenario(
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise OutputExistsError(f"{out} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise OutputExistsError(f"{out} exists and is not empty (use --force to overwrite)")
+    check_output_dir(out, force=force, empty_ok=True)
     t_start = time.perf_counter()
     sc = build_scenario(
         scene=scene, sensor=sensor, seed=seed, frames=frames, frames_b=frames_b, pose_noise=pose_noise,
@@ -599,25 +597,10 @@ def simulate_scenario(
         voxel=voxel, single_session=single_session,
     )  # fmt: skip
     t_plan = time.perf_counter() - t_start
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the result should not be
-    try:
+    with atomic_dir(out, force=force, empty_ok=True) as tmp:
         summary = _run(sc, tmp, progress)
         summary["timing"]["plan_s"] = round(t_plan, 3)
         (tmp / "scenario.json").write_text(json.dumps(summary, indent=2, sort_keys=False) + "\n")
-        if out.exists():
-            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-            os.replace(out, trash / "old")
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return summary
 
 
