@@ -201,3 +201,15 @@ def test_agrees_with_open3d_embree_on_boxes_and_ground() -> None:
     assert np.mean(np.isfinite(ours) == np.isfinite(theirs)) > 0.999
     both = np.isfinite(ours) & np.isfinite(theirs)
     assert np.mean(np.abs(ours[both] - theirs[both]) < 1e-3) > 0.999
+
+
+def test_rotation_helpers_follow_the_rpy_convention():
+    from chamelion_cli.geometry.transforms import matrix_from_xyz_rpy, rot_rpy, rot_x, rot_y, rot_z
+
+    np.testing.assert_allclose(rot_z(math.pi / 2) @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(rot_x(math.pi / 2) @ [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], atol=1e-15)
+    np.testing.assert_allclose(rot_y(math.pi / 2) @ [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], atol=1e-15)
+    for roll, pitch, yaw in [(0.1, -0.2, 2.5), (-1.0, 0.4, -3.0)]:
+        r = rot_rpy(roll, pitch, yaw)
+        np.testing.assert_allclose(r, matrix_from_xyz_rpy(0, 0, 0, roll, pitch, yaw)[:3, :3], atol=1e-15)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-15)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -11,6 +13,10 @@ __all__ = [
     "matrix_from_xyz_quat",
     "matrix_from_xyz_rpy",
     "quat_from_matrix",
+    "rot_rpy",
+    "rot_x",
+    "rot_y",
+    "rot_z",
     "rotation_angle_deg",
     "slerp",
     "transform_points",
@@ -48,6 +54,34 @@ def quat_from_matrix(r: np.ndarray) -> np.ndarray:
     q = np.asarray(q)
     q /= np.linalg.norm(q)
     return -q if q[3] < 0 else q
+
+
+def rot_x(angle: float) -> np.ndarray:
+    """3x3 rotation about +x by ``angle`` radians."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(angle: float) -> np.ndarray:
+    """3x3 rotation about +y by ``angle`` radians."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(angle: float) -> np.ndarray:
+    """3x3 rotation about +z by ``angle`` radians (a yaw)."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rot_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """3x3 rotation ``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` from the three matrices above.
+
+    The same convention as :func:`matrix_from_xyz_rpy`, which writes the product out in closed
+    form: the two can differ in the last bit, so code that must reproduce its output bit for bit
+    keeps using the one it used.
+    """
+    return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
 
 
 def matrix_from_xyz_quat(xyz: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from chamelion_cli.errors import InputError, OutputExistsError
-from chamelion_cli.geometry.transforms import quat_from_matrix
+from chamelion_cli.geometry.transforms import matrix_from_xyz_rpy, quat_from_matrix
 from chamelion_cli.io.atomic import atomic_dir, check_output_dir
 from chamelion_cli.sim import objects as lib
 from chamelion_cli.sim.agents import Agent, agent_rows, plan_agents
@@ -127,12 +127,6 @@ def _split_counts(total: int, mix: tuple[float, float, float]) -> tuple[int, int
     for i in np.argsort(-(raw - out), kind="stable")[: total - out.sum()]:
         out[i] += 1
     return int(out[0]), int(out[1]), int(out[2])
-
-
-def _pose_from(x: float, y: float, z: float, roll: float, pitch: float, yaw: float) -> np.ndarray:
-    from chamelion_cli.geometry.transforms import matrix_from_xyz_rpy
-
-    return matrix_from_xyz_rpy(x, y, z, roll, pitch, yaw)
 
 
 def _near(points_xy: np.ndarray, x: float, y: float, radius: float) -> bool:
@@ -396,14 +390,14 @@ def build_scenario(
         lv = pose_noise
         d = rp.normal(0, 0.05 * lv, 3)
         ang = np.radians(rp.normal(0, [1.0 * lv, 1.0 * lv, 2.0 * lv]))
-        rot = _pose_from(0, 0, 0, *ang)
+        rot = matrix_from_xyz_rpy(0, 0, 0, *ang)
         c = poses_b[0, :3, 3]
         offset[:3, :3] = rot[:3, :3]
         offset[:3, 3] = c - rot[:3, :3] @ c + d
         for k in range(frames_b):
             jd = rp.normal(0, 0.005 * lv, 3)
             ja = np.radians(rp.normal(0, 0.05 * lv, 3))
-            published_b[k] = offset @ poses_b[k] @ _pose_from(*jd, *ja)
+            published_b[k] = offset @ poses_b[k] @ matrix_from_xyz_rpy(*jd, *ja)
 
     step = round(1e9 / rate)
     sessions = {

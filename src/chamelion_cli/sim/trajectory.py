@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from chamelion_cli.geometry.transforms import rot_rpy
 from chamelion_cli.sim.scenes import Layout
 from chamelion_cli.sim.world import Ground
 
@@ -256,13 +257,7 @@ def platform_poses(
     z = h0 + platform.height + (0.02 if platform.name == "walk" else 0.0) * np.sin(2 * math.pi * 1.8 * t)
     out = np.zeros((frames, 4, 4))
     for k in range(frames):
-        cr, sr = math.cos(roll[k]), math.sin(roll[k])
-        cp, sp = math.cos(pitch[k]), math.sin(pitch[k])
-        cy, sy = math.cos(yaw[k]), math.sin(yaw[k])
-        rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-        out[k, :3, :3] = rz @ ry @ rx
+        out[k, :3, :3] = rot_rpy(roll[k], pitch[k], yaw[k])
         out[k, :3, 3] = (pos[k, 0], pos[k, 1], z[k])
         out[k, 3, 3] = 1.0
     return out

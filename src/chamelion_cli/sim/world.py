@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from chamelion_cli.geometry.transforms import rot_rpy, rot_z
+
 __all__ = [
     "BOX",
     "GROUND",
@@ -25,7 +27,6 @@ __all__ = [
     "cone_part",
     "cylinder_part",
     "place_parts",
-    "rot_z",
 ]
 
 BOX = 0
@@ -33,20 +34,6 @@ REV = 1
 GROUND = -2
 MISS = -1
 PARAM_WIDTH = 15
-
-
-def rot_z(yaw: float) -> np.ndarray:
-    """Rotation matrix about +z."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rot_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    return rot_z(yaw) @ ry @ rx
 
 
 @dataclass
@@ -82,7 +69,7 @@ def box_part(
         np.asarray(center, float),
         float(refl),
         half=np.asarray(size, float) / 2.0,
-        rot=_rot_rpy(roll, pitch, yaw),
+        rot=rot_rpy(roll, pitch, yaw),
     )
 
 
