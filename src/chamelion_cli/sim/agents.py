@@ -12,9 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from chamelion_cli.sim import objects as lib
+from chamelion_cli.sim.codes import PARAM_WIDTH
 from chamelion_cli.sim.scenes import Layout
 from chamelion_cli.sim.trajectory import Path, grid_walk, nearest_node, offset_polyline, round_corners
-from chamelion_cli.sim.world import PARAM_WIDTH, Ground, Part, box_part, cylinder_part, place_parts
+from chamelion_cli.sim.world import Ground, Part, box_part, cylinder_part, place_parts
 
 __all__ = ["Agent", "agent_rows", "plan_agents"]
 

@@ -9,7 +9,8 @@ triangle edges. These kernels are exact for our three primitive kinds, per-ray i
 ``prange`` gives the same bits for any thread count), share their grid with the point-to-surface
 distances that the ground-truth rules need, and meet the speed target (>= 20 scans/s for 32k rays).
 
-Primitive layout (one float64 row of ``PARAM_WIDTH`` per primitive):
+Primitive layout (one float64 row of ``PARAM_WIDTH`` per primitive; the codes are in
+:mod:`chamelion_cli.sim.codes`):
 
 - ``BOX`` (oriented box): ``cx cy cz hx hy hz`` then the 3x3 rotation (local -> world) row-major.
 - ``REV`` (vertical solid of revolution, capped cylinder or cone frustum):
@@ -28,12 +29,9 @@ import math
 import numpy as np
 from numba import njit, prange
 
-BOX = 0
-REV = 1
-PARAM_WIDTH = 15
-GROUND = -2  # hit code of the ground height field
+from chamelion_cli.sim.codes import BOX, GROUND, MISS
+
 SUPER = 8  # cells per side of the coarse blocks that rays skip when passing above them
-MISS = -1
 
 _EPS = 1e-9
 

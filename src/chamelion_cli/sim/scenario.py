@@ -25,6 +25,7 @@ from chamelion_cli.geometry.transforms import matrix_from_xyz_rpy, quat_from_mat
 from chamelion_cli.io.atomic import atomic_dir, check_output_dir
 from chamelion_cli.sim import objects as lib
 from chamelion_cli.sim.agents import Agent, agent_rows, plan_agents
+from chamelion_cli.sim.codes import GROUND
 from chamelion_cli.sim.scenes import SCENES, Scene, build_scene
 from chamelion_cli.sim.sensors import SensorModel, get_sensor
 from chamelion_cli.sim.trajectory import (
@@ -36,7 +37,7 @@ from chamelion_cli.sim.trajectory import (
     start_offset_b,
 )
 from chamelion_cli.sim.trajectory import Path as RoutePath
-from chamelion_cli.sim.world import GROUND, Instance, RayCaster, World
+from chamelion_cli.sim.world import Instance, RayCaster, World
 from chamelion_cli.types import Label
 
 __all__ = [

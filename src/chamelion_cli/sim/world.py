@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from chamelion_cli.geometry.transforms import rot_rpy, rot_z
+from chamelion_cli.sim.codes import BOX, GROUND, MISS, PARAM_WIDTH, REV
 
 __all__ = [
     "BOX",
@@ -28,12 +29,6 @@ __all__ = [
     "cylinder_part",
     "place_parts",
 ]
-
-BOX = 0
-REV = 1
-GROUND = -2
-MISS = -1
-PARAM_WIDTH = 15
 
 
 @dataclass
