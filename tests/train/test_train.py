@@ -21,16 +21,11 @@ from chamelion_cli.cli import run
 from chamelion_cli.errors import InputError
 from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.model.checkpoint import load_checkpoint
+from chamelion_cli.model.examples import ExampleConfig, TrainData, carve_footprints
 from chamelion_cli.model.losses import LossConfig, change_loss
 from chamelion_cli.model.network import build_input
-from chamelion_cli.model.train import (
-    ExampleConfig,
-    TrainConfig,
-    TrainData,
-    carve_footprints,
-    last_path,
-    train,
-)
+from chamelion_cli.model.train_state import last_path
+from chamelion_cli.model.trainer import TrainConfig, train
 from chamelion_cli.types import Scan
 
 

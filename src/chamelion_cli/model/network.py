@@ -13,14 +13,14 @@ convolutions. Only the 3x3x3x3 kernels span t: that is where scan and map featur
 are the authors' (8-16-32-64 down, 64-32-16-8 up), and so is the default decoder: a BasicBlock
 in every stage (``decoder_convs=(2, 2, 2, 2)``, 1.85 M parameters). Lighter decoders (one
 convolution per stage, a domain-axis convolution at the finest, e.g. ``(1, 1, 1, 0)``: 1.39 M
-parameters, ~0.6-0.7x the forward time) are an option for experiments; trained with the shipped
-recipe they learned no positive changes (docs/benchmarks.md, sparse-engine section).
+parameters, a shorter forward) are an option for experiments; trained with the shipped recipe
+they learned no positive changes (docs/model-card.md, "Experiments that were not shipped").
 
 Heads: the class head (1x1, 3 classes: 0 static, 1 positive change, 2 negative change) reads the
 last decoder features; the confidence head (1x1 + sigmoid) reads the stride-2 encoder features
 (the paper's low-level features) and is sliced back to the finest voxels and then to points.
 
-Typical use (inference; issue #7)::
+Typical use (inference)::
 
     from chamelion_cli.model import ChangeNet, ChangeNetConfig, MapCache, predict_points
     net = ChangeNet(ChangeNetConfig()).fused()       # eval mode, batch norm folded
@@ -100,9 +100,9 @@ class ChangeNetConfig:
     voxel_size: float = 0.1
     # Convolutions per decoder stage (coarse to fine): 2 a residual block (the authors' design, the
     # default), 1 one convolution with a 1x1 shortcut, 0 one domain-axis (1x1x1x3) convolution with
-    # the shortcut. None: 2 everywhere. The lighter stages are cheaper (docs/benchmarks.md) but in
-    # the measured runs a network without a 3x3x3x3 block at the finest stride learned no positive
-    # changes in 300 steps; they stay an option for experiments.
+    # the shortcut. None: 2 everywhere. The lighter stages are cheaper, but a network without a
+    # 3x3x3x3 block at the finest stride learned no positive changes with the shipped recipe
+    # (docs/model-card.md, "Experiments that were not shipped"); they stay an option for experiments.
     decoder_convs: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:

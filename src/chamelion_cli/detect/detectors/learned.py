@@ -1,8 +1,9 @@
 """``chamelion``: the learned detector (the paper's dual-head 4D network) in the detect pipeline.
 
 Per frame the valid scan points and the pipeline's local map crop are moved into the local frame
-the network was trained in (map axes, origin at the sensor: :func:`chamelion_cli.model.train.to_local`),
-voxelized together and run through the network; voxel outputs are sliced back to points.
+the network was trained in (map axes, origin at the sensor: :mod:`chamelion_cli.model.frames`, which
+training uses too), voxelized together and run through the network; voxel outputs are sliced back
+to points.
 
 * scan side — ``p_change`` = P(positive change) from the class head, ``confidence`` = the
   confidence head (trained on the paper's c(d): how far the map explains the point). The
@@ -125,7 +126,7 @@ class LearnedDetector:
         import torch
 
         from chamelion_cli.model.checkpoint import load_checkpoint
-        from chamelion_cli.model.train import pick_device
+        from chamelion_cli.model.device import pick_device
 
         opts = self.options
         if opts.threads > 0:
@@ -170,11 +171,9 @@ class LearnedDetector:
         cannot look; without this a solid-state sensor's narrow cone left every map point beside
         it looking unobserved-and-empty, i.e. gone. Per frame rather than accumulated over the
         session: a rosette covers its cone only partly in one frame (the pattern never repeats).
-        On site/livox tuning seeds 201-203 the accumulated view still let the network erase
-        1-10 % of the static map (map PR 0.90-0.99; per frame 0.96-0.99; docs/benchmarks.md,
-        "Solid-state changes in view").
-        A spinning sensor covers its whole view every frame, so there little changes (held-out
-        map F1 within 0.0025, IoU_PC identical).
+        An accumulated view still let the network erase part of the static map of a solid-state
+        sensor; a spinning sensor covers its whole view every frame, so there the gate changes
+        little (docs/model-card.md, "Inference gates (where the network cannot judge)").
         """
         from scipy.ndimage import binary_dilation
 
@@ -208,6 +207,7 @@ class LearnedDetector:
         return ok
 
     def _ensure_cache(self, origin: np.ndarray) -> None:
+        from chamelion_cli.model.frames import map_to_local
         from chamelion_cli.model.network import MapCache
 
         m = self.options.cache_margin
@@ -219,7 +219,7 @@ class LearnedDetector:
         self._cached_idx = idx
         self._lookup[idx] = np.arange(len(idx))
         self._centre = np.asarray(origin, dtype=np.float64).copy()
-        local = (self._prior[idx].astype(np.float64) - self._centre).astype(np.float32)
+        local = map_to_local(self._prior[idx], self._centre)
         import torch
 
         # Built in inference mode like every frame's forward: the engine's reusable work buffers
@@ -232,6 +232,7 @@ class LearnedDetector:
         """Network outputs sliced to every scan point and every local-map point."""
         import torch
 
+        from chamelion_cli.model.frames import map_to_local, sensor_to_local
         from chamelion_cli.model.network import build_input
 
         if self.net is None:
@@ -246,23 +247,20 @@ class LearnedDetector:
             # Nothing to compare with: no change called, no map evidence.
             return DetectionOutput(p_change, np.ones(n, np.float32) if k == 0 else conf, p_removed, map_conf)
         t0 = time.perf_counter()
-        rot = frame.pose[:3, :3]
         origin = frame.pose[:3, 3]
         if self.options.cache_margin > 0:
             self._ensure_cache(origin)
         if self._cache is not None:
             # The cache's frame: map axes, origin at the cache centre (a sensor position).
-            scan_local = (frame.points[valid].astype(np.float64) @ rot.T + (origin - self._centre)).astype(
-                np.float32
-            )
+            scan_local = sensor_to_local(frame.points[valid], frame.pose, self._centre)
             inp = self._cache.input(scan_local)
             pos = self._lookup[frame.map_indices]
             if (pos < 0).any():
                 raise RuntimeError("map crop outside the cached region")  # a bug, not bad input
             map_rows = inp.map_index[torch.as_tensor(pos, device=inp.map_index.device)]
         else:
-            scan_local = (frame.points[valid].astype(np.float64) @ rot.T).astype(np.float32)
-            map_local = (frame.map_points.astype(np.float64) - origin).astype(np.float32)
+            scan_local = sensor_to_local(frame.points[valid], frame.pose)
+            map_local = map_to_local(frame.map_points, origin)
             inp = build_input(scan_local, map_local, self.voxel, device=self.device)
             map_rows = inp.map_index
         t1 = time.perf_counter()
