@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from chamelion_cli.commands._common import PANEL_DETECT
+from chamelion_cli.commands._options import Poses, PoseTopic, Topic
 
 HELP = """Localize a session in the prior map and write its poses (TUM).
 
@@ -28,9 +29,9 @@ def register(app: typer.Typer) -> None:
         session: Path = typer.Argument(..., help="Session: bag, bag directory, MCAP or scan folder."),
         map_path: Path = typer.Option(..., "--map", "-m", help="Prior map (PCD) in the map frame."),
         output: Path = typer.Option(..., "--output", "-o", help="Aligned poses, TUM file."),
-        topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic (auto when only one)."),
-        poses: Path | None = typer.Option(None, "--poses", help="Pose file (TUM/KITTI) of the session."),
-        pose_topic: str | None = typer.Option(None, "--pose-topic", help="Odometry / pose topic."),
+        topic: Topic = None,
+        poses: Poses = None,
+        pose_topic: PoseTopic = None,
         ignore_poses: bool = typer.Option(
             False, "--ignore-poses", help="Ignore the session's poses: odometry + global alignment."
         ),

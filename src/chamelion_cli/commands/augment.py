@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from chamelion_cli.commands._common import PANEL_TRAIN
+from chamelion_cli.commands._options import Poses, Topic
 
 HELP = """Compose pseudo-change training samples from ONE session, its map and object database.
 
@@ -39,12 +40,8 @@ def register(app: typer.Typer) -> None:
         output: Path = typer.Option(..., "--output", "-o", help="Training directory to write."),
         samples: int = typer.Option(200, "--samples", "-n", min=1, help="Number of samples to compose."),
         seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same samples)."),
-        topic: str | None = typer.Option(
-            None, "--topic", help="PointCloud2 topic (when the session has several)."
-        ),
-        poses: Path | None = typer.Option(
-            None, "--poses", help="Pose file (TUM or KITTI) when not in the bag."
-        ),
+        topic: Topic = None,
+        poses: Poses = None,
         pc_range: str = typer.Option("2-5", "--pc", help="Objects pasted into each scan (min-max)."),
         nc_range: str = typer.Option("2-5", "--nc", help="Objects added to the map per sample (min-max)."),
         max_range: float = typer.Option(

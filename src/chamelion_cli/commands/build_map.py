@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from chamelion_cli.commands._common import PANEL_MAP
+from chamelion_cli.commands._options import MAP_FRAME, MapFrame, Poses, PoseTopic, Topic
 
 HELP = """Build a clean static prior map (PCD) from one session, removing moving things.
 
@@ -44,10 +45,10 @@ def register(app: typer.Typer) -> None:
         objects: Path | None = typer.Option(
             None, "--objects", help="Write the static tracked objects to this database folder."
         ),
-        topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic (auto when only one)."),
-        poses: Path | None = typer.Option(None, "--poses", help="Pose file (TUM/KITTI) of the session."),
-        pose_topic: str | None = typer.Option(None, "--pose-topic", help="Odometry / pose topic."),
-        map_frame: str = typer.Option("map", "--map-frame", help="Map frame for /tf poses."),
+        topic: Topic = None,
+        poses: Poses = None,
+        pose_topic: PoseTopic = None,
+        map_frame: MapFrame = MAP_FRAME,
         min_range: float = typer.Option(0.0, "--min-range", help="Drop points closer to the sensor (m)."),
         max_range: float | None = typer.Option(None, "--max-range", help="Drop points farther away (m)."),
         min_height: float | None = typer.Option(

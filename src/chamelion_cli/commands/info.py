@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 
 from chamelion_cli.commands._common import PANEL_INSPECT
+from chamelion_cli.commands._options import MAP_FRAME, map_frame_option, poses_option, topic_option
 
 HELP = """Show what a bag, bag directory, MCAP, scan folder or PCD map holds: topics, clouds, fields, pose sources.
 
@@ -148,11 +149,11 @@ def register(app: typer.Typer) -> None:
         path: Path = typer.Argument(
             ..., help="A .bag, .mcap, rosbag2 directory, split-bag directory, scan folder or .pcd."
         ),
-        topic: str | None = typer.Option(None, "--topic", help="Only this PointCloud2 topic."),
-        poses: Path | None = typer.Option(
-            None, "--poses", help="Check a TUM / KITTI poses file against the scans."
-        ),
-        map_frame: str = typer.Option("map", "--map-frame", help="Map frame for /tf chains."),
+        topic: Annotated[str | None, topic_option("Only this PointCloud2 topic.")] = None,
+        poses: Annotated[
+            Path | None, poses_option("Check a TUM / KITTI poses file against the scans.")
+        ] = None,
+        map_frame: Annotated[str, map_frame_option("Map frame for /tf chains.")] = MAP_FRAME,
         as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON instead of tables."),
     ) -> None:
         from chamelion_cli.io.inspect import inspect_path

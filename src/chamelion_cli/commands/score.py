@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
 from chamelion_cli.commands._common import PANEL_SCORE
+from chamelion_cli.commands._options import MAP_FRAME, MapFrame, topic_option
 
 HELP = """Score one or more detect runs against ground-truth labels; write score.json and report.md.
 
@@ -40,13 +42,11 @@ def register(app: typer.Typer) -> None:
         output: Path | None = typer.Option(
             None, "--output", "-o", help="Where to write reports (see above)."
         ),
-        topic: str | None = typer.Option(
-            None, "--topic", help="Session PointCloud2 topic (auto when only one)."
-        ),
+        topic: Annotated[str | None, topic_option("Session PointCloud2 topic (auto when only one).")] = None,
         run_topic: str | None = typer.Option(
             None, "--run-topic", help="Annotated-scan topic in the run bags."
         ),
-        map_frame: str = typer.Option("map", "--map-frame", help="Map frame of the session's poses."),
+        map_frame: MapFrame = MAP_FRAME,
         no_plots: bool = typer.Option(False, "--no-plots", help="Skip the pictures."),
     ) -> None:
         from rich.console import Console
