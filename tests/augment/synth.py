@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from chamelion_cli.augment.objects import ObjectTemplate
+from chamelion_cli.augment.templates import ObjectTemplate
 
 SENSOR_HEIGHT = 1.7
 WALL_X = 12.0  # a wall x = WALL_X, |y| < 6, 0 < z < 3

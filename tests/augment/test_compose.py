@@ -12,8 +12,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from synth import SENSOR_HEIGHT, WALL_X, box_object, box_surface, ring_scan
 
 from chamelion_cli.augment.compose import IGNORE, ComposeConfig, compose_sample, yaw_matrix
-from chamelion_cli.augment.objects import ObjectTemplate, ground_elevation
 from chamelion_cli.augment.occlusion import beam_spacing_deg, paste_with_occlusion
+from chamelion_cli.augment.templates import ObjectTemplate, ground_elevation
 from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.geometry.transforms import transform_points
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from chamelion_cli.augment.run import map_provenance
+from chamelion_cli.augment.pipeline import map_provenance
 from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.types import Scan
 

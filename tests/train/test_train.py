@@ -16,7 +16,7 @@ from synth import SENSOR_HEIGHT, box_object, ring_scan
 
 from chamelion_cli.augment.compose import ComposeConfig
 from chamelion_cli.augment.dataset import TrainingSet
-from chamelion_cli.augment.run import augment_session
+from chamelion_cli.augment.pipeline import augment_session
 from chamelion_cli.cli import run
 from chamelion_cli.errors import InputError
 from chamelion_cli.geometry.neighbors import NearestNeighbors

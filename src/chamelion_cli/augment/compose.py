@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from chamelion_cli.augment.objects import ObjectTemplate
 from chamelion_cli.augment.occlusion import OcclusionConfig, beam_spacing_deg, paste_with_occlusion
+from chamelion_cli.augment.templates import ObjectTemplate
 from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.geometry.transforms import invert, transform_points
 

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
 from chamelion_cli.commands._common import PANEL_TRAIN
 from chamelion_cli.commands._options import Poses, Topic
+from chamelion_cli.errors import InputError
 
 HELP = """Compose pseudo-change training samples from ONE session, its map and object database.
 
@@ -66,8 +68,6 @@ def register(app: typer.Typer) -> None:
         ),
         force: bool = typer.Option(False, "--force", "-f", help="Replace an existing training directory."),
     ) -> None:
-        from chamelion_cli.augment.cli_impl import run_augment
-
         run_augment(
             session=session,
             map_path=map_path,
@@ -85,3 +85,99 @@ def register(app: typer.Typer) -> None:
             map_ground_share=map_ground_share,
             force=force,
         )
+
+
+def parse_range(text: str, name: str) -> tuple[int, int]:
+    """``"2-5"`` -> (2, 5); ``"3"`` -> (3, 3); ``name`` is the option, for the message."""
+    try:
+        parts = [int(v) for v in text.split("-")]
+    except ValueError:
+        raise InputError(f"{name} must look like 2-5 or 3, got {text!r}") from None
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or parts[0] < 0 or parts[1] < parts[0]:
+        raise InputError(f"{name} must look like 2-5 (min <= max, both >= 0), got {text!r}")
+    return parts[0], parts[1]
+
+
+def run_augment(
+    session: Path,
+    map_path: Path,
+    objects: Path,
+    output: Path,
+    samples: int,
+    seed: int,
+    topic: str | None,
+    poses: Path | None,
+    pc_range: str,
+    nc_range: str,
+    max_range: float,
+    ground: str,
+    force: bool,
+    map_ground_share: float = 0.5,
+    min_range: float = 3.0,
+) -> dict[str, Any]:
+    """Check the options, run :func:`~chamelion_cli.augment.pipeline.augment_files` with a progress
+    bar, and print the summary table; returns the manifest."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from chamelion_cli.augment.compose import ComposeConfig
+    from chamelion_cli.augment.pipeline import augment_files
+
+    pc = parse_range(pc_range, "--pc")
+    nc = parse_range(nc_range, "--nc")
+    if not 0.0 <= map_ground_share <= 1.0:
+        raise InputError(f"--map-ground-share must be in [0, 1], got {map_ground_share}")
+    if not 0.0 <= min_range < max_range:
+        raise InputError(
+            f"--place-min-range must be >= 0 and below --place-range ({max_range}), got {min_range}"
+        )
+    cfg = ComposeConfig(
+        pc_per_sample=pc,
+        nc_per_sample=nc,
+        min_range=min_range,
+        max_range=max_range,
+        map_ground_share=map_ground_share,
+    )
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn("composing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
+    ) as bar:
+        task = bar.add_task("compose", total=samples)
+        result = augment_files(
+            session,
+            map_path,
+            objects,
+            Path(output),
+            cfg,
+            samples=samples,
+            seed=seed,
+            topic=topic,
+            poses=poses,
+            ground=ground,
+            force=force,
+            progress=lambda done, total: bar.update(task, completed=done),
+        )
+    c = result.counts
+    table = Table(title=f"augment → {output}", show_header=True)
+    table.add_column("item")
+    table.add_column("value", justify="right")
+    rows = [
+        ("scans in session", result.scans),
+        ("objects usable / in database", f"{result.objects_usable} / {result.objects_in_db}"),
+        ("samples", c["samples"]),
+        ("positive-change objects pasted", c["pc_objects"]),
+        ("positive-change points", c["pc_points"]),
+        ("negative-change objects added", c["nc_objects"]),
+        ("negative-change points", c["nc_points"]),
+        ("scan points (total)", c["scan_points"]),
+        ("map points", c["map_points"]),
+        ("seed", seed),
+        ("time", f"{result.seconds:.1f} s"),
+    ]
+    for k, v in rows:
+        table.add_row(k, str(v))
+    Console().print(table)
+    return result.manifest

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from chamelion_cli.sim import objects as lib
+from chamelion_cli.sim import object_library as lib
 from chamelion_cli.sim.codes import PARAM_WIDTH
 from chamelion_cli.sim.scenes import Layout
-from chamelion_cli.sim.trajectory import Path, grid_walk, nearest_node, offset_polyline, round_corners
+from chamelion_cli.sim.trajectory import Route, grid_walk, nearest_node, offset_polyline, round_corners
 from chamelion_cli.sim.world import Ground, Part, box_part, cylinder_part, place_parts
 
 __all__ = ["Agent", "agent_rows", "plan_agents"]
@@ -25,7 +25,7 @@ class Agent:
     """One moving thing: ``kind`` is ``pedestrian`` or ``vehicle``; ``instance`` its world id."""
 
     kind: str
-    path: Path
+    path: Route
     speed: float
     s0: float
     scale: float
@@ -101,7 +101,7 @@ def plan_agents(
                 pts = np.asarray([layout.node(*n) for n in nodes])
                 half = layout.aisle / 2
                 lateral = float(rng.uniform(-0.6, 0.6)) * half if kind == "pedestrian" else -0.35 * half
-                path = Path(
+                path = Route(
                     round_corners(offset_polyline(pts, lateral), 0.5 if kind == "pedestrian" else 3.0)
                 )
                 s0 = float(rng.uniform(0, max(path.length - speed * duration, 0.0)))

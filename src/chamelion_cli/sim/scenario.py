@@ -23,20 +23,20 @@ import numpy as np
 from chamelion_cli.errors import InputError, OutputExistsError
 from chamelion_cli.geometry.transforms import matrix_from_xyz_rpy, quat_from_matrix
 from chamelion_cli.io.atomic import atomic_dir, check_output_dir
-from chamelion_cli.sim import objects as lib
+from chamelion_cli.sim import object_library as lib
 from chamelion_cli.sim.agents import Agent, agent_rows, plan_agents
 from chamelion_cli.sim.codes import GROUND
 from chamelion_cli.sim.scenes import SCENES, Scene, build_scene
 from chamelion_cli.sim.sensors import SensorModel, get_sensor
 from chamelion_cli.sim.trajectory import (
     PLATFORMS,
+    Route,
     path_from_nodes,
     platform_poses,
     route_a,
     route_b,
     start_offset_b,
 )
-from chamelion_cli.sim.trajectory import Path as RoutePath
 from chamelion_cli.sim.world import Instance, RayCaster, World
 from chamelion_cli.types import Label
 
@@ -75,7 +75,7 @@ class SessionPlan:
     published: np.ndarray  # (F, 4, 4) what the bag's odometry and tf carry
     stamps_ns: np.ndarray  # (F,) int64
     agents: list[Agent]
-    route: RoutePath
+    route: Route
 
 
 @dataclass

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from chamelion_cli.errors import InputError
-from chamelion_cli.sim import objects as lib
+from chamelion_cli.sim import object_library as lib
 from chamelion_cli.sim.world import Ground, Instance, Part, World, box_part
 
 __all__ = ["SCENES", "Layout", "Occupancy", "Scene", "build_scene"]

@@ -17,8 +17,8 @@ from chamelion_cli.sim.world import Ground
 
 __all__ = [
     "PLATFORMS",
-    "Path",
     "Platform",
+    "Route",
     "grid_walk",
     "nearest_node",
     "offset_polyline",
@@ -47,7 +47,7 @@ PLATFORMS = {
 }
 
 
-class Path:
+class Route:
     """A polyline with arc-length parametrisation."""
 
     def __init__(self, pts: np.ndarray) -> None:
@@ -159,10 +159,10 @@ def round_corners(pts: np.ndarray, radius: float, samples: int = 8) -> np.ndarra
     return np.asarray(out)
 
 
-def path_from_nodes(layout: Layout, nodes: list[tuple[int, int]], offset: float, radius: float) -> Path:
+def path_from_nodes(layout: Layout, nodes: list[tuple[int, int]], offset: float, radius: float) -> Route:
     """The smoothed, side-shifted path through grid nodes."""
     pts = np.asarray([layout.node(*n) for n in nodes])
-    return Path(round_corners(offset_polyline(pts, offset), radius))
+    return Route(round_corners(offset_polyline(pts, offset), radius))
 
 
 def nearest_node(layout: Layout, xy: np.ndarray) -> tuple[int, int]:
@@ -170,7 +170,9 @@ def nearest_node(layout: Layout, xy: np.ndarray) -> tuple[int, int]:
     return int(np.argmin(np.abs(layout.xs - xy[0]))), int(np.argmin(np.abs(layout.ys - xy[1])))
 
 
-def route_a(layout: Layout, rng: np.random.Generator, platform: Platform, length: float) -> tuple[Path, list]:
+def route_a(
+    layout: Layout, rng: np.random.Generator, platform: Platform, length: float
+) -> tuple[Route, list]:
     """Session A's route: a walk from a random grid node."""
     start = (int(rng.integers(len(layout.xs))), int(rng.integers(len(layout.ys))))
     first = layout.neighbours(*start)[int(rng.integers(len(layout.neighbours(*start))))]
@@ -185,9 +187,9 @@ def route_b(
     platform: Platform,
     length: float,
     nodes_a: list,
-    path_a: Path,
+    path_a: Route,
     used_a: float,
-) -> tuple[Path, list, float]:
+) -> tuple[Route, list, float]:
     """Session B's route: it starts halfway along A's driven part and goes the other way.
 
     It prefers A's aisles, so most of what B sees was seen by A, but it drives on the other side,
@@ -212,7 +214,7 @@ def route_b(
     return path, nodes, lead
 
 
-def start_offset_b(path_b: Path, path_a: Path, used_a: float, search: float | None = None) -> float:
+def start_offset_b(path_b: Route, path_a: Route, used_a: float, search: float | None = None) -> float:
     """Arc length on B's path where B's recording starts: a little before the point closest to the
     middle of A's driven part, looking only at B's first ``search`` metres (B's walk may come back
     to the same place later)."""
@@ -226,7 +228,7 @@ def start_offset_b(path_b: Path, path_a: Path, used_a: float, search: float | No
 
 
 def platform_poses(
-    path: Path,
+    path: Route,
     ground: Ground,
     platform: Platform,
     frames: int,

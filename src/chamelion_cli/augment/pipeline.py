@@ -1,8 +1,9 @@
 """Augment a whole session: pick scans, segment their ground, compose samples, write the set.
 
-This is what ``chamelion augment`` runs. Inputs are one session's scans (with poses), its static
-prior map and its object database (``chamelion build-map --objects``); nothing here reads ground
-truth or a second session.
+:func:`augment_files` is what ``chamelion augment`` runs: it reads the session, its static prior
+map and its object database (``chamelion build-map --objects``) and writes the training directory
+whole or not at all; :func:`augment_session` does the same from data in memory. Nothing here reads
+ground truth or a second session.
 """
 
 from __future__ import annotations
@@ -18,20 +19,31 @@ import numpy as np
 
 from chamelion_cli.augment.compose import ComposeConfig, Sample, compose_sample
 from chamelion_cli.augment.dataset import write_training_set
-from chamelion_cli.augment.objects import ObjectTemplate, ground_elevation
-from chamelion_cli.errors import InputError, PoseError
+from chamelion_cli.augment.templates import ObjectTemplate, ground_elevation
+from chamelion_cli.errors import InputError, OutputExistsError, PoseError
 from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.types import Scan
 
-__all__ = ["AugmentResult", "augment_session", "choose_scans", "map_provenance", "templates_from_db"]
+__all__ = [
+    "AugmentResult",
+    "augment_files",
+    "augment_session",
+    "check_training_output",
+    "choose_scans",
+    "map_provenance",
+    "templates_from_db",
+]
 
 
 @dataclass
 class AugmentResult:
-    """What a run produced (for the summary table)."""
+    """What a run produced (for the summary table); :func:`augment_files` also fills the input sizes."""
 
     manifest: dict[str, Any]
     seconds: float
+    scans: int = 0  # posed scans in the session
+    objects_usable: int = 0  # templates taken from the database
+    objects_in_db: int = 0
 
     @property
     def counts(self) -> dict[str, int]:
@@ -51,7 +63,7 @@ def templates_from_db(
     Objects larger than ``max_side`` (horizontal) or ``max_height``, or with fewer than
     ``min_points`` accumulated points, are left out: a wall fragment or a few stray returns make
     implausible pasted objects. With ``map_points`` (the session's prior map) each template gets
-    its :func:`~chamelion_cli.augment.objects.ground_elevation`; without, all stand on the ground.
+    its :func:`~chamelion_cli.augment.templates.ground_elevation`; without, all stand on the ground.
     """
     out = []
     for rec in db:
@@ -187,3 +199,86 @@ def augment_session(
         Path(out_dir), map_points, out, meta, map_fields={"first_scan": first, "last_scan": last}
     )
     return AugmentResult(manifest, time.perf_counter() - t0)
+
+
+def check_training_output(output: Path, force: bool) -> None:
+    """Refuse an ``output`` that is not ours to replace: a file, or without ``force`` a non-empty
+    directory (:class:`OutputExistsError`), or with ``force`` a directory that is not a training set
+    (:class:`InputError`)."""
+    if output.exists():
+        if not output.is_dir():
+            raise OutputExistsError(f"{output} exists and is not a directory")
+        if any(output.iterdir()):
+            if not force:
+                raise OutputExistsError(f"{output} exists and is not empty (use --force)")
+            if not (output / "manifest.json").is_file() and not (output / "shards").is_dir():
+                raise InputError(f"refusing to replace {output}: it is not a training directory")
+
+
+def augment_files(
+    session: Path,
+    map_path: Path,
+    objects: Path,
+    output: Path,
+    config: ComposeConfig,
+    samples: int = 200,
+    seed: int = 0,
+    topic: str | None = None,
+    poses: Path | None = None,
+    ground: str = "travel",
+    force: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> AugmentResult:
+    """Compose ``samples`` samples from the session at ``session`` and write them to ``output``.
+
+    ``map_path`` is the session's prior map (PCD), ``objects`` its object database; ``topic`` and
+    ``poses`` choose the cloud topic and pose file as in :func:`~chamelion_cli.io.session.open_session`;
+    ``ground`` names the ground segmentation used for placement. The output is checked before any
+    input is read (:func:`check_training_output`) and written through
+    :func:`~chamelion_cli.io.atomic.atomic_dir`: an existing set is replaced only once the new one
+    is complete. ``progress(done, total)`` is called after each sample.
+    """
+    from chamelion_cli.geometry.ground import make_ground_segmenter
+    from chamelion_cli.io.atomic import atomic_dir
+    from chamelion_cli.io.pcd import read_pcd
+    from chamelion_cli.io.session import open_session
+    from chamelion_cli.mapping.object_db import load_object_db
+
+    output = Path(output)
+    check_training_output(output, force)
+    prior = read_pcd(map_path)
+    db = load_object_db(objects)
+    templates = templates_from_db(db, map_points=prior.points)
+    kwargs: dict[str, Any] = {}
+    if topic is not None:
+        kwargs["topic"] = topic
+    if poses is not None:
+        kwargs["poses"] = poses
+    scans = [s for s in open_session(session, **kwargs) if s.pose is not None]
+    if not scans:
+        raise InputError(f"{session}: no scan has a pose")
+    segmenter = make_ground_segmenter(ground)
+    source = {
+        "session": str(session),
+        "map": str(map_path),
+        "objects": str(objects),
+        "scans": len(scans),
+        "ground": ground,
+    }
+    with atomic_dir(output, force=force, empty_ok=True) as tmp:
+        result = augment_session(
+            scans,
+            prior.points,
+            templates,
+            tmp,
+            samples=samples,
+            seed=seed,
+            config=config,
+            ground=segmenter,
+            source=source,
+            progress=progress,
+        )
+    result.scans = len(scans)
+    result.objects_usable = len(templates)
+    result.objects_in_db = len(db)
+    return result
