@@ -1,4 +1,4 @@
-"""Helpers shared by the command modules (no heavy imports here)."""
+"""Help panel names shared by the command modules (no heavy imports here)."""
 
 from __future__ import annotations
 
