@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from chamelion_cli.sim import build_scenario, get_sensor, simulate_scenario, simulate_session
-from chamelion_cli.sim.world import BOX, RayCaster
+from chamelion_cli.sim.codes import BOX
+from chamelion_cli.sim.world import RayCaster
 
 
 def tessellate(rc: RayCaster, segments: int = 24) -> tuple[np.ndarray, np.ndarray]:
