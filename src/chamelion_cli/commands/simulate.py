@@ -82,7 +82,7 @@ def register(app: typer.Typer) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
         from rich.table import Table
 
-        from chamelion_cli.sim.scenario import simulate_scenario
+        from chamelion_cli.sim.writer import simulate_scenario
 
         mix_w = _parse_mix(mix)
         console = Console(stderr=True)

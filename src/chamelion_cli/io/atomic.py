@@ -110,7 +110,7 @@ class AtomicDir:
     """
 
     def __init__(self, path: str | os.PathLike[str], *, force: bool = False, empty_ok: bool = False):
-        """Refuse (:class:`OutputExistsError`) an existing ``path`` unless ``force``; see :func:`atomic_dir`."""
+        """Raise :class:`OutputExistsError` for an existing ``path`` unless ``force``; see atomic_dir."""
         self.path = Path(path)
         self.force = force
         self.empty_ok = empty_ok

@@ -8,9 +8,10 @@ caster compiles (and caches) its kernels on first use.
 
 from __future__ import annotations
 
-from chamelion_cli.sim.scenario import Frame, Scenario, build_scenario, simulate_scenario, simulate_session
+from chamelion_cli.sim.scenario import Frame, Scenario, build_scenario, simulate_session
 from chamelion_cli.sim.sensors import SENSORS, SensorModel, get_sensor, sensor_names
 from chamelion_cli.sim.world import Instance, RayCaster, World
+from chamelion_cli.sim.writer import simulate_scenario
 
 __all__ = [
     "SENSORS",

@@ -17,8 +17,9 @@ Primitive layout (one float64 row of ``PARAM_WIDTH`` per primitive; the codes ar
   ``cx cy z0 z1 r0 r1`` (radius ``r0`` at ``z0``, ``r1`` at ``z1``).
 
 The ground is a height field on the grid's own cells (two triangles per cell).
-This module imports numba at import time; :mod:`chamelion_cli.sim.world` imports it lazily. Only
-the box test and the dispatch are force-inlined (numba IR inlining): measured 25 % less CPU per
+One module on purpose, though long: the kernels call and inline one another and are read
+together. This module imports numba at import time; :mod:`chamelion_cli.sim.world` imports it
+lazily. Only the box test and the dispatch are force-inlined (numba IR inlining): measured 25 % less CPU per
 scan for ~10 s more compile time; inlining every helper cost ~50 s more compile for ~15 % more.
 """
 
