@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors.base import DetectionOutput, register_detector
 from chamelion_cli.detect.pipeline import detect
 from chamelion_cli.score.compare import score_run
@@ -63,7 +64,9 @@ def accuracy(args: argparse.Namespace) -> None:
             sc = _scenario(root, scene, sensor, args.frames, args.seed)
             for method in METHODS:
                 run = sc / f"run_{method}"
-                summ = detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True)
+                summ = detect(
+                    sc / "session_b", sc / "prior_map.pcd", run, DetectConfig(method=method), force=True
+                )
                 s = score_run(run, sc / "session_b", sc / "prior_map.pcd", keep_bev=False)
                 rows.append((scene, sensor, method, s.scan.iou, s.scan.precision, s.scan.recall, s.map.pr, s.map.rr,
                              s.map.f1, summ.scans_per_second))  # fmt: skip
@@ -84,15 +87,15 @@ class _StageCpu:
     shared, oversubscribed machine says more about the neighbours than about this code)."""
 
     def __init__(self) -> None:
-        import chamelion_cli.detect.pipeline as pl
+        from chamelion_cli.detect.map_update import LogOddsMap
+        from chamelion_cli.detect.processor import FrameProcessor
         from chamelion_cli.io import runbag
 
         self.cpu = dict.fromkeys(("crop", "detect", "update", "write"), 0.0)
         self._orig = []
-        fp = pl.FrameProcessor
-        self._wrap(fp, "make_frame", "crop")
-        self._wrap(fp, "_run_detector", "detect")
-        self._wrap(pl.LogOddsMap, "update", "update")
+        self._wrap(FrameProcessor, "make_frame", "crop")
+        self._wrap(FrameProcessor, "infer", "detect")
+        self._wrap(LogOddsMap, "update", "update")
         self._wrap(runbag.RunBagWriter, "write_scan", "write")
         self._wrap(runbag.RunBagWriter, "write_pose", "write")
 
@@ -126,11 +129,12 @@ def speed(args: argparse.Namespace) -> None:
           f"numba/OpenMP threads {threads[0]}/{threads[1]}")  # fmt: skip
     for method in ("bench-noop", *METHODS):
         run = sc / f"speed_{method}"
-        detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True)  # warm-up (JIT, cache)
+        config = DetectConfig(method=method)
+        detect(sc / "session_b", sc / "prior_map.pcd", run, config, force=True)  # warm-up (JIT, cache)
         stages = _StageCpu()
         try:
             c0, w0 = time.process_time(), time.perf_counter()
-            summ = detect(sc / "session_b", sc / "prior_map.pcd", run, method=method, force=True)
+            summ = detect(sc / "session_b", sc / "prior_map.pcd", run, config, force=True)
             cpu, wall = time.process_time() - c0, time.perf_counter() - w0
         finally:
             stages.restore()
@@ -198,7 +202,8 @@ def memory(args: argparse.Namespace) -> None:
         base = _rss_mb()
         th = threading.Thread(target=sample, daemon=True)
         th.start()
-        summ = detect(long_bag, sc / "prior_map.pcd", root / f"long_run_{method}", method=method, force=True)
+        run = root / f"long_run_{method}"
+        summ = detect(long_bag, sc / "prior_map.pcd", run, DetectConfig(method=method), force=True)
         stop.set()
         th.join()
         t = np.array([s[0] for s in samples])

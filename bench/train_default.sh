@@ -98,6 +98,6 @@ if [[ $STAGE == sweep || $STAGE == all ]]; then
   # (fuse_scan / fuse_map), chosen on held-out seeds 201-208
   # (never used in training nor in `compare`) and recorded in the model's metadata, which
   # `chamelion detect` reads. Only the .json changes; the weights and their sha256 stay.
-  $PY "$(dirname "$0")/chamelion.py" sweep --model "$WORK/model.pt" --out "$WORK/sweep" \
+  $CH tune --model "$WORK/model.pt" --work "$WORK/sweep" --opt threads="${THREADS:-1}" \
     --seeds 201,202,203,204,205,206,207,208 --frames 40 --json "$WORK/sweep.json" --apply
 fi

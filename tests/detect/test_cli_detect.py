@@ -204,7 +204,7 @@ def test_bad_inputs_fail_with_one_line(inputs, tmp_path, scene, capsys):
         ]
     )
     assert "pose" in err(code)
-    assert not any(tmp_path.glob("[abcd]")) and not any(tmp_path.glob(".*tmp*"))
+    assert not any(tmp_path.glob("[abcd]")) and not any(tmp_path.glob(".*"))
 
 
 @register_detector
@@ -317,3 +317,12 @@ def test_detector_recommended_thresholds_apply_unless_given(inputs, tmp_path):
     assert _detect(inputs, "-o", str(tmp_path / "o"), "--method", "occupancy") == 0
     cfg = json.loads((tmp_path / "o" / "run.json").read_text())["config"]
     assert (cfg["obs_min"], cfg["obs_max"], cfg["fuse_scan"], cfg["fuse_map"]) == (0.0, 1.0, 0.0, 0.0)
+
+
+def test_python_api_as_the_readme_shows(inputs, tmp_path, scene):
+    from chamelion_cli import DetectConfig, detect
+
+    config = DetectConfig(method="occupancy", max_range=40.0)
+    summary = detect(inputs / "session", inputs / "prior.pcd", tmp_path / "run", config)
+    assert summary.num_scans == len(scene.scans) and summary.method == "occupancy"
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["config"]["max_range"] == 40.0

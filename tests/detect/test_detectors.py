@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from chamelion_cli.detect.config import DetectConfig
+from chamelion_cli.detect.decision import decide_scan
 from chamelion_cli.detect.detectors.base import (
     DEFAULT_METHOD,
     DetectionOutput,
@@ -19,7 +20,8 @@ from chamelion_cli.detect.detectors.base import (
     register_detector,
 )
 from chamelion_cli.detect.detectors.learned import default_weights_path
-from chamelion_cli.detect.pipeline import FrameProcessor, decide_scan, fused_map_confidence
+from chamelion_cli.detect.evidence import fused_map_confidence
+from chamelion_cli.detect.processor import FrameProcessor
 from chamelion_cli.errors import InputError
 from chamelion_cli.types import Label, PriorMap, Scan
 
@@ -98,7 +100,7 @@ def test_decide_scan_rule():
     p = np.array([0.9, 0.9, 0.4, 0.51, 0.5, 0.9])
     c = np.array([0.1, 0.6, 0.0, 0.49, 0.0, 0.0])
     valid = np.array([True, True, True, True, True, False])
-    assert decide_scan(p, c, valid, tau_scan=0.5).tolist() == [1, 0, 0, 1, 0, 255]
+    assert decide_scan(p, c, valid, tau_scan=0.5, tau_change=0.5).tolist() == [1, 0, 0, 1, 0, 255]
     # a lower class threshold calls the 0.4 and 0.5 points new too, the confidence gate still holds
     assert decide_scan(p, c, valid, tau_scan=0.5, tau_change=0.3).tolist() == [1, 0, 1, 1, 1, 255]
 
@@ -208,7 +210,9 @@ def test_evidence_fusion_adds_visibility_evidence(scene):
         np.testing.assert_allclose(f.p_change[valid], v.p_change[valid], atol=1e-6)
         np.testing.assert_allclose(h.p_change[valid], 0.5 * 0.2 + 0.5 * v.p_change[valid], atol=1e-6)
         # the confidence gate stays the main detector's (here 0 everywhere: never gated)
-        np.testing.assert_array_equal(f.change, decide_scan(v.p_change, np.zeros(len(valid)), valid, 0.5))
+        np.testing.assert_array_equal(
+            f.change, decide_scan(v.p_change, np.zeros(len(valid)), valid, 0.5, 0.5)
+        )
         mean = 0.5 * 0.2 + 0.5 * v.p_change
         np.testing.assert_array_equal(h.change, decide_scan(mean, np.zeros(len(valid)), valid, 0.5, 0.3))
     assert not full.map_state.removed().any()  # scan fusion alone leaves the map to the main detector

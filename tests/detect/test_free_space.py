@@ -18,7 +18,8 @@ import pytest
 from chamelion_cli.cli import run
 from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors.base import get_detector
-from chamelion_cli.detect.pipeline import FrameProcessor, gate_unobserved
+from chamelion_cli.detect.evidence import gate_unobserved
+from chamelion_cli.detect.processor import FrameProcessor
 from chamelion_cli.errors import InputError
 from chamelion_cli.geometry.raymarch import crossed_voxels
 from chamelion_cli.io.bagwriter import BagWriter

@@ -13,7 +13,7 @@ import pytest
 
 from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors.base import get_detector
-from chamelion_cli.detect.pipeline import FrameProcessor
+from chamelion_cli.detect.processor import FrameProcessor
 from chamelion_cli.geometry.voxels import voxelize
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.types import PriorMap, Scan

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors.learned import default_weights_path, recommended_thresholds
 from chamelion_cli.detect.pipeline import detect
 from chamelion_cli.model.checkpoint import load_checkpoint
@@ -54,7 +55,7 @@ def scores(small_scenario: Path, tmp_path_factory) -> dict:
         ("visibility", "visibility", {}),
     ):
         run = out / f"run_{name}"
-        detect(session, prior, run, method=method, force=True, align=False, **cfg)
+        detect(session, prior, run, DetectConfig(method=method, **cfg), force=True, align=False)
         result[name] = score_run(run, session, prior, keep_bev=False)
     return result
 

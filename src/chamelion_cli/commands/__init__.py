@@ -10,7 +10,8 @@ from chamelion_cli.commands import (
     score_map,
     simulate,
     train,
+    tune,
 )
 
 # Order here is the order in `chamelion --help` within each panel.
-ALL = [info, simulate, build_map, score_map, augment, train, detect, score, align]
+ALL = [info, simulate, build_map, score_map, augment, train, tune, detect, score, align]

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
 from chamelion_cli.commands._common import PANEL_DETECT
+from chamelion_cli.commands._options import MAP_FRAME, Poses, PoseTopic, Topic, map_frame_option
+from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors import DEFAULT_METHOD
 
 HELP = """Detect positive/negative changes in a later session and update the prior map.
@@ -19,7 +22,18 @@ Streams the scans of SESSION, compares each with the prior map around the sensor
 """
 
 
-def _parse_opts(items: list[str]) -> dict[str, str]:
+def _d(name: str) -> object:
+    """DetectConfig's default of ``name``, for the help text (the config is the only place of defaults)."""
+    return DetectConfig.default(name)
+
+
+def _rec(name: str) -> str:
+    """Help text of a recommendable option's default."""
+    return f"Default: the model's recommended value for chamelion, {_d(name):g} otherwise."
+
+
+def parse_opts(items: list[str]) -> dict[str, str]:
+    """``--opt KEY=VALUE`` items as a dict (dashes in keys become underscores); raises InputError."""
     from chamelion_cli.errors import InputError
 
     out: dict[str, str] = {}
@@ -40,77 +54,94 @@ def register(app: typer.Typer) -> None:
         map_path: Path = typer.Option(..., "--map", "-m", help="Prior map PCD (map frame)."),
         output: Path = typer.Option(..., "--output", "-o", help="Run directory to write."),
         method: str = typer.Option(DEFAULT_METHOD, "--method", help="Detector: occupancy, visibility, ..."),
-        topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic (auto when only one)."),
-        poses: Path | None = typer.Option(None, "--poses", help="Poses file (TUM or KITTI)."),
-        pose_topic: str | None = typer.Option(None, "--pose-topic", help="Odometry / pose topic."),
-        map_frame: str = typer.Option("map", "--map-frame", help="Frame of the prior map and poses."),
-        max_range: float = typer.Option(
-            50.0, "--max-range", help="Judge scan points and crop the map to this range (m)."
+        topic: Topic = None,
+        poses: Poses = None,
+        pose_topic: PoseTopic = None,
+        map_frame: Annotated[str, map_frame_option("Frame of the prior map and poses.")] = MAP_FRAME,
+        max_range: float | None = typer.Option(
+            None,
+            "--max-range",
+            help=f"Judge scan points and crop the map to this range (m). Default: {_d('max_range'):g}.",
+            show_default=False,
         ),
-        min_range: float = typer.Option(
-            0.5, "--min-range", help="Scan points nearer than this are not judged (m)."
+        min_range: float | None = typer.Option(
+            None,
+            "--min-range",
+            help=f"Scan points nearer than this are not judged (m). Default: {_d('min_range'):g}.",
+            show_default=False,
         ),
         tau_scan: float | None = typer.Option(
             None,
             "--tau-scan",
-            help="Scan point is a change iff p > tau-change and confidence < this. Default: the "
-            "model's recommended value for chamelion, 0.5 otherwise.",
+            help="Scan point is a change iff p > tau-change and confidence < this. " + _rec("tau_scan"),
             show_default=False,
         ),
         tau_change: float | None = typer.Option(
             None,
             "--tau-change",
-            help="Scan point is a change iff p > this and confidence < tau-scan. Default: the model's "
-            "recommended value for chamelion, 0.5 otherwise.",
+            help="Scan point is a change iff p > this and confidence < tau-scan. " + _rec("tau_change"),
             show_default=False,
         ),
         tau_map: float | None = typer.Option(
             None,
             "--tau-map",
-            help="Map update uses observations with confidence > this. Default: the model's "
-            "recommended value for chamelion, 0.5 otherwise.",
+            help="Map update uses observations with confidence > this. " + _rec("tau_map"),
             show_default=False,
         ),
         model: Path | None = typer.Option(
             None, "--model", help="Weights for --method chamelion (default: the shipped model)."
         ),
-        prior: float = typer.Option(0.4, "--prior", help="Prior P(gone) of a map point, in (0, 0.5]."),
-        clamp_min: float = typer.Option(-2.0, "--clamp-min", help="Lower log-odds bound."),
-        clamp_max: float = typer.Option(3.5, "--clamp-max", help="Upper log-odds bound."),
+        prior: float | None = typer.Option(
+            None,
+            "--prior",
+            help=f"Prior P(gone) of a map point, in (0, 0.5]. Default: {_d('prior'):g}.",
+            show_default=False,
+        ),
+        clamp_min: float | None = typer.Option(
+            None,
+            "--clamp-min",
+            help=f"Lower log-odds bound. Default: {_d('clamp_min'):g}.",
+            show_default=False,
+        ),
+        clamp_max: float | None = typer.Option(
+            None,
+            "--clamp-max",
+            help=f"Upper log-odds bound. Default: {_d('clamp_max'):g}.",
+            show_default=False,
+        ),
         no_clamp: bool = typer.Option(False, "--no-clamp", help="Do not bound the log-odds."),
         obs_min: float | None = typer.Option(
             None,
             "--obs-min",
-            help="Clip each frame's P(gone) to at least this before the log-odds step. Default: the "
-            "model's recommended value for chamelion, 0 otherwise.",
+            help="Clip each frame's P(gone) to at least this before the log-odds step. " + _rec("obs_min"),
             show_default=False,
         ),
         obs_max: float | None = typer.Option(
             None,
             "--obs-max",
-            help="Clip each frame's P(gone) to at most this. Default: the model's recommended value "
-            "for chamelion, 1 otherwise.",
+            help="Clip each frame's P(gone) to at most this. " + _rec("obs_max"),
             show_default=False,
         ),
         fuse_scan: float | None = typer.Option(
             None,
             "--fuse-scan",
             help="Evidence fusion: weight in [0, 1] of the visibility detector's P(change) in each "
-            "scan point's P(change). Default: the model's recommended value for chamelion, 0 otherwise.",
+            "scan point's P(change). " + _rec("fuse_scan"),
             show_default=False,
         ),
         fuse_map: float | None = typer.Option(
             None,
             "--fuse-map",
             help="Evidence fusion: weight in [0, 10] of the visibility detector's map observations in "
-            "the log-odds update. Default: the model's recommended value for chamelion, 0 otherwise.",
+            "the log-odds update. " + _rec("fuse_map"),
             show_default=False,
         ),
-        fuse_map_range: float = typer.Option(
-            20.0,
+        fuse_map_range: float | None = typer.Option(
+            None,
             "--fuse-map-range",
             help="Evidence fusion: the visibility detector's map observations count only within this "
-            "many metres of the sensor (0: no limit).",
+            f"many metres of the sensor (0: no limit). Default: {_d('fuse_map_range'):g}.",
+            show_default=False,
         ),
         free_space: Path | None = typer.Option(
             None,
@@ -122,8 +153,12 @@ def register(app: typer.Typer) -> None:
         no_free_space: bool = typer.Option(
             False, "--no-free-space", help="No free-space gate, even with a .free.npz beside the map."
         ),
-        publish_every: int = typer.Option(
-            0, "--publish-every", help="Also publish the updated map every K scans."
+        publish_every: int | None = typer.Option(
+            None,
+            "--publish-every",
+            help="Also publish the updated map every K scans (0: only at the end). "
+            f"Default: {_d('publish_every')}.",
+            show_default=False,
         ),
         opt: list[str] = typer.Option([], "--opt", help="Detector option KEY=VALUE (repeatable)."),
         align: bool | None = typer.Option(
@@ -141,6 +176,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         from rich.console import Console
 
+        from chamelion_cli.detect.config import DetectConfig
         from chamelion_cli.detect.pipeline import detect
         from chamelion_cli.errors import InputError
 
@@ -149,35 +185,42 @@ def register(app: typer.Typer) -> None:
 
         if free_space is not None and no_free_space:
             raise InputError("--free-space and --no-free-space exclude each other")
-        options = _parse_opts(opt)
+        options: dict[str, object] = dict(parse_opts(opt))
         if model is not None:
             options["model"] = str(model)
+        # Options not given keep DetectConfig's defaults (the recommendable ones: the detector's
+        # recommended values, else the fallbacks).
+        given = {
+            "max_range": max_range,
+            "min_range": min_range,
+            "tau_scan": tau_scan,
+            "tau_change": tau_change,
+            "tau_map": tau_map,
+            "prior": prior,
+            "clamp_min": clamp_min,
+            "clamp_max": clamp_max,
+            "obs_min": obs_min,
+            "obs_max": obs_max,
+            "fuse_scan": fuse_scan,
+            "fuse_map": fuse_map,
+            "fuse_map_range": fuse_map_range,
+            "publish_every": publish_every,
+        }
+        values = {k: v for k, v in given.items() if v is not None}
+        if no_clamp:
+            values["clamp_min"] = values["clamp_max"] = None
+        config = DetectConfig(method=method, options=options, **values)
         summary = detect(
             session,
             map_path,
             output,
-            method=method,
+            config,
             topic=topic,
             poses=poses,
             pose_topic=pose_topic,
             map_frame=map_frame,
             force=force,
             progress=not quiet,
-            detector_options=options,
-            max_range=max_range,
-            min_range=min_range,
-            tau_scan=tau_scan,
-            tau_change=tau_change,
-            tau_map=tau_map,
-            prior=prior,
-            clamp_min=None if no_clamp else clamp_min,
-            clamp_max=None if no_clamp else clamp_max,
-            obs_min=obs_min,
-            obs_max=obs_max,
-            fuse_scan=fuse_scan,
-            fuse_map=fuse_map,
-            fuse_map_range=fuse_map_range,
-            publish_every=publish_every,
             align=align,
             initial_pose=initial_pose,
             notice=notice,

@@ -1,56 +1,125 @@
-"""The effective configuration of one detect run (what run.json and the bag metadata record)."""
+"""The options of one detect run, and the only place their defaults are written.
+
+:class:`DetectConfig` is what the streaming loop and every detector see (run.json and the bag
+metadata record its effective values); :class:`MapUpdateConfig` is the part the log-odds filter
+takes (:mod:`chamelion_cli.detect.map_update`). The command line reads its defaults from these
+fields, so this module stays free of numpy: ``chamelion --help`` imports it.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
+from types import MappingProxyType
 from typing import Any
 
-from chamelion_cli.detect.map_update import MapUpdateConfig
+from chamelion_cli.detect.detectors import DEFAULT_METHOD
 from chamelion_cli.errors import InputError
 
-__all__ = ["RECOMMENDABLE", "DetectConfig"]
+__all__ = ["FALLBACK", "RECOMMENDABLE", "DetectConfig", "MapUpdateConfig"]
+
+
+@dataclass(frozen=True)
+class MapUpdateConfig:
+    """Options of the log-odds filter.
+
+    ``prior``: prior probability that a map point is gone (``l_0 = logit(prior)``), must be in
+    (0, 0.5] so an unobserved point is kept. ``tau_map``: an observation counts only where its
+    confidence exceeds this. ``clamp_min``/``clamp_max``: bounds on the log-odds (None: unbounded).
+    ``obs_min``/``obs_max``: bounds on one observation's P(gone), with
+    ``0 <= obs_min < prior < obs_max <= 1`` so both kinds of vote still count. Raises ValueError.
+    """
+
+    prior: float = 0.4
+    tau_map: float = 0.5
+    clamp_min: float | None = -2.0
+    clamp_max: float | None = 3.5
+    obs_min: float = 0.0
+    obs_max: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.prior <= 0.5:
+            raise ValueError(f"map prior must be in (0, 0.5], got {self.prior}")
+        if not 0.0 <= self.tau_map <= 1.0:
+            raise ValueError(f"tau_map must be in [0, 1], got {self.tau_map}")
+        if not 0.0 <= self.obs_min < self.prior < self.obs_max <= 1.0:
+            raise ValueError(
+                f"need 0 <= obs_min < prior < obs_max <= 1, got obs_min {self.obs_min}, prior {self.prior}, "
+                f"obs_max {self.obs_max}"
+            )
+        if self.clamp_min is not None and self.clamp_max is not None and self.clamp_min >= self.clamp_max:
+            raise ValueError("clamp_min must be below clamp_max")
+        # the filter's own logit (it clips p away from 0 and 1): the bounds are checked against
+        # the very l_0 the filter starts from; imported here so that this module needs no numpy
+        from chamelion_cli.detect.map_update import logit
+
+        l0 = float(logit(self.prior))
+        if self.clamp_min is not None and self.clamp_min > l0:
+            raise ValueError(f"clamp_min {self.clamp_min} lies above the prior log-odds {l0:.3f}")
+        if self.clamp_max is not None and self.clamp_max < l0:
+            raise ValueError(f"clamp_max {self.clamp_max} lies below the prior log-odds {l0:.3f}")
+
 
 # The DetectConfig fields a detector may recommend values for (the learned model's checkpoint
-# records them); the pipeline uses them where the caller gave none.
+# records them): None in a DetectConfig means "the detector's recommended value, else FALLBACK".
 RECOMMENDABLE = ("tau_scan", "tau_change", "tau_map", "obs_min", "obs_max", "fuse_scan", "fuse_map")
+
+# What a recommendable field takes where neither the caller nor the detector gave a value: the
+# paper's scan rule (the class head's argmax, gated at 0.5), the log-odds filter's own defaults,
+# and no evidence fusion.
+FALLBACK: Mapping[str, float] = MappingProxyType(
+    {
+        "tau_scan": 0.5,
+        "tau_change": 0.5,
+        "tau_map": MapUpdateConfig.tau_map,
+        "obs_min": MapUpdateConfig.obs_min,
+        "obs_max": MapUpdateConfig.obs_max,
+        "fuse_scan": 0.0,
+        "fuse_map": 0.0,
+    }
+)
 
 
 @dataclass
 class DetectConfig:
     """Options of the streaming loop that every detector sees.
 
+    ``method``: the detector's name; ``options``: its own options (validated by the detector).
     Ranges are in metres from the sensor. ``min_range``/``max_range`` bound the scan points that
     are judged (others are 255) and the map crop. ``crop_z_min``/``crop_z_max`` is the height window
     of the map crop relative to the sensor (map frame z). ``tau_scan``, ``tau_change``: a scan
-    point is a positive change iff ``p_change > tau_change`` and ``confidence < tau_scan`` (the
-    paper's rule has ``tau_change`` 0.5, the class head's argmax). ``tau_map``, ``prior``,
-    ``clamp_min``/``clamp_max``, ``obs_min``/``obs_max``: the log-odds map update
-    (:mod:`chamelion_cli.detect.map_update`).
+    point is a positive change iff ``p_change > tau_change`` and ``confidence < tau_scan``.
+    ``tau_map``, ``prior``, ``clamp_min``/``clamp_max``, ``obs_min``/``obs_max``: the log-odds map
+    update (:class:`MapUpdateConfig`).
     ``fuse_scan``, ``fuse_map``: evidence fusion with the ``visibility`` detector run on the same
-    frame (:mod:`chamelion_cli.detect.pipeline`): a scan point's P(change) becomes
+    frame (:mod:`chamelion_cli.detect.evidence`): a scan point's P(change) becomes
     ``(1 - fuse_scan) * p + fuse_scan * p_visibility``, and the visibility detector's confident map
     observations are folded into the same log-odds filter with weight ``fuse_map`` (0, 0: off),
     only for map points within ``fuse_map_range`` of the sensor (0: no limit).
     ``publish_every``: also publish the updated map every K scans (0: only at the end).
-    ``options``: detector-specific options, validated by the detector.
+
+    The :data:`RECOMMENDABLE` fields may be None: the detector's recommended value, else
+    :data:`FALLBACK` (:meth:`resolved` fills them in; the loop always runs on a resolved config).
+    Raises InputError for values out of range.
     """
 
-    method: str = ""
+    method: str = DEFAULT_METHOD
     min_range: float = 0.5
     max_range: float = 50.0
     crop_z_min: float = -10.0
     crop_z_max: float = 10.0
-    tau_scan: float = 0.5
-    tau_change: float = 0.5
-    tau_map: float = 0.5
-    prior: float = 0.4
-    clamp_min: float | None = -2.0
-    clamp_max: float | None = 3.5
-    obs_min: float = 0.0
-    obs_max: float = 1.0
-    fuse_scan: float = 0.0
-    fuse_map: float = 0.0
+    tau_scan: float | None = None
+    tau_change: float | None = None
+    tau_map: float | None = None
+    prior: float = MapUpdateConfig.prior
+    clamp_min: float | None = MapUpdateConfig.clamp_min
+    clamp_max: float | None = MapUpdateConfig.clamp_max
+    obs_min: float | None = None
+    obs_max: float | None = None
+    fuse_scan: float | None = None
+    fuse_map: float | None = None
     fuse_map_range: float = 20.0
     publish_every: int = 0
     options: dict[str, Any] = field(default_factory=dict)
@@ -62,40 +131,66 @@ class DetectConfig:
             raise InputError("crop_z_min must be below crop_z_max")
         for name in ("tau_scan", "tau_change", "tau_map"):
             value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
+            if value is not None and not 0.0 <= value <= 1.0:
                 raise InputError(f"{name} must be in [0, 1], got {value}")
-        if not 0.0 <= self.fuse_scan <= 1.0:
+        if self.fuse_scan is not None and not 0.0 <= self.fuse_scan <= 1.0:
             raise InputError(f"fuse_scan must be in [0, 1], got {self.fuse_scan}")
-        if not (math.isfinite(self.fuse_map) and 0.0 <= self.fuse_map <= 10.0):
+        if self.fuse_map is not None and not (math.isfinite(self.fuse_map) and 0.0 <= self.fuse_map <= 10.0):
             raise InputError(f"fuse_map must be in [0, 10], got {self.fuse_map}")
         if not (math.isfinite(self.fuse_map_range) and self.fuse_map_range >= 0.0):
             raise InputError(f"fuse_map_range must be >= 0 m (0: no limit), got {self.fuse_map_range}")
         if self.publish_every < 0:
             raise InputError("publish_every must be >= 0")
+        # Fields left to the detector are checked with FALLBACK's values here, the widest (no
+        # bounds), so this rejects only what no recommendation could make valid; resolved()
+        # checks the final values again.
         try:
             self.map_update()
         except ValueError as exc:
             raise InputError(str(exc)) from exc
 
+    @classmethod
+    def default(cls, name: str) -> Any:
+        """The default of field ``name`` (for a recommendable field: its :data:`FALLBACK`)."""
+        if name in FALLBACK:
+            return FALLBACK[name]
+        spec = {f.name: f for f in fields(cls)}[name]
+        if spec.default is dataclasses.MISSING:
+            raise KeyError(f"{name} has no plain default")
+        return spec.default
+
+    def value(self, name: str) -> Any:
+        """Field ``name``'s value, :data:`FALLBACK` for a recommendable one left unset."""
+        got = getattr(self, name)
+        return FALLBACK[name] if got is None and name in FALLBACK else got
+
+    def resolved_value(self, name: str) -> float:
+        """Recommendable field ``name`` of a resolved config; raises ValueError where it is unset."""
+        got = getattr(self, name)
+        if got is None:
+            raise ValueError(f"{name} is unset: resolve the config first (DetectConfig.resolved)")
+        return float(got)
+
+    def resolved(self, recommended: Mapping[str, float] | None = None) -> DetectConfig:
+        """A copy with every unset recommendable field taken from ``recommended``, else FALLBACK."""
+        rec = recommended or {}
+        values = {
+            name: rec.get(name, FALLBACK[name]) if getattr(self, name) is None else getattr(self, name)
+            for name in RECOMMENDABLE
+        }
+        return dataclasses.replace(self, **values)
+
     def map_update(self) -> MapUpdateConfig:
-        """The log-odds filter options."""
+        """The log-odds filter options (unset recommendable fields at their FALLBACK)."""
         return MapUpdateConfig(
             prior=self.prior,
-            tau_map=self.tau_map,
+            tau_map=self.value("tau_map"),
             clamp_min=self.clamp_min,
             clamp_max=self.clamp_max,
-            obs_min=self.obs_min,
-            obs_max=self.obs_max,
+            obs_min=self.value("obs_min"),
+            obs_max=self.value("obs_max"),
         )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict."""
         return asdict(self)
-
-    @classmethod
-    def split_kwargs(cls, kwargs: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-        """Split keyword options into (pipeline options, detector options)."""
-        names = {f.name for f in fields(cls)} - {"options", "method"}
-        mine = {k: v for k, v in kwargs.items() if k in names}
-        rest = {k: v for k, v in kwargs.items() if k not in names}
-        return mine, rest

@@ -19,17 +19,18 @@ Observation bounds (``obs_min``/``obs_max``, OctoMap's bounded inverse sensor mo
 clipped to ``[obs_min, obs_max]`` before its logit, so one frame moves ``l_j`` by at most
 ``logit(obs_max) - l_0`` towards "gone" and ``l_0 - logit(obs_min)`` towards "kept". Consecutive
 scans are far from independent observations (the same place seen from nearly the same pose), and
-a detector's errors need not be symmetric: the learned one, measured on held-out simulated
-sessions, calls a gone point "present" far more often (12 % of its confident views 10-20 m out)
-than it calls a static point "gone" (1-3 %), so its recommended bounds make a "present" vote much
-weaker than a "gone" vote. The defaults (0, 1) leave observations as they are.
+a detector's errors need not be symmetric: the learned one calls a gone point "present" far more
+often than it calls a static point "gone" (docs/model-card.md, "Decision thresholds, map-update
+bounds and evidence fusion"), so its recommended bounds make a "present" vote much weaker than a
+"gone" vote. The defaults (0, 1) leave observations as they are. The options are
+:class:`~chamelion_cli.detect.config.MapUpdateConfig` (defined beside DetectConfig, re-exported here).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
+
+from chamelion_cli.detect.config import MapUpdateConfig
 
 __all__ = ["LogOddsMap", "MapUpdateConfig", "logit", "sigmoid"]
 
@@ -47,43 +48,6 @@ def logit(p: np.ndarray | float) -> np.ndarray:
 def sigmoid(x: np.ndarray | float) -> np.ndarray:
     """The inverse of :func:`logit`."""
     return 1.0 / (1.0 + np.exp(-np.asarray(x, dtype=np.float64)))
-
-
-@dataclass(frozen=True)
-class MapUpdateConfig:
-    """Options of the log-odds filter.
-
-    ``prior``: prior probability that a map point is gone (``l_0 = logit(prior)``), must be in
-    (0, 0.5] so an unobserved point is kept. ``tau_map``: an observation counts only where its
-    confidence exceeds this. ``clamp_min``/``clamp_max``: bounds on the log-odds (None: unbounded).
-    ``obs_min``/``obs_max``: bounds on one observation's P(gone), with
-    ``0 <= obs_min < prior < obs_max <= 1`` so both kinds of vote still count.
-    """
-
-    prior: float = 0.4
-    tau_map: float = 0.5
-    clamp_min: float | None = -2.0
-    clamp_max: float | None = 3.5
-    obs_min: float = 0.0
-    obs_max: float = 1.0
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.prior <= 0.5:
-            raise ValueError(f"map prior must be in (0, 0.5], got {self.prior}")
-        if not 0.0 <= self.tau_map <= 1.0:
-            raise ValueError(f"tau_map must be in [0, 1], got {self.tau_map}")
-        if not 0.0 <= self.obs_min < self.prior < self.obs_max <= 1.0:
-            raise ValueError(
-                f"need 0 <= obs_min < prior < obs_max <= 1, got obs_min {self.obs_min}, prior {self.prior}, "
-                f"obs_max {self.obs_max}"
-            )
-        if self.clamp_min is not None and self.clamp_max is not None and self.clamp_min >= self.clamp_max:
-            raise ValueError("clamp_min must be below clamp_max")
-        l0 = float(logit(self.prior))
-        if self.clamp_min is not None and self.clamp_min > l0:
-            raise ValueError(f"clamp_min {self.clamp_min} lies above the prior log-odds {l0:.3f}")
-        if self.clamp_max is not None and self.clamp_max < l0:
-            raise ValueError(f"clamp_max {self.clamp_max} lies below the prior log-odds {l0:.3f}")
 
 
 class LogOddsMap:

@@ -1,0 +1,242 @@
+"""The loop body without I/O: crop, infer, decide and update, for scans with poses.
+
+:class:`FrameProcessor` is what ``detect`` runs per scan, and what callers that bring their own
+scans use (tests, notebooks, a ROS node). One frame is two calls: :meth:`FrameProcessor.infer`
+runs the detector (and the fused visibility detector) on the cropped frame, and
+:func:`~chamelion_cli.detect.decision.decide` turns those outputs into labels and map evidence;
+:meth:`FrameProcessor.process` is both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from chamelion_cli.detect.config import DetectConfig
+from chamelion_cli.detect.decision import Decision, FrameOutputs, decide
+from chamelion_cli.detect.detectors.base import DetectionOutput, Detector, FrameInput, get_detector
+from chamelion_cli.detect.evidence import FUSE_METHOD, FreeSpaceLookup, fused_map_confidence
+from chamelion_cli.detect.local_map import LocalMapIndex
+from chamelion_cli.detect.map_update import LogOddsMap
+from chamelion_cli.errors import PoseError
+from chamelion_cli.mapping.free_space import FreeSpace
+from chamelion_cli.types import Label, PriorMap, Scan
+
+__all__ = [
+    "FrameProcessor",
+    "FrameResult",
+    "detector_options",
+    "map_change",
+    "recommended_values",
+]
+
+
+def recommended_values(detector: Detector) -> Mapping[str, float]:
+    """The decision values ``detector`` recommends (the learned model's checkpoint has them)."""
+    recommend = getattr(detector, "recommended_thresholds", None)
+    return recommend() if callable(recommend) else {}
+
+
+def detector_options(detector: Detector, given: Mapping[str, Any]) -> dict[str, Any]:
+    """The options to record for ``detector``: every option with its default when the detector
+    keeps them in a dataclass attribute ``options``, else those given."""
+    effective = getattr(detector, "options", None)
+    if dataclasses.is_dataclass(effective) and not isinstance(effective, type):
+        return dataclasses.asdict(effective)
+    return dict(given)
+
+
+def map_change(
+    map_state: LogOddsMap, full_index: np.ndarray | None, num_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per prior point: change code (0 kept, 2 removed) and P(removed), from the filter over the
+    work map; ``full_index`` places work-map points in the prior map (None: they are the same),
+    the others (non-finite) are kept at the prior."""
+    removed = map_state.removed()
+    change = np.where(removed, Label.NEGATIVE, Label.STATIC).astype(np.uint8)
+    post = map_state.posterior()
+    if full_index is None:
+        return change, post
+    full_change = np.zeros(num_points, dtype=np.uint8)
+    full_post = np.full(num_points, np.float32(map_state.config.prior), dtype=np.float32)
+    full_change[full_index] = change
+    full_post[full_index] = post
+    return full_change, full_post
+
+
+@dataclass
+class FrameResult:
+    """What one frame produced: the scan's labels and outputs, and the map indices it touched."""
+
+    change: np.ndarray
+    p_change: np.ndarray
+    confidence: np.ndarray
+    map_indices: np.ndarray
+    output: DetectionOutput
+    num_valid: int
+    num_observed: int
+    num_unseen: int = 0  # called new but outside the mapping session's free space, so kept static
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def num_pc(self) -> int:
+        """Number of scan points called positive change."""
+        return int(np.count_nonzero(self.change == Label.POSITIVE))
+
+
+class FrameProcessor:
+    """Crop, infer, decide and update for scans with poses (see the module docstring).
+
+    ``config``'s unset recommendable fields take the detector's recommended values, else the
+    fallbacks (:meth:`DetectConfig.resolved`); :attr:`config` is the resolved one. ``free_space``:
+    the mapping session's free space (None: no gate, see
+    :func:`~chamelion_cli.detect.evidence.gate_unobserved`). ``fused``: run the fused visibility
+    detector (None: when the config's fusion weights ask for it).
+    """
+
+    def __init__(
+        self,
+        prior_map: PriorMap,
+        detector: Detector,
+        config: DetectConfig,
+        cell: float = 5.0,
+        crop_slack: float = 1.5,
+        free_space: FreeSpace | None = None,
+        fused: bool | None = None,
+    ) -> None:
+        config = config.resolved(recommended_values(detector))
+        self.prior_map = prior_map
+        self.detector = detector
+        self.config = config
+        self.free_space = free_space
+        # Non-finite map points can never be observed: the detectors and the filter work on the
+        # finite ones ("work map"); map_change() puts the results back in prior order (NaN points kept).
+        finite = np.isfinite(prior_map.points).all(axis=1)
+        self.full_index: np.ndarray | None = None
+        work = prior_map
+        if not finite.all():
+            self.full_index = np.flatnonzero(finite)
+            work = PriorMap(
+                prior_map.points[finite],
+                {k: np.asarray(v)[finite] for k, v in prior_map.fields.items()},
+                prior_map.frame_id,
+            )
+        self.work_map = work
+        self.index = LocalMapIndex(work.points, cell=cell)
+        # The crop is reused while the sensor stays within crop_slack of where it was taken (taken
+        # with radius and height window widened by the slack, so it always covers what is in range);
+        # the detectors' own range tests decide what is observed, so a superset is harmless.
+        self.crop_slack = float(crop_slack)
+        self._crop_center: np.ndarray | None = None
+        self._crop: tuple[np.ndarray, np.ndarray] | None = None
+        self.map_state = LogOddsMap(work.num_points, config.map_update())
+        detector.prepare(work, config)
+        # The second detector of evidence fusion (none when off or when it is the main one).
+        if fused is None:
+            fused = bool(config.fuse_scan or config.fuse_map)
+        self.fusion: Detector | None = None
+        if fused and detector.name != FUSE_METHOD:
+            self.fusion = get_detector(FUSE_METHOD)
+            self.fusion.prepare(work, config)
+
+    def _local_crop(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cfg, slack = self.config, self.crop_slack
+        if (
+            self._crop is None
+            or self._crop_center is None
+            or np.linalg.norm(center - self._crop_center) > slack
+        ):
+            self._crop = self.index.crop_points(
+                center, cfg.max_range + slack, cfg.crop_z_min - slack, cfg.crop_z_max + slack
+            )
+            self._crop_center = np.array(center, dtype=np.float64)
+        return self._crop
+
+    def make_frame(self, scan: Scan) -> FrameInput:
+        """The detector's view of one scan: judged points and the local map crop."""
+        if scan.pose is None:
+            raise PoseError(f"scan {scan.index} has no pose")
+        cfg = self.config
+        pts = np.asarray(scan.points, dtype=np.float32)
+        valid = np.asarray(scan.valid, dtype=bool).copy()
+        with np.errstate(invalid="ignore"):
+            rng = np.linalg.norm(np.nan_to_num(pts.astype(np.float64), nan=np.inf), axis=1)
+            valid &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
+        pose = np.asarray(scan.pose, dtype=np.float64)
+        p64 = np.nan_to_num(pts.astype(np.float64))
+        points_map = np.empty_like(p64)
+        # Explicit columns, not geometry.transforms.transform_points: BLAS threads on tiny matmuls
+        # thrash a loaded machine, and the matmul rounds differently in the last bit, which the
+        # labels of points on a voxel or cell boundary would see.
+        for i in range(3):
+            points_map[:, i] = (
+                p64[:, 0] * pose[i, 0] + p64[:, 1] * pose[i, 1] + p64[:, 2] * pose[i, 2] + pose[i, 3]
+            )
+        idx, map_points = self._local_crop(pose[:3, 3])
+        fields = {k: v for k, v in scan.fields.items() if k != "label"}  # inference never sees ground truth
+        return FrameInput(
+            index=scan.index,
+            stamp_ns=scan.stamp_ns,
+            frame_id=scan.frame_id,
+            points=pts,
+            valid=valid,
+            pose=pose,
+            points_map=points_map,
+            map_indices=idx,
+            map_points=map_points,
+            fields=fields,
+        )
+
+    def infer(self, frame: FrameInput) -> FrameOutputs:
+        """The detector's outputs on ``frame``, with the fused detector's evidence (its map
+        confidence limited to ``fuse_map_range``) and the frame's free-space lookup."""
+        out = self.detector.detect(frame).check(frame)
+        fused = None
+        if self.fusion is not None:
+            fused = self.fusion.detect(frame).check(frame)
+            fused.map_confidence = fused_map_confidence(
+                fused.map_confidence, frame.map_points, frame.pose[:3, 3], self.config.fuse_map_range
+            )
+        return FrameOutputs(
+            valid=frame.valid,
+            map_indices=frame.map_indices,
+            output=out,
+            fused=fused,
+            fused_reach=self.config.fuse_map_range,
+            free_space=None
+            if self.free_space is None
+            else FreeSpaceLookup(self.free_space, frame.points_map),
+        )
+
+    def decide(self, outputs: FrameOutputs) -> Decision:
+        """:func:`~chamelion_cli.detect.decision.decide` with this processor's config and filter."""
+        return decide(outputs, self.config, self.map_state)
+
+    def process(self, scan: Scan) -> FrameResult:
+        """Crop, infer, decide and update for one scan."""
+        t0 = time.perf_counter()
+        frame = self.make_frame(scan)
+        t1 = time.perf_counter()
+        outputs = self.infer(frame)
+        t2 = time.perf_counter()
+        decision = self.decide(outputs)
+        return FrameResult(
+            change=decision.change,
+            p_change=decision.p_change,
+            confidence=decision.confidence,
+            map_indices=frame.map_indices if self.full_index is None else self.full_index[frame.map_indices],
+            output=outputs.output,
+            num_valid=int(np.count_nonzero(frame.valid)),
+            num_observed=decision.num_observed,
+            num_unseen=decision.num_unseen,
+            timings={"crop": t1 - t0, "detect": t2 - t1, **decision.seconds},
+        )
+
+    def map_change(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per prior point: change code (0 kept, 2 removed) and P(removed)."""
+        return map_change(self.map_state, self.full_index, self.prior_map.num_points)
