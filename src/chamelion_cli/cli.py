@@ -125,10 +125,9 @@ def main() -> None:
 def _omp_wait_policy() -> None:
     """Let OpenMP workers sleep instead of spin when other jobs already load the CPU.
 
-    Measured on 2 cores (network forward, 2 torch threads): with the other core busy, spinning
-    workers made it 2.4x slower than sleeping ones (645 vs 272 ms; an 8-scan detect 32 s vs 7 s);
-    on an idle machine sleeping ones were 1.9x slower than spinning ones (450 vs 242 ms). So the
-    policy follows the load at start-up; a value the user set wins. Must run before torch loads.
+    Spinning workers are much slower than sleeping ones when the other cores are busy, and faster
+    on an idle machine (docs/benchmarks.md, "OpenMP wait policy"), so the policy follows the load
+    at start-up; a value the user set wins. Must run before torch loads.
     """
     if "OMP_WAIT_POLICY" in os.environ or "GOMP_SPINCOUNT" in os.environ:
         return

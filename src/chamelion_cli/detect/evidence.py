@@ -62,8 +62,9 @@ def fused_map_confidence(
 
     Why: a ray's verdict on a map point is only as good as the pose, and an angular pose error
     moves a far point by range x angle; cutting the see-through evidence at the network's own map
-    reach (``map_max_range``) keeps most of the map F1 that pose noise costs the full crop, at
-    almost no cost without pose noise (docs/benchmarks.md, "Evidence fusion").
+    reach (``map_max_range``) keeps part of the map F1 that pose noise costs with the whole crop,
+    at almost no cost without pose noise (docs/benchmarks.md, "Solid-state changes in view, the
+    fused map evidence's reach").
     """
     if reach <= 0:
         return confidence

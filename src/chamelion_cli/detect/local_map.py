@@ -6,8 +6,8 @@ crop of radius R gathers about 2R/cell slices (no per-point search) and filters 
 the cells the disc touches by exact horizontal distance and height window.
 
 Why not a k-d tree ball query: a 50 m ball returns ~10^5 to 10^6 indices per frame; pykdtree has no
-ball query and scipy's ``query_ball_point`` builds Python lists: 10 ms against 4.6 ms per 220k-point
-crop here, and brute force grows with the map (55 ms on a 2M-point map; docs/benchmarks.md).
+ball query and scipy's ``query_ball_point`` builds Python lists, slower per crop, and
+brute force grows with the map (docs/benchmarks.md, "Map crop").
 """
 
 from __future__ import annotations

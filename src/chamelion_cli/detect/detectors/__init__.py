@@ -4,5 +4,5 @@ Kept import-light: the CLI reads :data:`DEFAULT_METHOD` from here while building
 """
 
 # The method `chamelion detect` runs when none is named: the learned detector
-# (detectors/learned.py) with the shipped weights in chamelion_cli/model/weights/ (issue #7).
+# (detectors/learned.py) with the shipped weights in chamelion_cli/model/weights/.
 DEFAULT_METHOD = "chamelion"

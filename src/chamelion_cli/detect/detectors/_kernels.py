@@ -3,7 +3,7 @@
 
 The map side touches every point of the local crop (10^5 to 10^6 per frame): transform to the
 sensor frame, spherical projection, lookup in the scan's range images and the comparison. In numpy
-that is ~20 passes over the crop with temporaries; one fused pass is ~5x faster here. Semantics are
+that is some twenty passes over the crop with temporaries; one fused pass is several times faster. Semantics are
 exactly those of :func:`chamelion_cli.geometry.range_image.project` followed by
 :func:`chamelion_cli.detect.detectors.visibility.ray_compare_map` (tested against them).
 """
@@ -22,15 +22,15 @@ _DEG = 180.0 / math.pi
 
 
 # No fastmath: its no-inf/no-NaN assumption would turn the "empty pixel" (inf) tests into always-true.
-# Serial on purpose: on the shared 2-core machines, a parallel loop measured slower end to end (its
-# threads wait on each other whenever one is descheduled), and it compiles several times slower.
+# Serial on purpose: on a small machine that other jobs load, a parallel loop is slower end to end
+# (its threads wait on each other whenever one is descheduled), and it compiles several times slower.
 @njit(cache=True)
 def _map_ray_pass(pts, rot_t, origin, h_res, v_res, v_max, height, width, min_range, max_range,
                   own, wmin, tol_abs, tol_rel, require_own, scan_pts, index, lat_abs, lat_rel, flat, rng, state, margin):  # fmt: skip
     n = pts.shape[0]
     for i in range(n):
         # float32 math after the float64 subtraction: ranges of a 50 m crop need no more (and it is
-        # ~2x faster); the subtraction itself stays float64 for maps in large (UTM) coordinates.
+        # faster); the subtraction itself stays float64 for maps in large (UTM) coordinates.
         dx = np.float32(np.float64(pts[i, 0]) - origin[0])
         dy = np.float32(np.float64(pts[i, 1]) - origin[1])
         dz = np.float32(np.float64(pts[i, 2]) - origin[2])

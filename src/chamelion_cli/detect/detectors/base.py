@@ -51,7 +51,7 @@ What the confidences mean (the paper's cross-visibility, as the pipeline uses it
   that passed through it). The map update folds ``p_removed`` in only where ``map_confidence >
   tau_map``; occluded or out-of-view map points must get a low confidence.
 
-A learned detector (issue #7) fits as is: voxelize the map and build the map-side kernel maps in
+The learned detector (``learned.py``) fits as is: voxelize the map and build the map-side kernel maps in
 ``prepare`` (keyed by voxel so that a crop is a lookup, not a rebuild), and in ``detect`` voxelize
 the scan, run the network on scan + cropped map voxels, and slice the class/confidence heads back
 to ``points`` and ``map_indices``. Invalid scan points may get any value.
@@ -141,7 +141,9 @@ class FrameInput:
     @cached_property
     def map_points_sensor(self) -> np.ndarray:
         """The local map points in the sensor frame, (K, 3) float32 (computed once, on demand)."""
-        # R^T (p - t), written as (R^T @ P^T)^T: numpy's (N,3) @ (3,3) path measured ~20x slower here.
+        # R^T (p - t), written as (R^T @ P^T)^T: numpy's (N,3) @ (3,3) path is far slower here. In
+        # float32, unlike geometry.transforms.transform_points (float64, other bits): the detectors'
+        # outputs depend on these exact values.
         # The result is a Fortran-ordered view (columns contiguous), which is what per-axis math wants.
         rel = self.map_points - self.pose[:3, 3].astype(np.float32)
         rot_t = np.ascontiguousarray(self.pose[:3, :3].T, dtype=np.float32)
