@@ -34,6 +34,7 @@ import numpy as np
 from chamelion_cli.augment.dataset import StoredSample, TrainingSet
 from chamelion_cli.errors import InputError
 from chamelion_cli.geometry.neighbors import NearestNeighbors
+from chamelion_cli.geometry.transforms import rot_rpy, rot_z
 from chamelion_cli.model.frames import map_to_local, sensor_to_local
 
 __all__ = [
@@ -133,11 +134,6 @@ class Example:
     map_dist: np.ndarray  # (M,) float32
 
 
-def _rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 class SortedMap:
     """A map sorted by x for fast box crops (one searchsorted, then a y/z mask).
 
@@ -221,10 +217,7 @@ def make_example(
         jitter = np.eye(4)
         roll, pitch = np.radians(rng.normal(0, cfg.pose_sigma_rp_deg, 2))
         yaw = math.radians(rng.normal(0, cfg.pose_sigma_yaw_deg))
-        cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
-        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-        jitter[:3, :3] = _rot_z(yaw) @ ry @ rx
+        jitter[:3, :3] = rot_rpy(roll, pitch, yaw)
         jitter[:3, 3] = rng.normal(0, cfg.pose_sigma_xyz, 3) * [1, 1, 0.5]
         pose_used = pose @ jitter
     else:
@@ -281,7 +274,7 @@ def make_example(
     map_dist = np.where(visible, 0.0, np.inf).astype(np.float32)
 
     if cfg.augment:
-        r = _rot_z(rng.uniform(-math.pi, math.pi))
+        r = rot_z(rng.uniform(-math.pi, math.pi))
         flip = np.diag([rng.choice([-1.0, 1.0]), rng.choice([-1.0, 1.0]), 1.0])
         scale = np.diag(rng.uniform(*cfg.scale, 3))
         m = (scale @ flip @ r).T
