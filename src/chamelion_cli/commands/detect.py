@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -11,6 +11,11 @@ from chamelion_cli.commands._common import PANEL_DETECT
 from chamelion_cli.commands._options import MAP_FRAME, Poses, PoseTopic, Topic, map_frame_option
 from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors import DEFAULT_METHOD
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from chamelion_cli.detect.rundir import RunSummary
 
 HELP = """Detect positive/negative changes in a later session and update the prior map.
 
@@ -190,7 +195,7 @@ def register(app: typer.Typer) -> None:
             options["model"] = str(model)
         # Options not given keep DetectConfig's defaults (the recommendable ones: the detector's
         # recommended values, else the fallbacks).
-        given = {
+        given: dict[str, Any] = {
             "max_range": max_range,
             "min_range": min_range,
             "tau_scan": tau_scan,
@@ -230,7 +235,7 @@ def register(app: typer.Typer) -> None:
             print_summary(Console(), summary)
 
 
-def print_summary(console: object, summary: object) -> None:
+def print_summary(console: Console, summary: RunSummary) -> None:
     """The end-of-run table."""
     from rich.table import Table
 

@@ -98,6 +98,7 @@ def register(app: typer.Typer) -> None:
         if apply:
             from chamelion_cli.model.checkpoint import read_metadata
 
+            assert model is not None
             read_metadata(model)  # a bad target fails now, not after the recording
         from chamelion_cli.detect.config import DetectConfig
         from chamelion_cli.detect.tune import record, tune, tuning_scenarios

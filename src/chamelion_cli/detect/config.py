@@ -174,7 +174,7 @@ class DetectConfig:
     def resolved(self, recommended: Mapping[str, float] | None = None) -> DetectConfig:
         """A copy with every unset recommendable field taken from ``recommended``, else FALLBACK."""
         rec = recommended or {}
-        values = {
+        values: dict[str, Any] = {
             name: rec.get(name, FALLBACK[name]) if getattr(self, name) is None else getattr(self, name)
             for name in RECOMMENDABLE
         }

@@ -178,7 +178,8 @@ def record(scenario: Path, config: DetectConfig, *, fusion: bool, name: str = ""
 
 def setting(base: DetectConfig, **values: float) -> DetectConfig:
     """``base`` with the decision values ``values``, the others at their fallbacks."""
-    return dataclasses.replace(base, **{**FALLBACK, **values})
+    chosen: dict[str, Any] = {**FALLBACK, **values}
+    return dataclasses.replace(base, **chosen)
 
 
 def replay_labels(rec: Recording, config: DetectConfig) -> tuple[list[np.ndarray], np.ndarray]:
