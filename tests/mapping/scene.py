@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from chamelion_cli.mapping.tracking import TrackingConfig
 from chamelion_cli.types import Scan
 
 
@@ -123,10 +124,10 @@ NO_REMOVAL = None
 """A :func:`built_maps` variant: the map with ``hd_removal="none"``."""
 
 
-def built_maps(scans: list[Scan], out_dir, **variants: dict | None) -> dict[str, np.ndarray]:
+def built_maps(scans: list[Scan], out_dir, **variants: TrackingConfig | None) -> dict[str, np.ndarray]:
     """The map points ``build_map`` makes of ``scans`` per named variant.
 
-    A variant's value is the tracking removal's ``removal_options`` ({} for its defaults), or
+    A variant's value is the tracking removal's settings (``TrackingConfig()`` for its defaults), or
     :data:`NO_REMOVAL` for a map that keeps everything. The PCDs are written under ``out_dir``.
     """
     from chamelion_cli.io.pcd import read_pcd
@@ -138,6 +139,6 @@ def built_maps(scans: list[Scan], out_dir, **variants: dict | None) -> dict[str,
         if opts is NO_REMOVAL:
             build_map(scans, path, hd_removal="none")
         else:
-            build_map(scans, path, removal_options=opts or None)
+            build_map(scans, path, removal_config=opts)
         maps[name] = read_pcd(path).points
     return maps

@@ -8,7 +8,11 @@ hidden before it came, so nothing saw through it).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+
+from chamelion_cli.mapping.tracking import ProbeConfig, TrackConfig, TrackingConfig
 
 from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
@@ -32,8 +36,10 @@ def test_walker_seen_only_in_the_last_scans_leaves(tmp_path):
     wall = Box((0.0, 14.0, 0.0), (40.0, 1.0, 3.0))
     path = np.stack([np.linspace(0.0, 2.0, 50), np.zeros(50)], axis=1)
     scans = session(Scene([walker, crate, wall]), path, **KW)
-    off = {"see_through": False}
-    m = built_maps(scans, tmp_path, none=NO_REMOVAL, on=off, off={**off, "end_min_speed": 0})
+    off = TrackingConfig(probe=ProbeConfig(enabled=False))
+    m = built_maps(
+        scans, tmp_path, none=NO_REMOVAL, on=off, off=replace(off, track=TrackConfig(end_min_speed=0))
+    )
     none, on, no_rule = m["none"], m["on"], m["off"]
     w_lo, w_hi = np.array([5.5, 5.6, 0.3]), np.array([7.5, 6.4, 1.8])
     assert count_in_box(none, w_lo, w_hi) > 50

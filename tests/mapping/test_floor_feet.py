@@ -12,6 +12,7 @@ import numpy as np
 
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.mapping.build import build_map
+from chamelion_cli.mapping.tracking import SegmentConfig, TrackingConfig
 from chamelion_cli.types import Scan
 
 from .scene import Box, Scene, session
@@ -51,8 +52,11 @@ def test_feet_flush_with_the_floor_leave_with_the_walker(tmp_path):
     path = np.stack([np.linspace(0.0, 2.0, 40), np.zeros(40)], axis=1)
     scans = _with_feet(session(Scene([walker, crate, wall]), path, **KW), walker)
     maps = {}
-    for name, opts in (("on", {}), ("off", {"floor_margin": -1.0})):
-        build_map(scans, tmp_path / f"{name}.pcd", carry_labels=True, removal_options=opts)
+    for name, cfg in (
+        ("on", TrackingConfig()),
+        ("off", TrackingConfig(segment=SegmentConfig(floor_margin=-1.0))),
+    ):
+        build_map(scans, tmp_path / f"{name}.pcd", carry_labels=True, removal_config=cfg)
         maps[name] = read_pcd(tmp_path / f"{name}.pcd")
     build_map(scans, tmp_path / "none.pcd", carry_labels=True, hd_removal="none")
     maps["none"] = read_pcd(tmp_path / "none.pcd")

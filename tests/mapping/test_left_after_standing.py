@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from chamelion_cli.mapping.tracking import TrackingConfig, TransientConfig
+
 from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
@@ -30,7 +32,13 @@ def test_walker_who_stood_then_left_leaves_and_the_crate_stays(tmp_path):
     wall = Box((0.0, 14.0, 0.0), (40.0, 1.0, 3.0))
     path = np.stack([np.linspace(0.0, 2.0, 50), np.zeros(50)], axis=1)
     scans = session(Scene([walker, crate, wall]), path, **KW)
-    m = built_maps(scans, tmp_path, none=NO_REMOVAL, on={}, off={"after_min_free": 0})
+    m = built_maps(
+        scans,
+        tmp_path,
+        none=NO_REMOVAL,
+        on=TrackingConfig(),
+        off=TrackingConfig(transient=TransientConfig(after_min_free=0)),
+    )
     none, on, no_rule = m["none"], m["on"], m["off"]
     assert count_in_box(none, SPOT_LO, SPOT_HI) > 100
     assert count_in_box(no_rule, SPOT_LO, SPOT_HI) >= 0.8 * count_in_box(

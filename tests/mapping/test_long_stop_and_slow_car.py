@@ -7,6 +7,7 @@ import numpy as np
 
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.mapping.build import build_map
+from chamelion_cli.mapping.tracking import ProbeConfig, TrackingConfig
 from chamelion_cli.score.map_cleaning import score_map_cleaning
 
 from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
@@ -36,7 +37,13 @@ def test_walker_standing_at_a_desk_for_seconds_leaves_and_the_desk_stays(tmp_pat
     walker = _StoppingWalker((0.0, 0.0, 0.0), (0.5, 0.5, 1.7), label=251)
     path = np.stack([np.linspace(0.0, 3.0, 100), np.zeros(100)], axis=1)
     scans = session(Scene([walker, DESK, WALL]), path, **KW)
-    m = built_maps(scans, tmp_path, on={}, short={"probe_long_stride": 0}, none=NO_REMOVAL)
+    m = built_maps(
+        scans,
+        tmp_path,
+        on=TrackingConfig(),
+        short=TrackingConfig(probe=ProbeConfig(long_stride=0)),
+        none=NO_REMOVAL,
+    )
     on, short, none = m["on"], m["short"], m["none"]
     # The walker joins the desk's cluster while it stands there (5 cm apart), and the rays of
     # the scans within 2 s all end on it: with the short window alone it mostly stays ...

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from chamelion_cli.mapping.tracking import EvidenceConfig, SegmentConfig, TrackingConfig
+
 from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
@@ -32,8 +34,9 @@ def test_mesh_fence_stays_and_walker_leaves(tmp_path):
     boxes = [*_fence(-6.0, 6.0, 4.0), *_fence(-1.9, 6.0, 4.0), *_fence(2.2, 6.0, 4.0), wall, walker]
     path = np.stack([np.linspace(-3.0, 3.0, 60), np.zeros(60)], axis=1)
     scans = session(Scene(boxes), path, **KW)
-    old = {"thin_side": 0, "evidence_far_free_share": 0.3}  # the rules before the fence fix
-    m = built_maps(scans, tmp_path, none=NO_REMOVAL, new={}, old=old)
+    # the rules before the fence fix
+    old = TrackingConfig(segment=SegmentConfig(thin_side=0), evidence=EvidenceConfig(far_free_share=0.3))
+    m = built_maps(scans, tmp_path, none=NO_REMOVAL, new=TrackingConfig(), old=old)
     new_map, old_map, raw = m["new"], m["old"], m["none"]
     fence_raw = count_in_box(raw, FENCE_LO, FENCE_HI)
     assert fence_raw > 1000

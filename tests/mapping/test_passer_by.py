@@ -9,7 +9,11 @@ occupancy rule alone decides.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+
+from chamelion_cli.mapping.tracking import ProbeConfig, TrackingConfig, TransientConfig
 
 from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
@@ -24,8 +28,9 @@ def test_walker_along_a_shelf_leaves_and_the_shelf_stays(tmp_path):
     wall = Box((0.0, 14.0, 0.0), (40.0, 1.0, 3.0))
     path = np.stack([np.linspace(0.0, 2.0, 36), np.zeros(36)], axis=1)
     scans = session(Scene([shelf, walker, crate, wall]), path, **KW)
-    off = {"see_through": False}
-    m = built_maps(scans, tmp_path, none=NO_REMOVAL, on=off, off={**off, "transient_share": 0.0})
+    off = TrackingConfig(probe=ProbeConfig(enabled=False))
+    no_rule = replace(off, transient=TransientConfig(share=0.0))
+    m = built_maps(scans, tmp_path, none=NO_REMOVAL, on=off, off=no_rule)
     none, on, no_rule = m["none"], m["on"], m["off"]
     w_lo, w_hi = np.array([0.3, 5.55, 0.3]), np.array([6.5, 5.95, 1.75])  # the walker's way
     assert count_in_box(none, w_lo, w_hi) > 100

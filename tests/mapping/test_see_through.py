@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from chamelion_cli.mapping.tracking import ProbeConfig, TrackingConfig
+
 from .scene import Box, Scene, built_maps, session
 
 # A walker who stops in the open for three scans (too short a track to be judged dynamic) and a
@@ -31,7 +33,7 @@ def _inside(points: np.ndarray, box: Box) -> int:
 
 def test_short_stop_is_seen_through_and_crate_stays(tmp_path):
     scans = _scans()
-    m = built_maps(scans, tmp_path, on={}, off={"see_through": False})
+    m = built_maps(scans, tmp_path, on=TrackingConfig(), off=TrackingConfig(probe=ProbeConfig(enabled=False)))
     on, off = m["on"], m["off"]
     # Without the test the stop stays (three scans, no motion); with it, the rays of the scans
     # before and after pass through where the walker stood.

@@ -146,7 +146,11 @@ def run_build_map(
         scans = itertools.islice(scans, 0, None, every)
     if max_scans is not None:
         scans = itertools.islice(scans, max_scans)
-    options = {"ground": ground} if hd_removal == "tracking" else {}
+    config = None
+    if hd_removal == "tracking":
+        from chamelion_cli.mapping.tracking import SegmentConfig, TrackingConfig
+
+        config = TrackingConfig(segment=SegmentConfig(ground=ground))
     crop = CropOptions(min_range=min_range, max_range=max_range, min_height=min_height, max_height=max_height)
     with console.status("building the map") as status:
 
@@ -164,7 +168,7 @@ def run_build_map(
                 crop=crop,
                 carry_labels=carry_labels,
                 force=force,
-                removal_options=options,
+                removal_config=config,
                 object_min_points=object_min_points,
                 object_max_side=object_max_side,
                 compressed=compressed,

@@ -154,6 +154,28 @@ def _check_outputs(output: Path, objects_dir: Path | None, force: bool) -> None:
             raise InputError(f"cannot create objects directory {objects_dir}: {parent} is not writable")
 
 
+def _tracking_config(
+    config: object | None, crop: CropOptions, objects: bool, object_min_points: int, object_max_side: float
+) -> object:
+    """The tracking removal's settings for this build: what the crop and ``objects_dir`` imply."""
+    from dataclasses import replace
+
+    from chamelion_cli.mapping.tracking import TrackingConfig
+
+    if config is None:
+        config = TrackingConfig()
+    if not isinstance(config, TrackingConfig):
+        return config  # make_removal says what is wrong with it
+    if config.probe.empty_is_free is None and crop.max_range is not None:
+        # The see-through test counts a direction with no return as seen free; cropped-off far
+        # returns would look like that.
+        config = replace(config, probe=replace(config.probe, empty_is_free=False))
+    if objects:
+        found = replace(config.objects, collect=True, min_points=object_min_points, max_side=object_max_side)
+        config = replace(config, objects=found)
+    return config
+
+
 def build_map(
     session: str | os.PathLike | Iterable[Scan],
     output: str | os.PathLike,
@@ -168,7 +190,7 @@ def build_map(
     pose_topic: str | None = None,
     map_frame: str = "map",
     force: bool = False,
-    removal_options: dict[str, Any] | None = None,
+    removal_config: object | None = None,
     object_min_points: int = 1000,
     object_max_side: float = 2.0,
     compressed: bool = False,
@@ -180,8 +202,10 @@ def build_map(
 
     ``session`` is a session path (read with :func:`chamelion_cli.io.session.open_session`, poses
     required) or any iterable of posed :class:`Scan`. ``hd_removal`` names a registered method
-    (``tracking``, ``dufomap``, ``none``); ``removal_options`` go to its constructor. With
-    ``objects_dir`` the static tracked objects are written there (``docs/object-db.md``); that needs
+    (``tracking``, ``dufomap``, ``none``); ``removal_config`` is its settings, an instance of its
+    ``config_type`` (:class:`~chamelion_cli.mapping.tracking.TrackingConfig` for ``tracking``;
+    None: its defaults). With ``objects_dir`` the static tracked objects are written there
+    (``docs/object-db.md``), with ``object_min_points`` and ``object_max_side``; that needs
     ``tracking``. ``progress`` is called with the number of scans done; ``source`` names the
     session in the object database's index when ``session`` is not a path. ``free_voxel`` > 0 also
     writes the session's free space at that voxel size beside the map (``prior.free.npz`` for
@@ -214,11 +238,6 @@ def build_map(
         source = source or "<scans>"
 
     acc = VoxelAccumulator(voxel)
-    options = dict(removal_options or {})
-    if hd_removal == "tracking" and crop.max_range is not None:
-        # The see-through test counts a direction with no return as seen free; cropped-off far
-        # returns would look like that.
-        options.setdefault("probe_empty_is_free", False)
     if objects_path is not None:
         from chamelion_cli.mapping.removal import REMOVAL_METHODS, _load_builtin
 
@@ -226,11 +245,11 @@ def build_map(
         cls = REMOVAL_METHODS.get(hd_removal)
         if cls is None or not cls.makes_objects:
             raise InputError(f"--objects needs a method that tracks objects (tracking), not {hd_removal!r}")
-        options.setdefault("collect_objects", True)
-        options.setdefault("object_min_points", object_min_points)
-        options.setdefault("object_max_side", object_max_side)
+    config = removal_config
+    if hd_removal == "tracking":
+        config = _tracking_config(config, crop, objects_path is not None, object_min_points, object_max_side)
     try:
-        method = make_removal(hd_removal, acc, **options)
+        method = make_removal(hd_removal, acc, config)
     except (ValueError, TypeError) as exc:
         raise InputError(str(exc)) from None
 

@@ -9,6 +9,9 @@ space carving). Add a method with::
     class MyRemoval(HighDynamicRemoval):
         name = "mine"
         def add(self, frame): ...
+
+A method with settings names their type in ``config_type`` and takes an instance of it as its
+constructor's ``config`` (:func:`make_removal` passes it on).
 """
 
 from __future__ import annotations
@@ -79,6 +82,8 @@ class HighDynamicRemoval(ABC):
     name: ClassVar[str] = ""
     #: whether the method finds static objects for the object database
     makes_objects: ClassVar[bool] = False
+    #: the type of the settings the constructor takes as ``config`` (None: it takes none)
+    config_type: ClassVar[type | None] = None
 
     def __init__(self, accumulator: VoxelAccumulator, **options: Any) -> None:
         if options:
@@ -112,11 +117,16 @@ def register_removal(cls: type[HighDynamicRemoval]) -> type[HighDynamicRemoval]:
 def _load_builtin() -> None:
     # The built-in methods register themselves on import; imported lazily to keep
     # `chamelion --help` light and to avoid an import cycle with this module.
-    from chamelion_cli.mapping import dufomap_removal, tracking_removal  # noqa: F401
+    from chamelion_cli.mapping import dufomap_removal, tracking  # noqa: F401
 
 
-def make_removal(name: str, accumulator: VoxelAccumulator, **options: Any) -> HighDynamicRemoval:
-    """Instantiate a registered method by name."""
+def make_removal(
+    name: str, accumulator: VoxelAccumulator, config: object | None = None
+) -> HighDynamicRemoval:
+    """Instantiate a registered method by name, with its settings (None: its defaults).
+
+    Raises ValueError for an unknown name and TypeError for settings of the wrong type.
+    """
     _load_builtin()
     try:
         cls = REMOVAL_METHODS[name]
@@ -124,7 +134,15 @@ def make_removal(name: str, accumulator: VoxelAccumulator, **options: Any) -> Hi
         raise ValueError(
             f"unknown high-dynamic removal {name!r}; choose one of {', '.join(sorted(REMOVAL_METHODS))}"
         ) from None
-    return cls(accumulator, **options)
+    if config is None:
+        return cls(accumulator)
+    if cls.config_type is None:
+        raise TypeError(f"{name}: takes no settings, got a {type(config).__name__}")
+    if not isinstance(config, cls.config_type):
+        raise TypeError(
+            f"{name}: settings must be a {cls.config_type.__name__}, got a {type(config).__name__}"
+        )
+    return cls(accumulator, config=config)  # type: ignore[call-arg]
 
 
 @register_removal

@@ -18,7 +18,7 @@ from chamelion_cli.geometry.cluster import Cluster
 __all__ = ["MultiObjectTracker", "Track", "TrackerConfig"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrackerConfig:
     """Association gates, filter noise and the dynamic rule."""
 
