@@ -22,7 +22,8 @@ import time
 import numpy as np
 import torch
 
-from chamelion_cli.model.network import ChangeNet, ChangeNetConfig, MapCache, build_input
+from chamelion_cli.model.inference import MapCache
+from chamelion_cli.model.network import ChangeNet, ChangeNetConfig, build_input
 from chamelion_cli.model.sparse import (
     Coords,
     KernelMap,

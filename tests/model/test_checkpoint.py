@@ -17,7 +17,8 @@ from chamelion_cli.model.checkpoint import (
     save_checkpoint,
     update_training_metadata,
 )
-from chamelion_cli.model.network import ChangeNet, ChangeNetConfig, predict_points
+from chamelion_cli.model.inference import predict_points
+from chamelion_cli.model.network import ChangeNet, ChangeNetConfig
 
 SMALL = ChangeNetConfig(widths_down=(8, 8), widths_up=(8, 8), stem_width=4, voxel_size=0.2)
 

@@ -12,7 +12,7 @@ from chamelion_cli.augment.dataset import StoredSample
 from chamelion_cli.detect.detectors.base import FrameInput
 from chamelion_cli.detect.detectors.learned import LearnedDetector
 from chamelion_cli.geometry.transforms import matrix_from_xyz_rpy
-from chamelion_cli.model import network
+from chamelion_cli.model import inference, network
 from chamelion_cli.model.checkpoint import save_checkpoint
 from chamelion_cli.model.examples import ExampleConfig, SortedMap, make_example
 from chamelion_cli.model.frames import map_to_local, sensor_to_local
@@ -103,7 +103,11 @@ def test_training_example_and_detector_input_agree(tiny_model, monkeypatch, cach
     assert len(ex.scan_xyz) == len(scan) and len(ex.map_xyz) == len(map_pts)  # nothing cropped
 
     seen: dict[str, np.ndarray] = {}
-    real_build, real_input, real_init = network.build_input, network.MapCache.input, network.MapCache.__init__
+    real_build, real_input, real_init = (
+        network.build_input,
+        inference.MapCache.input,
+        inference.MapCache.__init__,
+    )
 
     def build_input(scan_local, map_local, *a, **kw):
         seen["scan"], seen["map"] = scan_local, map_local
@@ -118,8 +122,8 @@ def test_training_example_and_detector_input_agree(tiny_model, monkeypatch, cach
         real_init(self, net, map_local, *a, **kw)
 
     monkeypatch.setattr(network, "build_input", build_input)
-    monkeypatch.setattr(network.MapCache, "input", cache_input)
-    monkeypatch.setattr(network.MapCache, "__init__", cache_init)
+    monkeypatch.setattr(inference.MapCache, "input", cache_input)
+    monkeypatch.setattr(inference.MapCache, "__init__", cache_init)
 
     det = LearnedDetector(model=str(tiny_model), device="cpu", threads=1, cache_margin=cache_margin)
     det.prepare(

@@ -9,15 +9,9 @@ import pytest
 import torch
 
 from chamelion_cli.errors import InputError
+from chamelion_cli.model.inference import MapCache, predict_points
 from chamelion_cli.model.losses import LossConfig, change_loss, confidence_target, cross_domain_distances
-from chamelion_cli.model.network import (
-    ChangeNet,
-    ChangeNetConfig,
-    MapCache,
-    build_batch,
-    build_input,
-    predict_points,
-)
+from chamelion_cli.model.network import ChangeNet, ChangeNetConfig, build_batch, build_input
 from chamelion_cli.model.sparse import ops
 
 SMALL = ChangeNetConfig(widths_down=(8, 16), widths_up=(16, 8), stem_width=8)

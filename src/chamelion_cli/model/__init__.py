@@ -1,6 +1,7 @@
 """The learned change detector: sparse-convolution engine, dual-head 4D network, losses, checkpoints.
 
-High-level API (see :mod:`chamelion_cli.model.network` for the full description)::
+High-level API (the network is described in :mod:`chamelion_cli.model.network`, inference in
+:mod:`chamelion_cli.model.inference`)::
 
     from chamelion_cli.model import ChangeNet, ChangeNetConfig, MapCache, predict_points
     from chamelion_cli.model import build_input, build_batch, change_loss, LossConfig
@@ -44,12 +45,12 @@ _WHERE = {
     "ChangeNet": "network",
     "ChangeNetConfig": "network",
     "ChangeNetOutput": "network",
-    "MapCache": "network",
+    "MapCache": "inference",
     "NetInput": "network",
-    "PointPredictions": "network",
+    "PointPredictions": "inference",
     "build_batch": "network",
     "build_input": "network",
-    "predict_points": "network",
+    "predict_points": "inference",
     "LossConfig": "losses",
     "LossTerms": "losses",
     "change_loss": "losses",

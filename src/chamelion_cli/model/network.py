@@ -1,4 +1,4 @@
-"""The dual-head 4D change network (paper Sec. III-B/C) and its inference API.
+"""The dual-head 4D change network (paper Sec. III-B/C): its modules and its input.
 
 Input: the scan and the local prior map voxelized together (0.1 m by default) on a 4D grid
 ``(batch, x, y, z, t)`` whose fourth axis marks the domain: scan voxels at ``t = 0``, map voxels at
@@ -20,31 +20,23 @@ Heads: the class head (1x1, 3 classes: 0 static, 1 positive change, 2 negative c
 last decoder features; the confidence head (1x1 + sigmoid) reads the stride-2 encoder features
 (the paper's low-level features) and is sliced back to the finest voxels and then to points.
 
-Typical use (inference)::
+Use (training)::
 
-    from chamelion_cli.model import ChangeNet, ChangeNetConfig, MapCache, predict_points
-    net = ChangeNet(ChangeNetConfig()).fused()       # eval mode, batch norm folded
-    cache = MapCache(net, map_points)                 # once per prior-map crop (map frame, float)
-    pred = predict_points(net, scan_points_in_map_frame, cache)
-    pred.scan_p_change, pred.map_p_removed, pred.scan_confidence, pred.map_confidence
-
-Training::
-
+    net = ChangeNet(ChangeNetConfig())
     inp = build_input(scan_points, map_points, voxel=0.1)   # NetInput
     # or build_batch([(scan_a, map_a), (scan_b, map_b)]) for a batch of samples
     out = net(inp)                                           # ChangeNetOutput per voxel
     logits_scan = out.logits[inp.scan_index]                 # per scan point (slice back)
 
-``MapCache`` holds everything that depends only on the prior map: its voxels at every stride, the
-map-to-map kernel maps with their scatter matrices, and the map half of the stem output (the stem
-kernel is 1 along t, so it never sees the scan). Rebuild it when the map crop changes; its origin
-(aligned to the coarsest stride) is shared by every frame that uses it.
+Inference on one frame at a time, with the prior map's half of the work cached per map crop
+(``MapCache``, ``predict_points``), is in :mod:`chamelion_cli.model.inference`; it builds its inputs
+with the helpers here (``as_points``, ``aligned_origin``, ``quantize_domain``, ``domain_feats``).
 """
 
 from __future__ import annotations
 
 import copy
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -55,33 +47,27 @@ from chamelion_cli.model.sparse import (
     BatchNorm,
     Coords,
     DownConv,
-    KernelMap,
     Linear,
     SparseTensor,
     SubmConv,
     UpConv,
     cat,
-    down_kernel_map,
-    kernel_offsets,
     quantize_points,
-    submanifold_kernel_map,
 )
-from chamelion_cli.model.sparse.kernel_map import _mirror_index, assemble, mirrored, search_pieces
 
 __all__ = [
     "ChangeNet",
     "ChangeNetConfig",
     "ChangeNetOutput",
-    "MapCache",
     "NetInput",
-    "PointPredictions",
     "build_batch",
     "build_input",
-    "predict_points",
 ]
 
 SCAN_T = 0
+"""The t coordinate of scan voxels."""
 MAP_T = -1
+"""The t coordinate of map voxels."""
 
 
 @dataclass(frozen=True)
@@ -168,8 +154,9 @@ class _ConvBN(nn.Module):
 class _Single(nn.Module):
     """A light residual stage: one convolution plus a 1x1 shortcut, then ReLU.
 
-    Measured (docs/benchmarks.md): decoders built from these stages learned no positive changes in
-    300 training steps, with or without the shortcut, where the authors' blocks did.
+    Decoders built from these stages learned no positive changes with the shipped recipe, with or
+    without the shortcut, where the authors' blocks did (docs/benchmarks.md, "What was tried and did
+    not work").
     """
 
     def __init__(self, cin: int, cout: int, kernel: tuple[int, int, int, int]) -> None:
@@ -224,7 +211,8 @@ class NetInput:
 
     Rows ``0 .. n_map-1`` of ``tensor`` are map voxels (t = -1), the rest scan voxels (t = 0).
     ``scan_index[i]`` / ``map_index[j]`` are the voxel rows of scan point ``i`` / map point ``j``.
-    ``map_stem`` and ``scan_coords`` are set by :class:`MapCache` (cached map half of the stem).
+    ``map_stem`` and ``scan_coords`` are set by :class:`chamelion_cli.model.inference.MapCache` (the
+    cached map half of the stem).
     """
 
     tensor: SparseTensor
@@ -249,7 +237,7 @@ class ChangeNetOutput:
     confidence: torch.Tensor
 
 
-def _aligned_origin(points: np.ndarray, voxel: float, stride: int) -> np.ndarray:
+def aligned_origin(points: np.ndarray, voxel: float, stride: int) -> np.ndarray:
     """A centre of the points rounded to the coarsest voxel grid, so every stride tiles alike."""
     if len(points) == 0:
         return np.zeros(3)
@@ -258,14 +246,16 @@ def _aligned_origin(points: np.ndarray, voxel: float, stride: int) -> np.ndarray
     return np.floor((lo + hi) / 2.0 / cell) * cell
 
 
-def _domain_feats(n_map: int, n_scan: int, device: torch.device) -> torch.Tensor:
+def domain_feats(n_map: int, n_scan: int, device: torch.device) -> torch.Tensor:
+    """The one-hot domain flags ``[is_scan, is_map]``: ``n_map`` map rows, then ``n_scan`` scan rows."""
     f = torch.zeros((n_map + n_scan, 2), device=device)
     f[:n_map, 1] = 1.0
     f[n_map:, 0] = 1.0
     return f
 
 
-def _as_points(points: np.ndarray | torch.Tensor, what: str) -> np.ndarray:
+def as_points(points: np.ndarray | torch.Tensor, what: str) -> np.ndarray:
+    """``points`` as an (N, 3) finite numpy array; :class:`InputError` naming ``what`` otherwise."""
     p = points.detach().cpu().numpy() if torch.is_tensor(points) else np.asarray(points)
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"{what} must be an (N, 3) array, got shape {p.shape}")
@@ -274,7 +264,10 @@ def _as_points(points: np.ndarray | torch.Tensor, what: str) -> np.ndarray:
     return p
 
 
-def _quantize(points: np.ndarray, voxel: float, t: int, origin: np.ndarray, device, what: str):
+def quantize_domain(
+    points: np.ndarray, voxel: float, t: int, origin: np.ndarray, device: torch.device | str, what: str
+) -> tuple[Coords, torch.Tensor]:
+    """:func:`quantize_points` at domain ``t``, with a range error as an :class:`InputError`."""
     try:
         return quantize_points(points, voxel, t=t, origin=origin, device=device)
     except ValueError as exc:
@@ -292,16 +285,16 @@ def build_input(
 
     ``origin`` (3,) is subtracted first; by default a centre aligned to the coarsest stride.
     """
-    scan = _as_points(scan_points, "scan points")
-    mp = _as_points(map_points, "map points")
+    scan = as_points(scan_points, "scan points")
+    mp = as_points(map_points, "map points")
     if origin is None:
         both = np.concatenate([scan, mp]) if len(scan) + len(mp) else np.zeros((0, 3))
-        origin = _aligned_origin(both, voxel, 16)
+        origin = aligned_origin(both, voxel, 16)
     origin = np.asarray(origin, dtype=np.float64)
-    mc, mi = _quantize(mp, voxel, MAP_T, origin, device, "map points")
-    sc, si = _quantize(scan, voxel, SCAN_T, origin, device, "scan points")
+    mc, mi = quantize_domain(mp, voxel, MAP_T, origin, device, "map points")
+    sc, si = quantize_domain(scan, voxel, SCAN_T, origin, device, "scan points")
     coords = Coords(torch.cat([mc.coords, sc.coords]), 1, keys=torch.cat([mc.keys, sc.keys]))
-    feats = _domain_feats(len(mc), len(sc), coords.device)
+    feats = domain_feats(len(mc), len(sc), coords.device)
     return NetInput(SparseTensor(feats, coords), len(mc), si + len(mc), mi, origin)
 
 
@@ -322,10 +315,10 @@ def build_batch(
     maps, scans = [], []
     origins = []
     for b, (scan_points, map_points) in enumerate(samples):
-        scan = _as_points(scan_points, "scan points")
-        mp = _as_points(map_points, "map points")
+        scan = as_points(scan_points, "scan points")
+        mp = as_points(map_points, "map points")
         both = np.concatenate([scan, mp]) if len(scan) + len(mp) else np.zeros((0, 3))
-        origin = _aligned_origin(both, voxel, 16)
+        origin = aligned_origin(both, voxel, 16)
         origins.append(origin)
         try:
             maps.append(quantize_points(mp, voxel, t=MAP_T, batch=b, origin=origin, device=device))
@@ -343,7 +336,7 @@ def build_batch(
         off += len(c)
     parts = [c for c, _ in maps] + [c for c, _ in scans]
     coords = Coords(torch.cat([c.coords for c in parts]), 1, keys=torch.cat([c.keys for c in parts]))
-    feats = _domain_feats(n_map, off - n_map, coords.device)
+    feats = domain_feats(n_map, off - n_map, coords.device)
     return NetInput(
         SparseTensor(feats, coords), n_map, torch.cat(scan_index), torch.cat(map_index), origins[0]
     )
@@ -426,167 +419,3 @@ def _inverse_to_level(coords: Coords, level: int) -> torch.Tensor:
         c, inv = c.downsample(2)
         idx = inv[idx]
     return idx
-
-
-class MapCache:
-    """Everything about one prior-map crop that does not depend on the scan, for fast inference.
-
-    Built once per map crop with the (eval, preferably :meth:`ChangeNet.fused`) network that will
-    use it: the map voxels at every stride, the map-to-map kernel maps (with their scatter
-    matrices) of every block, the map down-sampling maps, and the stem output on the map voxels.
-    :meth:`input` then builds a frame's :class:`NetInput` from the scan alone, rebuilding only the
-    scan-side and scan-to-map parts. The cache is tied to the network's current weights.
-    """
-
-    def __init__(
-        self,
-        model: ChangeNet,
-        map_points: np.ndarray | torch.Tensor,
-        origin: np.ndarray | None = None,
-        device: torch.device | str | None = None,
-    ) -> None:
-        if model.training:
-            raise ValueError("MapCache needs an eval-mode network (call .eval() or .fused() first)")
-        cfg = model.config
-        self.config = cfg
-        self.device = torch.device(device) if device is not None else next(model.parameters()).device
-        mp = _as_points(map_points, "map points")
-        self.origin = (
-            _aligned_origin(mp, cfg.voxel_size, 2**cfg.levels)
-            if origin is None
-            else np.asarray(origin, dtype=np.float64)
-        )
-        coords, self.map_index = _quantize(mp, cfg.voxel_size, MAP_T, self.origin, self.device, "map points")
-        self.levels: list[Coords] = [coords]
-        self.down_maps: list[KernelMap] = []
-        for _ in range(cfg.levels):
-            coarse, km = down_kernel_map(self.levels[-1], cfg.down_kernel)
-            self.levels.append(coarse)
-            self.down_maps.append(km)
-        vol = int(np.prod(cfg.block_kernel))
-        self._cross_select = kernel_offsets(cfg.block_kernel)[:, 4] == (MAP_T - SCAN_T)
-        self._mirror = _mirror_index(kernel_offsets(cfg.block_kernel)).tolist()
-        self._volume = vol
-        # Level 0 (the finest) is convolved with the block kernel only by a last decoder stage
-        # that has convolutions; skipping its map is most of the per-frame input cost.
-        self._sub_levels = [lvl for lvl in range(cfg.levels + 1) if lvl > 0 or cfg.decoder_convs[-1] > 0]
-        for c in (self.levels[lvl] for lvl in self._sub_levels):
-            km = submanifold_kernel_map(c, cfg.block_kernel)
-            km._matrix("out", torch.float32)
-            if model.training:
-                km._matrix("in", torch.float32)
-        for km in self.down_maps:
-            km._matrix("out", torch.float32)
-            km.transposed()._matrix("out", torch.float32)
-        with torch.no_grad():
-            feats = _domain_feats(len(coords), 0, self.device)
-            self.map_stem = model.stem(SparseTensor(feats, coords)).feats
-
-    @property
-    def num_map_voxels(self) -> int:
-        """Map voxels at the finest stride."""
-        return len(self.levels[0])
-
-    def input(self, scan_points: np.ndarray | torch.Tensor) -> NetInput:
-        """The network input for one scan (map frame, metres) against this map crop."""
-        cfg = self.config
-        scan = _as_points(scan_points, "scan points")
-        sc, si = _quantize(scan, cfg.voxel_size, SCAN_T, self.origin, self.device, "scan points")
-        scan_levels = [sc]
-        scan_down: list[KernelMap] = []
-        for _ in range(cfg.levels):
-            coarse, km = down_kernel_map(scan_levels[-1], cfg.down_kernel)
-            scan_levels.append(coarse)
-            scan_down.append(km)
-        unions: list[Coords] = []
-        for lvl, (m, s) in enumerate(zip(self.levels, scan_levels, strict=True)):
-            u = Coords(torch.cat([m.coords, s.coords]), m.stride, keys=torch.cat([m.keys, s.keys]))
-            unions.append(u)
-            if lvl not in self._sub_levels:
-                continue
-            nm, ns = len(m), len(s)
-            mm = submanifold_kernel_map(m, cfg.block_kernel)
-            ss = submanifold_kernel_map(s, cfg.block_kernel)
-            offsets = kernel_offsets(cfg.block_kernel, m.stride, device=self.device)
-            pieces = search_pieces(s.keys, m, offsets, select=self._cross_select)
-            sm = assemble(pieces, self._volume, nm, ns, self.device)  # map in -> scan out
-            ms = assemble(
-                mirrored(pieces, self._mirror), self._volume, ns, nm, self.device
-            )  # scan in -> map out
-            u.cache[("sub", tuple(cfg.block_kernel))] = KernelMap.compose(
-                [(mm, 0, 0), (ms, nm, 0), (ss, nm, nm), (sm, 0, nm)], nm + ns, nm + ns
-            )
-        for lvl in range(cfg.levels):
-            fine, coarse = unions[lvl], unions[lvl + 1]
-            nm_f, nm_c = len(self.levels[lvl]), len(self.levels[lvl + 1])
-            inv = torch.cat([self.levels[lvl].downsample(2)[1], scan_levels[lvl].downsample(2)[1] + nm_c])
-            fine.cache[("down", 2)] = (coarse, inv)
-            km = KernelMap.compose(
-                [(self.down_maps[lvl], 0, 0), (scan_down[lvl], nm_f, nm_c)], len(fine), len(coarse)
-            )
-            fine.cache[("down", tuple(cfg.down_kernel), 2)] = (coarse, km)
-        nm = len(self.levels[0])
-        feats = _domain_feats(nm, len(sc), self.device)
-        return NetInput(
-            SparseTensor(feats, unions[0]),
-            nm,
-            si + nm,
-            self.map_index,
-            self.origin,
-            map_stem=self.map_stem,
-            scan_coords=sc,
-        )
-
-
-@dataclass
-class PointPredictions:
-    """Per-point outputs for one frame (numpy, float32), in input point order.
-
-    ``*_probs`` are softmax class probabilities (N, 3): static, positive change, negative change.
-    """
-
-    scan_probs: np.ndarray
-    scan_confidence: np.ndarray
-    map_probs: np.ndarray
-    map_confidence: np.ndarray
-    num_voxels: int = 0
-    extra: dict = field(default_factory=dict)
-
-    @property
-    def scan_p_change(self) -> np.ndarray:
-        """Probability that each scan point is a positive change (new)."""
-        return self.scan_probs[:, 1]
-
-    @property
-    def map_p_removed(self) -> np.ndarray:
-        """Probability that each map point is a negative change (gone)."""
-        return self.map_probs[:, 2]
-
-
-def predict_points(
-    model: ChangeNet,
-    scan_points: np.ndarray | torch.Tensor,
-    map_points: np.ndarray | torch.Tensor | MapCache,
-) -> PointPredictions:
-    """Run the network on one scan and a map crop (or its :class:`MapCache`); per-point outputs.
-
-    Use an eval-mode network (``net.fused()`` is fastest). Points are in the map frame, metres.
-    """
-    if model.training:
-        raise ValueError("predict_points needs an eval-mode network (call .eval() or .fused() first)")
-    with torch.inference_mode():
-        if isinstance(map_points, MapCache):
-            inp = map_points.input(scan_points)
-        else:
-            dev = next(model.parameters()).device
-            inp = build_input(scan_points, map_points, model.config.voxel_size, device=dev)
-        out = model(inp)
-        probs = torch.softmax(out.logits.float(), dim=1)
-        conf = out.confidence.float()
-        return PointPredictions(
-            scan_probs=probs[inp.scan_index].cpu().numpy(),
-            scan_confidence=conf[inp.scan_index].cpu().numpy(),
-            map_probs=probs[inp.map_index].cpu().numpy(),
-            map_confidence=conf[inp.map_index].cpu().numpy(),
-            num_voxels=inp.num_voxels,
-        )

@@ -20,15 +20,16 @@ on crops of +-12 m (+-3 m jitter) around the sensor. A scan point whose map colu
 ``pc_max_range`` (25 m: about twice the reach of the training crops), therefore gets
 ``p_change`` 0: never a change, whatever ``tau_change`` (the classical detectors treat unknown
 places the same way). On the map side, points beyond ``map_max_range``
-(20 m) get confidence 0: measured on held-out seeds, the network's "still there" calls on gone
-points grow from under 0.1 % of its confident views within 10 m to 11-12 % at 10-20 m. Nor are
-map points outside the sensor's view (``fov_res``: the bins this frame's returns fall in,
+(20 m) get confidence 0: the network's "still there" calls on gone points, all but absent within
+10 m, become frequent beyond it (docs/benchmarks.md, "Decision rule and map update, re-chosen").
+Nor are map points outside the sensor's view (``fov_res``: the bins this frame's returns fall in,
 see :meth:`LearnedDetector._in_view`): on a solid-state sensor (70° cone) the network called
-about a third of the static map beside the cone gone (docs/benchmarks.md, "Evidence fusion").
+much of the static map beside the cone gone (docs/model-card.md, "Inference gates";
+docs/benchmarks.md, "Evidence fusion").
 
 Map-side caching: everything of the network that depends only on the map (voxels at every
 stride, map-to-map kernel maps, the map half of the stem) is built once for a crop of radius
-``max_range + cache_margin`` around the sensor (:class:`chamelion_cli.model.network.MapCache`)
+``max_range + cache_margin`` around the sensor (:class:`chamelion_cli.model.inference.MapCache`)
 and reused until the sensor has moved ``cache_margin`` away; the frame's crop always lies inside.
 
 Weights: ``model=PATH`` (``chamelion detect --model``), else the shipped default
@@ -208,7 +209,7 @@ class LearnedDetector:
 
     def _ensure_cache(self, origin: np.ndarray) -> None:
         from chamelion_cli.model.frames import map_to_local
-        from chamelion_cli.model.network import MapCache
+        from chamelion_cli.model.inference import MapCache
 
         m = self.options.cache_margin
         if np.all(np.abs(origin - self._centre) <= m) and self._cache is not None:
