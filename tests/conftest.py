@@ -1,12 +1,21 @@
-"""Shared fixtures: the real recordings in ../shared/data/real (skipped where absent)."""
+"""Shared fixtures: real recordings (skipped where absent), small simulated scenarios, test detectors.
+
+This folder goes on ``sys.path`` so that every test can ``from worlds import ...`` (the hand-built
+test worlds, tests/worlds.py): with ``--import-mode=importlib`` pytest puts no test folder there.
+"""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+TESTS = Path(__file__).resolve().parent
+if str(TESTS) not in sys.path:
+    sys.path.insert(0, str(TESTS))
+
+ROOT = TESTS.parent
 REAL = ROOT.parent / "shared" / "data" / "real"
 
 
@@ -45,3 +54,21 @@ def small_office_scenario(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("sim") / "office_os1-32_seed0_noise1"
     simulate_scenario(out, scene="office", sensor="os1-32", seed=0, frames=20, pose_noise=1.0)
     return out
+
+
+@pytest.fixture
+def registered_detector():
+    """Register detector classes for one test: ``registered_detector(cls)`` registers ``cls`` and
+    returns it; each is unregistered when the test ends, so no test leaks a detector into another."""
+    from chamelion_cli.detect.detectors.base import register_detector, unregister_detector
+
+    names: list[str] = []
+
+    def register(cls: type) -> type:
+        register_detector(cls)
+        names.append(cls.name)
+        return cls
+
+    yield register
+    for name in names:
+        unregister_detector(name)

@@ -9,15 +9,16 @@ import pytest
 
 from chamelion_cli.cli import run
 from chamelion_cli.geometry.transforms import invert, rotation_angle_deg
+from worlds import ToyWorld
 
 
 @pytest.fixture(scope="module")
-def yard_pcd(tmp_path_factory, toy_world_class):
+def yard_pcd(tmp_path_factory):
     """A prior map of somewhere else (a toy yard), as a PCD file."""
     from chamelion_cli.io.pcd import write_pcd
 
     path = tmp_path_factory.mktemp("yard") / "yard.pcd"
-    write_pcd(path, toy_world_class(seed=7, extent=20.0, boxes=12).prior_map().points)
+    write_pcd(path, ToyWorld(seed=7, extent=20.0, boxes=12).prior_map().points)
     return path
 
 

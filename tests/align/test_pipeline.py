@@ -9,6 +9,7 @@ from chamelion_cli.align import AlignConfig, MapIndex, align_session, parse_init
 from chamelion_cli.errors import AlignmentError, InputError
 from chamelion_cli.geometry.transforms import invert, matrix_from_xyz_rpy, rotation_angle_deg
 from chamelion_cli.types import Scan
+from worlds import ToyWorld
 
 
 def _pose_errors(poses, truth):
@@ -153,11 +154,11 @@ def test_initial_pose_seeds_the_alignment(sim):
     assert np.median(et) < 0.03
 
 
-def test_a_session_elsewhere_is_refused(sim, toy_world_class):
+def test_a_session_elsewhere_is_refused(sim):
     # The simulated site's scans do not fit a toy yard at their poses nor at a given seed. (Global
     # registration failing too is covered through the CLI in test_cli.py.)
     scans, _, _ = sim
-    yard = MapIndex(toy_world_class(seed=7, extent=20.0, boxes=12).prior_map().points, voxel=0.3)
+    yard = MapIndex(ToyWorld(seed=7, extent=20.0, boxes=12).prior_map().points, voxel=0.3)
     local_only = AlignConfig(submap_scans=6, use_global=False)
     with pytest.raises(AlignmentError, match=r"may not overlap the map.*--initial-pose x,y,z,yaw"):
         align_session(scans, yard, config=local_only)

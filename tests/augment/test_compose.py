@@ -2,20 +2,18 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).parent))
-from synth import SENSOR_HEIGHT, WALL_X, box_object, box_surface, ring_scan
 
 from chamelion_cli.augment.compose import IGNORE, ComposeConfig, compose_sample, yaw_matrix
 from chamelion_cli.augment.occlusion import beam_spacing_deg, paste_with_occlusion
 from chamelion_cli.augment.templates import ObjectTemplate, ground_elevation
 from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.geometry.transforms import transform_points
+from worlds import RING_SENSOR_HEIGHT as SENSOR_HEIGHT
+from worlds import RING_WALL_X as WALL_X
+from worlds import box_object, ring_scan
+from worlds import object_box_surface as box_surface
 
 ORIGIN = np.array([100.0, 50.0, SENSOR_HEIGHT])
 

@@ -7,10 +7,7 @@ stands where A looked. The wall is no change (it stood there all along), the box
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,16 +30,11 @@ from chamelion_cli.mapping.free_space import (
     write_free_space,
 )
 from chamelion_cli.types import Label, PriorMap, Scan
+from worlds import StaticBox, box_faces, cast_static, floor_grid
 
-# the constructed worlds of this folder's conftest.py (ray-cast boxes on a ground plane)
-_spec = importlib.util.spec_from_file_location("detect_worlds", Path(__file__).with_name("conftest.py"))
-_worlds = sys.modules.setdefault("detect_worlds", importlib.util.module_from_spec(_spec))
-_spec.loader.exec_module(_worlds)
-Box, box_surface, cast, ground = _worlds.Box, _worlds.box_surface, _worlds.cast, _worlds.ground
-
-CONTAINER = Box((4.0, -3.0, 0.0), (5.0, 3.0, 4.0))
-WALL = Box((10.0, -2.0, 0.0), (10.3, 2.0, 3.0))  # behind the container, seen from A's poses
-NEW = Box((3.0, -7.0, 0.0), (4.0, -6.0, 1.2))  # where A saw the floor
+CONTAINER = StaticBox((4.0, -3.0, 0.0), (5.0, 3.0, 4.0))
+WALL = StaticBox((10.0, -2.0, 0.0), (10.3, 2.0, 3.0))  # behind the container, seen from A's poses
+NEW = StaticBox((3.0, -7.0, 0.0), (4.0, -6.0, 1.2))  # where A saw the floor
 A_POSES = [(0.0, 0.0), (-1.0, 0.0)]
 B_POSES = [(0.0, 0.0), (-0.5, 0.0)]
 
@@ -53,11 +45,11 @@ def _pose(x: float, y: float) -> np.ndarray:
     return pose
 
 
-def _scans(boxes: list[Box], poses) -> list[Scan]:
+def _scans(boxes: list[StaticBox], poses) -> list[Scan]:
     out = []
     for i, (x, y) in enumerate(poses):
         pose = _pose(x, y)
-        pts, hit = cast(pose[:3, 3], boxes, columns=720)
+        pts, hit = cast_static(pose[:3, 3], boxes, columns=720)
         scan = Scan(points=pts, stamp_ns=(i + 1) * 100_000_000, frame_id="lidar", index=i, pose=pose)
         scan.fields["hit"] = hit
         out.append(scan)
@@ -122,7 +114,7 @@ def test_gate_turns_only_new_points_outside_free_space():
 
 
 def _prior() -> PriorMap:
-    pts = np.concatenate([ground(12.0, 0.2), box_surface(CONTAINER, 0.2)])
+    pts = np.concatenate([floor_grid(12.0, 0.2), box_faces(CONTAINER, 0.2)])
     return PriorMap(pts.astype(np.float32))
 
 

@@ -1,4 +1,4 @@
-"""Helpers for the model tests: small random sparse grids."""
+"""Fixtures of the model tests: small random sparse grids (tests/worlds.py), one torch thread."""
 
 from __future__ import annotations
 
@@ -7,14 +7,7 @@ import pytest
 import torch
 
 from chamelion_cli.model.sparse import quantize
-
-
-def random_rows(rng: np.random.Generator, n: int, size: int, t_values=(0,), stride: int = 1) -> torch.Tensor:
-    """Up to ``n`` unique (batch 0, x, y, z, t) rows in a size^3 cube (multiples of ``stride``)."""
-    xyz = rng.integers(0, size, (n, 3)) * stride
-    t = rng.choice(np.asarray(t_values), n)
-    rows = np.c_[np.zeros(n, np.int64), xyz, t]
-    return torch.from_numpy(np.unique(rows, axis=0))
+from worlds import random_rows
 
 
 @pytest.fixture

@@ -4,15 +4,11 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "augment"))
-from synth import SENSOR_HEIGHT, box_object, ring_scan
 
 from chamelion_cli.augment.compose import ComposeConfig
 from chamelion_cli.augment.dataset import TrainingSet
@@ -27,6 +23,8 @@ from chamelion_cli.model.network import build_input
 from chamelion_cli.model.train_state import last_path
 from chamelion_cli.model.trainer import TrainConfig, train
 from chamelion_cli.types import Scan
+from worlds import RING_SENSOR_HEIGHT as SENSOR_HEIGHT
+from worlds import box_object, ring_scan
 
 
 @pytest.fixture(scope="module")
