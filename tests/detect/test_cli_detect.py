@@ -1,6 +1,6 @@
 """detect -> score through the CLI on a small ray-cast session written as a real MCAP bag.
 
-Independent of the simulator: the constructed world of conftest.py (ground, walls, an added box, a
+Independent of the simulator: the change scene of tests/worlds.py (ground, walls, an added box, a
 removed box, an occluded box) with a few NaN points mixed into each scan, odometry poses, and a
 prior map PCD with ground-truth labels.
 """
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from chamelion_cli.cli import run
-from chamelion_cli.detect.detectors.base import DetectionOutput, register_detector
+from chamelion_cli.detect.detectors.base import DetectionOutput
 from chamelion_cli.io.bagwriter import BagWriter
 from chamelion_cli.io.pcd import read_pcd, write_pcd
 from chamelion_cli.io.session import open_session
@@ -207,7 +207,6 @@ def test_bad_inputs_fail_with_one_line(inputs, tmp_path, scene, capsys):
     assert not any(tmp_path.glob("[abcd]")) and not any(tmp_path.glob(".*"))
 
 
-@register_detector
 class _FailsOnThirdFrame:
     name = "test-fails-midway"
 
@@ -226,7 +225,8 @@ class _FailsOnThirdFrame:
         )
 
 
-def test_failure_midway_leaves_nothing(inputs, tmp_path, capsys):
+def test_failure_midway_leaves_nothing(inputs, tmp_path, capsys, registered_detector):
+    registered_detector(_FailsOnThirdFrame)
     rd = tmp_path / "run"
     assert _detect(inputs, "-o", str(rd), "--method", "test-fails-midway") == 1
     assert "boom" in capsys.readouterr().err
@@ -268,7 +268,6 @@ def test_score_against_another_map_carries_labels(inputs, scene, tmp_path):
     assert m["rr"] > 0.5 and m["pr"] > 0.999
 
 
-@register_detector
 class _Recommends:
     name = "test-recommends"
 
@@ -294,7 +293,8 @@ class _Recommends:
         )
 
 
-def test_detector_recommended_thresholds_apply_unless_given(inputs, tmp_path):
+def test_detector_recommended_thresholds_apply_unless_given(inputs, tmp_path, registered_detector):
+    registered_detector(_Recommends)
     assert _detect(inputs, "-o", str(tmp_path / "r"), "--method", "test-recommends") == 0
     cfg = json.loads((tmp_path / "r" / "run.json").read_text())["config"]
     assert (cfg["tau_scan"], cfg["tau_map"]) == (0.3, 0.8)

@@ -1,7 +1,8 @@
 """Each classical detector on a tiny ray-cast world with a known answer.
 
-The world (see conftest): ground, a back wall, a shield wall hiding an OCCLUDED box, a REMOVED box
-(in the map only) and an ADDED box (in the scans only). The sensor drives past for three scans.
+The world (the change scene of tests/worlds.py): ground, a back wall, a shield wall hiding an
+OCCLUDED box, a REMOVED box (in the map only) and an ADDED box (in the scans only). The sensor
+drives past for five scans.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from chamelion_cli.detect.detectors.base import (
     available_methods,
     get_detector,
     register_detector,
+    unregister_detector,
 )
 from chamelion_cli.detect.detectors.learned import default_weights_path
 from chamelion_cli.detect.evidence import fused_map_confidence
@@ -114,6 +116,7 @@ def test_registry_and_protocol():
         get_detector("visibility", not_an_option=1)
     assert get_detector("occupancy", voxel="0.2").options.voxel == pytest.approx(0.2)
 
+    # the decorator, and its undo (so that the name does not leak into the other tests)
     @register_detector
     class Constant:
         name = "test-constant"
@@ -129,8 +132,15 @@ def test_registry_and_protocol():
                 np.ones(frame.num_map_points),
             )
 
-    assert "test-constant" in available_methods()
-    assert isinstance(get_detector("test-constant"), Constant)
+    try:
+        assert "test-constant" in available_methods()
+        assert isinstance(get_detector("test-constant"), Constant)
+    finally:
+        assert unregister_detector("test-constant") is Constant
+    assert "test-constant" not in available_methods()
+    assert unregister_detector("test-constant") is None
+    with pytest.raises(ValueError, match="built-in"):
+        unregister_detector("occupancy")
 
 
 def test_nan_map_points_are_kept_in_order_and_never_judged(scene):
@@ -172,9 +182,11 @@ def test_learned_map_points_beyond_map_max_range_give_no_evidence(scene):
     np.testing.assert_array_equal(gated.p_change, full.p_change)
 
 
-@register_detector
 class _Blind:
-    """Sees nothing: every scan point static, every map point "still here" but never confident."""
+    """Sees nothing: every scan point static, every map point "still here" but never confident.
+
+    Registered only for the tests that take the ``blind`` fixture.
+    """
 
     name = "test-blind"
 
@@ -190,7 +202,12 @@ class _Blind:
         )
 
 
-def test_evidence_fusion_adds_visibility_evidence(scene):
+@pytest.fixture
+def blind(registered_detector) -> type:
+    return registered_detector(_Blind)
+
+
+def test_evidence_fusion_adds_visibility_evidence(scene, blind):
     def run_with(**kw):
         proc = FrameProcessor(
             scene.prior, get_detector("test-blind"), DetectConfig(method="test-blind", **kw)
@@ -226,7 +243,7 @@ def test_evidence_fusion_adds_visibility_evidence(scene):
     assert FrameProcessor(scene.prior, get_detector("visibility"), DetectConfig(fuse_map=1.0)).fusion is None
 
 
-def test_fused_map_evidence_stops_at_its_reach(scene):
+def test_fused_map_evidence_stops_at_its_reach(scene, blind):
     # The gone box's distance from the sensor over the session: a reach short of it keeps its points.
     box = scene.prior.points[scene.role == "removed"].astype(np.float64)
     dist = [np.linalg.norm(box - s.pose[:3, 3], axis=1) for s in scene.scans]

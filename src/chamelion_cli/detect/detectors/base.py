@@ -60,9 +60,9 @@ Registry
 --------
 ``get_detector(name, **options)`` builds a detector by name. Built-in methods are modules of this
 package listed in ``_BUILTIN`` and imported on first use; a third party can add one with the
-``@register_detector`` decorator. :data:`DEFAULT_METHOD` (defined in the light package
-``__init__`` so ``--help`` can show it) is the one constant that says which method
-``chamelion detect`` runs when none is named.
+``@register_detector`` decorator (and remove it with ``unregister_detector``).
+:data:`DEFAULT_METHOD` (defined in the light package ``__init__`` so ``--help`` can show it) is
+the one constant that says which method ``chamelion detect`` runs when none is named.
 """
 
 from __future__ import annotations
@@ -92,6 +92,7 @@ __all__ = [
     "build_options",
     "get_detector",
     "register_detector",
+    "unregister_detector",
 ]
 
 
@@ -191,6 +192,17 @@ def register_detector(cls: type) -> type:
         raise TypeError("a detector class needs a non-empty string attribute `name`")
     _REGISTRY[name] = cls
     return cls
+
+
+def unregister_detector(name: str) -> type | None:
+    """Undo :func:`register_detector`: forget the detector called ``name``; returns its class, if any.
+
+    For tests and plugins that add a detector for a while. A built-in method cannot be removed (its
+    module registers it once, on import, so it would not come back).
+    """
+    if name in _BUILTIN:
+        raise ValueError(f"{name!r} is a built-in detection method and cannot be unregistered")
+    return _REGISTRY.pop(name, None)
 
 
 def _load(name: str) -> type | None:
