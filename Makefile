@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: example test lint bench clean system-deps
+.PHONY: example test typecheck lint bench clean system-deps
 
 system-deps:
 	@# open3d imports only with libusb present (Debian package libusb-1.0-0).
@@ -27,6 +27,9 @@ example: $(STAMP)
 test: $(STAMP)
 	@# exit code 5 = "no tests collected": not a failure of the code under test.
 	$(BIN)/python -m pytest -n 2 -q; rc=$$?; if [ $$rc -eq 5 ]; then exit 0; else exit $$rc; fi
+
+typecheck: $(STAMP)
+	$(BIN)/mypy src
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests bench
