@@ -7,6 +7,7 @@ stands where A looked. The wall is no change (it stood there all along), the box
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -26,6 +27,7 @@ from chamelion_cli.mapping.free_space import (
     FreeSpaceBuilder,
     free_space_from_scans,
     free_space_path,
+    map_sha256,
     read_free_space,
     write_free_space,
 )
@@ -86,9 +88,19 @@ def test_free_space_sees_in_front_of_the_container_not_behind_it():
 
 def test_free_space_file_round_trip_and_errors(tmp_path):
     free = FreeSpace(0.5, np.array([3, 7, 11], dtype=np.int64), 0.3, 2)
-    path = write_free_space(tmp_path / "m.free.npz", free)
+    (tmp_path / "m.pcd").write_bytes(b"the map's bytes")
+    digest = map_sha256(tmp_path / "m.pcd")
+    assert digest == hashlib.sha256(b"the map's bytes").hexdigest()
+    path = write_free_space(tmp_path / "m.free.npz", free, digest)
     back = read_free_space(path)
     assert back.voxel == 0.5 and back.scans == 2 and back.keys.tolist() == [3, 7, 11]
+    assert back.map_sha256 == digest
+    assert read_free_space(path, tmp_path / "m.pcd").map_sha256 == digest  # it names this map
+    (tmp_path / "m.pcd").write_bytes(b"another map")
+    with pytest.raises(InputError, match="belongs to another map"):
+        read_free_space(path, tmp_path / "m.pcd")
+    with pytest.raises(ValueError, match="SHA-256"):
+        write_free_space(tmp_path / "nameless.free.npz", free)  # a file must name its map
     assert free_space_path(tmp_path / "prior.pcd") == tmp_path / "prior.free.npz"
     with pytest.raises(InputError, match="does not exist"):
         read_free_space(tmp_path / "none.free.npz")
@@ -99,7 +111,7 @@ def test_free_space_file_round_trip_and_errors(tmp_path):
     with pytest.raises(InputError, match="cannot read"):
         read_free_space(tmp_path / "junk.npz")
     bad = FreeSpace(0.5, np.array([7, 3], dtype=np.int64))
-    write_free_space(tmp_path / "bad.free.npz", bad)
+    write_free_space(tmp_path / "bad.free.npz", bad, digest)
     with pytest.raises(InputError, match="malformed"):
         read_free_space(tmp_path / "bad.free.npz")
     with pytest.raises(InputError):
@@ -158,8 +170,9 @@ def test_build_map_writes_it_and_detect_gates_with_it(tmp_path, capsys):
     prior = tmp_path / "prior.pcd"
     assert run(["build-map", str(tmp_path / "a"), "-o", str(prior), "--hd-removal", "none", "-q"]) == 0
     free_file = tmp_path / "prior.free.npz"
-    free = read_free_space(free_file)
+    free = read_free_space(free_file, prior)  # it names the map written beside it
     assert free.voxel == 0.5 and free.scans == len(a_scans)
+    assert free.map_sha256 == hashlib.sha256(prior.read_bytes()).hexdigest()
     # the file is what the library builds from the same bag
     again = free_space_from_scans(open_session(tmp_path / "a"))
     np.testing.assert_array_equal(free.keys, again.keys)

@@ -19,7 +19,7 @@ import numpy as np
 
 from chamelion_cli.errors import InputError, OutputExistsError, PoseError
 from chamelion_cli.mapping.accumulator import UNLABELLED, VoxelAccumulator
-from chamelion_cli.mapping.free_space import FreeSpaceBuilder, free_space_path, write_free_space
+from chamelion_cli.mapping.free_space import FreeSpaceBuilder, free_space_path, map_sha256, write_free_space
 from chamelion_cli.mapping.removal import MapFrame, make_removal
 from chamelion_cli.types import Scan
 
@@ -298,14 +298,22 @@ def build_map(
         }
         write_object_db(objects_path, objects, meta=meta, force=force)
         summary.objects = len(objects)
+    from chamelion_cli.testhooks import pause_point
+
+    fs = free.result() if free is not None else None
+    # The map first, then the free space that names the map's bytes (or, without one, the old
+    # file removed): a run cut short between the two leaves a free space naming the old map beside
+    # the new map, which detect refuses instead of gating with it.
+    pause_point("build-map:before-writes")
     write_pcd(output, points, fields, compressed=compressed)
-    if free is not None:
-        fs = free.result()
-        write_free_space(free_out, fs)
+    pause_point("build-map:between-writes")
+    if fs is not None:
+        write_free_space(free_out, fs, map_sha256(output))
         summary.free_space = str(free_out)
         summary.free_voxels = len(fs)
     else:
-        free_out.unlink(missing_ok=True)  # a stale one would gate the new map's runs
+        free_out.unlink(missing_ok=True)
+    pause_point("build-map:after-writes")
 
     st = method.stats
     summary.points_removed = st.points_removed

@@ -14,12 +14,24 @@ File format (``.npz``, numpy's zip of arrays), version 1:
 - ``voxel``: the voxel edge in metres (float64 scalar);
 - ``keys``: sorted unique int64 voxel keys of the free voxels, as
   :func:`chamelion_cli.geometry.voxels.pack_keys` packs ``floor(xyz / voxel)`` (map frame);
-- ``margin``: how far short of each return a ray stopped (metres); ``scans``: scans recorded.
+- ``margin``: how far short of each return a ray stopped (metres); ``scans``: scans recorded;
+- ``map_sha256``: the SHA-256 (hex) of the bytes of the map file it was written with;
+- ``origin`` (only where not 0): float64 (3,), the map-frame point the keys count from: the keys
+  pack ``floor((xyz - origin) / voxel)``, so a georeferenced map's free space stays packable.
+
+A map and its free space are two files, written one after the other; a run cut short between the
+two, or files copied apart, would pair a map with another map's free space. ``map_sha256`` ties
+the pair: :func:`read_free_space` given the map refuses a file that names other bytes, or none (a
+file from before the hash cannot be checked).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+import struct
+import zipfile
+import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from chamelion_cli.errors import InputError
+from chamelion_cli.geometry.local_frame import is_zero
 from chamelion_cli.geometry.voxels import lookup_keys, pack_keys, packable, voxel_coords
 
 if TYPE_CHECKING:
@@ -38,8 +51,10 @@ __all__ = [
     "VERSION",
     "FreeSpace",
     "FreeSpaceBuilder",
+    "check_map",
     "free_space_from_scans",
     "free_space_path",
+    "map_sha256",
     "read_free_space",
     "write_free_space",
 ]
@@ -57,6 +72,10 @@ class FreeSpace:
     keys: np.ndarray  # (M,) sorted unique int64
     margin: float = 0.3
     scans: int = 0
+    map_sha256: str | None = None  # the map file it belongs to (None: not known)
+    # The point (frame of the points asked about) the keys count from: they pack
+    # floor((xyz - origin) / voxel), so a georeferenced map's free space stays packable.
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -68,7 +87,7 @@ class FreeSpace:
         ok = np.flatnonzero(np.isfinite(pts).all(axis=1))
         if len(ok) == 0 or len(self.keys) == 0:
             return out
-        c = voxel_coords(pts[ok], self.voxel)
+        c = voxel_coords(pts[ok] if is_zero(self.origin) else pts[ok] - np.asarray(self.origin), self.voxel)
         # a point beyond the packable range lies in no recorded voxel
         fits = packable(c)
         out[ok[fits]] = lookup_keys(self.keys, pack_keys(c[fits])) >= 0
@@ -151,10 +170,28 @@ def free_space_path(prior_path: str | os.PathLike) -> Path:
     return p.with_name(p.stem + ".free.npz")
 
 
-def write_free_space(path: str | os.PathLike, free: FreeSpace) -> Path:
-    """Write ``free`` to ``path`` (through a temp file renamed into place)."""
+def map_sha256(map_path: str | os.PathLike) -> str:
+    """The SHA-256 (hex) of a map file's bytes: what its free-space file names it by."""
+    digest = hashlib.sha256()
+    try:
+        with open(map_path, "rb") as fh:
+            while chunk := fh.read(1 << 20):
+                digest.update(chunk)
+    except OSError as exc:
+        raise InputError(f"cannot read map {map_path} ({exc.strerror})") from None
+    return digest.hexdigest()
+
+
+def write_free_space(path: str | os.PathLike, free: FreeSpace, digest: str | None = None) -> Path:
+    """Write ``free`` to ``path`` (through a temp file renamed into place), naming its map by
+    ``digest``, the map file's :func:`map_sha256` (default ``free.map_sha256``): write the map
+    first, then this file."""
     from chamelion_cli.io.atomic import atomic_path
 
+    digest = digest or free.map_sha256
+    if not digest:
+        # a file that names no map could be paired with any map without a word
+        raise ValueError("write_free_space needs the map file's SHA-256 (digest)")
     path = Path(path)
     with atomic_path(path, suffix=".npz") as tmp:
         np.savez_compressed(
@@ -165,12 +202,26 @@ def write_free_space(path: str | os.PathLike, free: FreeSpace) -> Path:
             margin=np.array(free.margin, dtype=np.float64),
             scans=np.array(free.scans, dtype=np.int64),
             keys=np.asarray(free.keys, dtype=np.int64),
+            map_sha256=np.array(digest),
+            **({} if is_zero(free.origin) else {"origin": np.asarray(free.origin, dtype=np.float64)}),
         )
     return path
 
 
-def read_free_space(path: str | os.PathLike) -> FreeSpace:
-    """Read a free-space file; :class:`InputError` if it is not one."""
+def _rebuild_hint(map_path: str | os.PathLike) -> str:
+    return (
+        f"rebuild both with `chamelion build-map SESSION -o {map_path} --force`, "
+        "or run without the free-space gate (--no-free-space)"
+    )
+
+
+# What a truncated or damaged zip raises from np.load and from reading its members.
+_CORRUPT = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error, struct.error)
+
+
+def read_free_space(path: str | os.PathLike, map_path: str | os.PathLike | None = None) -> FreeSpace:
+    """Read a free-space file; :class:`InputError` if it is not one, is damaged, or (with
+    ``map_path``) does not name that map file's bytes."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"free-space file {path} does not exist")
@@ -188,10 +239,35 @@ def read_free_space(path: str | os.PathLike) -> FreeSpace:
             keys = np.asarray(z["keys"], dtype=np.int64)
             margin = float(z["margin"])
             scans = int(z["scans"])
+            digest = str(z["map_sha256"]) if "map_sha256" in z.files else None
+            origin = np.asarray(z["origin"], dtype=np.float64) if "origin" in z.files else np.zeros(3)
     except InputError:
         raise
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputError(f"cannot read free-space file {path}: {exc}") from None
+    except _CORRUPT as exc:
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        hint = "" if map_path is None else f"; {_rebuild_hint(map_path)}"
+        raise InputError(f"cannot read free-space file {path} (damaged or cut short: {why}){hint}") from None
     if not voxel > 0 or keys.ndim != 1 or (len(keys) > 1 and np.any(np.diff(keys) <= 0)):
         raise InputError(f"{path}: malformed free-space file (voxel {voxel}, keys not sorted and unique)")
-    return FreeSpace(voxel, keys, margin, scans)
+    if origin.shape != (3,) or not np.isfinite(origin).all():
+        raise InputError(f"{path}: malformed free-space file (origin {origin.tolist()})")
+    free = FreeSpace(
+        voxel, keys, margin, scans, digest, (float(origin[0]), float(origin[1]), float(origin[2]))
+    )
+    if map_path is not None:
+        check_map(free, path, map_path)
+    return free
+
+
+def check_map(free: FreeSpace, path: str | os.PathLike, map_path: str | os.PathLike) -> None:
+    """:class:`InputError` unless ``free`` (read from ``path``) names the bytes of ``map_path``."""
+    if free.map_sha256 is None:
+        raise InputError(
+            f"{path} does not name its map (written by an older chamelion), so it cannot be checked "
+            f"against {map_path}; {_rebuild_hint(map_path)}"
+        )
+    if free.map_sha256 != map_sha256(map_path):
+        raise InputError(
+            f"{path} belongs to another map than {map_path} (the two were not written together, e.g. "
+            f"by a build-map cut short); {_rebuild_hint(map_path)}"
+        )

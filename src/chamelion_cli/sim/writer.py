@@ -175,7 +175,12 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
     from scipy.spatial import cKDTree
 
     from chamelion_cli.io.pcd import write_pcd
-    from chamelion_cli.mapping.free_space import FreeSpaceBuilder, free_space_path, write_free_space
+    from chamelion_cli.mapping.free_space import (
+        FreeSpaceBuilder,
+        free_space_path,
+        map_sha256,
+        write_free_space,
+    )
 
     world = sc.world
     voxel = sc.voxel
@@ -233,7 +238,8 @@ def _run(sc: Scenario, tmp: Path, progress: Callable[[str, int, int], None] | No
     write_pcd(
         tmp / "prior_map.pcd", prior_pts, {"intensity": mint[static], "label": prior_lab.astype(np.uint8)}
     )
-    write_free_space(free_space_path(tmp / "prior_map.pcd"), free.result())
+    # names the map's bytes, as build-map's does (detect refuses a free space of another map)
+    write_free_space(free_space_path(tmp / "prior_map.pcd"), free.result(), map_sha256(tmp / "prior_map.pcd"))
     timing["maps_s"] = time.perf_counter() - t0
     _write_tum(tmp / "poses_a.tum", plan_a.stamps_ns, plan_a.poses)
 
