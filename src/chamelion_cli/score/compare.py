@@ -5,6 +5,10 @@ PointCloud2 ``change`` field and ``map_labels.pcd`` — so runs of other tools s
 comes from the inputs: the session's per-point ``label`` field and the prior map's ``label`` field.
 Scans are matched by stamp, in order; a session scan the run has no prediction for (e.g. skipped
 for lack of a pose) counts as predicted all static and is reported as missing.
+
+What cannot be scored is refused (:class:`InputError`), never scored as if it were a poor run: a
+run none of whose scans matches a scan of the session by stamp (a run of another session), change
+codes the contract does not define, and ``p_removed`` outside [0, 1].
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import csv
 import json
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -117,6 +122,33 @@ def _timings(run: Path, info: dict[str, Any]) -> dict[str, Any]:
 
 
 _UNLABELLED = 65535
+# The change codes a run may write (docs/data-contract.md): scans 0 static, 1 new, 255 not judged;
+# maps 0 kept, 2 removed, 255 not judged.
+SCAN_CHANGE_CODES = (int(Label.STATIC), int(Label.POSITIVE), int(Label.UNKNOWN))
+MAP_CHANGE_CODES = (int(Label.STATIC), int(Label.NEGATIVE), int(Label.UNKNOWN))
+
+
+def _check_codes(change: np.ndarray, allowed: tuple[int, ...], where: str) -> None:
+    """:class:`InputError` naming the first few codes of ``change`` outside ``allowed``."""
+    codes = np.unique(change)
+    bad = codes[~np.isin(codes, allowed)]
+    if len(bad):
+        shown = ", ".join(str(int(c)) for c in bad[:5]) + (", ..." if len(bad) > 5 else "")
+        n = int(np.count_nonzero(~np.isin(change, allowed)))
+        raise InputError(
+            f"{where}: {n:,} points have a change code outside the data contract ({shown}; "
+            f"allowed: {', '.join(map(str, allowed))})"
+        )
+
+
+def _check_probability(values: np.ndarray, where: str) -> None:
+    """:class:`InputError` unless every value is a probability (finite, within [0, 1])."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    bad = ~((v >= 0.0) & (v <= 1.0))  # NaN fails both comparisons
+    if bad.any():
+        raise InputError(
+            f"{where}: {int(bad.sum()):,} values outside [0, 1] (first: {v[bad][0]:g}); it is a probability"
+        )
 
 
 def transfer_labels(
@@ -187,6 +219,9 @@ def score_run(
             f"within {label_radius} m ({labelled:,} labelled)"
         )
     pm = np.asarray(pred_map.fields["change"]).reshape(-1)
+    _check_codes(pm, MAP_CHANGE_CODES, f"{labels_path}: `change`")
+    if "p_removed" in pred_map.fields:
+        _check_probability(pred_map.fields["p_removed"], f"{labels_path}: `p_removed`")
     mcounts = map_counts(gt_map, pm)
     map_xy = map_outcome = None
     if keep_bev:
@@ -195,11 +230,18 @@ def score_run(
 
     # --- scan side: stream both, match by stamp
     gt_session = open_session(session, topic=topic, poses=poses, pose_topic=pose_topic, map_frame=map_frame)
-    preds = read_run_scans(run, map_frame=map_frame, topic=run_topic)
+    run_stamps: list[int] = []  # of every prediction read: what the run covers, for a refusal
+
+    def recorded(items: Iterator[tuple[int, int, np.ndarray]]) -> Iterator[tuple[int, int, np.ndarray]]:
+        for item in items:
+            run_stamps.append(item[1])
+            yield item
+
+    preds = recorded(read_run_scans(run, map_frame=map_frame, topic=run_topic))
     pending = next(preds, None)
     total = ScanCounts()
     frames: list[dict[str, Any]] = []
-    missing = 0
+    missing = extra = 0
     rng = np.random.default_rng(0)
     bev_xy: list[np.ndarray] = []
     bev_out: list[np.ndarray] = []
@@ -213,9 +255,11 @@ def score_run(
             label = np.asarray(label).reshape(-1)
             # predictions for scans the session no longer has (other stamps) are skipped over
             while pending is not None and pending[1] < gt_scan.stamp_ns:
+                extra += 1
                 pending = next(preds, None)
             if pending is not None and pending[1] == gt_scan.stamp_ns:
                 pred = pending[2]
+                _check_codes(pred, SCAN_CHANGE_CODES, f"{run}: the prediction for scan {gt_scan.index}")
                 if pred.size != label.size:
                     raise InputError(
                         f"{run}: the prediction for scan {gt_scan.index} has {pred.size} points, the input "
@@ -244,7 +288,6 @@ def score_run(
                 xy, out = _scan_bev(gt_scan, label, pred, rng)
                 bev_xy.append(xy)
                 bev_out.append(out)
-        extra = 0
         while pending is not None:
             extra += 1
             pending = next(preds, None)
@@ -252,6 +295,8 @@ def score_run(
         gt_session.close()
     if not frames:
         raise InputError(f"{session}: no scans to score")
+    if missing == len(frames):
+        raise InputError(_no_match_message(run, session, run_stamps, [int(f["stamp_ns"]) for f in frames]))
     return RunScore(
         run_dir=run,
         method=method,
@@ -266,6 +311,18 @@ def score_run(
         map_outcome=map_outcome,
         scan_xy=np.concatenate(bev_xy) if bev_xy else None,
         scan_outcome=np.concatenate(bev_out) if bev_out else None,
+    )
+
+
+def _no_match_message(run: Path, session: Any, run_stamps: list[int], session_stamps: list[int]) -> str:
+    def span(stamps: list[int]) -> str:
+        return f"{min(stamps) / 1e9:.3f} .. {max(stamps) / 1e9:.3f} s"
+
+    if not run_stamps:
+        return f"{run}: the run holds no annotated scans, nothing to score against {session}"
+    return (
+        f"{run}: none of its {len(run_stamps):,} annotated scans ({span(run_stamps)}) has the stamp of a scan "
+        f"of {session} ({len(session_stamps):,} scans, {span(session_stamps)}): a run of another session?"
     )
 
 
