@@ -2,7 +2,8 @@
 
 Each command lives in ``chamelion_cli/commands/<name>.py`` and imports heavy packages only inside
 its body, so ``chamelion --help`` is instant. Library code raises typed exceptions
-(:mod:`chamelion_cli.errors`); :func:`run` turns them into one line on stderr and exit code 2.
+(:mod:`chamelion_cli.errors`); :func:`run` turns them into one line on stderr and exit code 2, and
+each :class:`~chamelion_cli.errors.ChamelionWarning` into one line ``chamelion: warning: ...``.
 """
 
 from __future__ import annotations
@@ -10,11 +11,13 @@ from __future__ import annotations
 import os
 import sys
 import traceback
+import warnings
+from typing import TextIO
 
 import typer
 
 from chamelion_cli import __version__
-from chamelion_cli.errors import ChamelionError
+from chamelion_cli.errors import ChamelionError, ChamelionWarning
 
 HELP = """[bold]chamelion[/bold] keeps LiDAR maps true over months: it reads two sessions of the same place,
 builds a clean static prior map from the first, and tells for every scan of the later one which
@@ -90,6 +93,29 @@ _register_commands()
 
 def run(argv: list[str] | None = None) -> int:
     """Run the CLI with ``argv`` (default: ``sys.argv[1:]``) and return the exit code."""
+    with warnings.catch_warnings():
+        python_shows = warnings.showwarning
+
+        def show(
+            message: Warning | str,
+            category: type[Warning],
+            filename: str,
+            lineno: int,
+            file: TextIO | None = None,
+            line: str | None = None,
+        ) -> None:
+            # ours as one line on stderr; any other warning as Python shows it
+            if issubclass(category, ChamelionWarning):
+                print(f"chamelion: warning: {message}", file=sys.stderr)
+            else:
+                python_shows(message, category, filename, lineno, file, line)
+
+        warnings.simplefilter("default", ChamelionWarning)
+        warnings.showwarning = show
+        return _run(argv)
+
+
+def _run(argv: list[str] | None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in args
     try:

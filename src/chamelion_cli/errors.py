@@ -5,6 +5,7 @@ from __future__ import annotations
 __all__ = [
     "AlignmentError",
     "ChamelionError",
+    "ChamelionWarning",
     "CheckpointError",
     "InputError",
     "NoOverlapError",
@@ -46,3 +47,8 @@ class CheckpointError(ChamelionError):
 
 class AlignmentError(ChamelionError):
     """Registration of a session against the prior map failed."""
+
+
+class ChamelionWarning(UserWarning):
+    """Something the user must know while the run goes on correctly (scans skipped, for example);
+    the CLI prints it as one line ``chamelion: warning: ...`` on stderr."""

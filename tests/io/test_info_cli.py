@@ -163,6 +163,75 @@ def test_cli_errors(tmp_path, capsys):
     )
 
 
+def _kitti_scans(folder, n=3):
+    folder.mkdir(parents=True)
+    for k in range(n):
+        rows = np.random.default_rng(k).normal(size=(50 + k, 4)).astype("<f4")
+        rows[0, 0] = np.nan
+        rows.tofile(folder / f"{k:06d}.bin")
+
+
+def _kitti_poses(path, n=3):
+    path.write_text("".join(f"1 0 0 {k} 0 1 0 0 0 0 1 0\n" for k in range(n)))
+
+
+def test_info_on_one_kitti_scan(tmp_path, capsys):
+    _kitti_scans(tmp_path / "seq" / "velodyne")
+    _kitti_poses(tmp_path / "seq" / "poses.txt")
+    scan = tmp_path / "seq" / "velodyne" / "000001.bin"
+    info = _json(capsys, ["info", str(scan), "--json"])
+    assert info["container"].startswith("KITTI .bin scan") and info["points"] == 51
+    assert info["finite_points"] == 50
+    assert [f["name"] for f in info["fields"]] == ["x", "y", "z", "intensity"]
+    sf = info["scan_folder"]
+    assert sf["scans"] == 3 and sf["pose_file"] == str(tmp_path / "seq" / "poses.txt")
+    assert sf["read_as"] == f"chamelion build-map {scan.parent} --poses {tmp_path / 'seq' / 'poses.txt'} ..."
+    assert run(["info", str(scan)]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "points: 51 (50 finite)" in out and "one of 3 .bin scans" in out and "read the scans as:" in out
+    # a scan that is not a whole number of KITTI points: one line, exit 2
+    (tmp_path / "odd.bin").write_bytes(b"\x00" * 20)
+    _error(capsys, ["info", str(tmp_path / "odd.bin")], "not a whole number of KITTI points")
+
+
+def test_info_on_a_kitti_sequence_folder(tmp_path, capsys):
+    seq = tmp_path / "dataset" / "sequences" / "00"
+    _kitti_scans(seq / "velodyne")
+    (seq / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    # no poses.txt in the sequence: KITTI odometry keeps them in dataset/poses/00.txt
+    (tmp_path / "dataset" / "poses").mkdir()
+    _kitti_poses(tmp_path / "dataset" / "poses" / "00.txt")
+    info = _json(capsys, ["info", str(seq), "--json"])
+    assert info["container"] == "KITTI sequence: velodyne/ holds 3 KITTI .bin scans"
+    pc = info["point_clouds"][0]
+    assert pc["messages"] == 3 and pc["points_per_message"] == {"min": 50, "median": 51, "max": 52}
+    assert pc["poses"]["source"].startswith("poses file") and "3 poses, one per scan" in pc["poses"]["source"]
+    k = info["kitti"]
+    assert k["pose_file"] == str(tmp_path / "dataset" / "poses" / "00.txt") and k["calib"] and not k["times"]
+    # the velodyne/ folder itself: its poses lie one folder up in a SemanticKITTI layout
+    _kitti_poses(seq / "poses.txt")
+    info = _json(capsys, ["info", str(seq / "velodyne"), "--json"])
+    assert f"{seq / 'poses.txt'} lies beside it: pass --poses" in info["point_clouds"][0]["poses"]["reason"]
+    assert run(["info", str(seq)]) == 0
+    assert f"read the scans as: chamelion build-map {seq / 'velodyne'}" in capsys.readouterr().out
+    # a poses file with another count of rows is refused when named
+    _kitti_poses(tmp_path / "two.txt", n=2)
+    _error(capsys, ["info", str(seq), "--poses", str(tmp_path / "two.txt")], "2 poses for 3 scans")
+
+
+def test_info_on_the_real_kitti_layout_session(real_data, capsys):
+    info = _json(capsys, ["info", str(real_data / "balm_hall_session_a"), "--json"])
+    assert info["container"] == "KITTI sequence: velodyne/ holds 30 KITTI .bin scans"
+    assert info["point_clouds"][0]["poses"]["source"].endswith("(KITTI, 30 poses, one per scan)")
+    assert info["kitti"]["times"].endswith("times.txt")
+
+
+def test_info_on_a_pcd_with_more_data_than_points(tmp_path, capsys):
+    good = write_pcd(tmp_path / "m.pcd", np.zeros((5, 3)))
+    (tmp_path / "long.pcd").write_bytes(good.read_bytes() + b"\x00" * 12)
+    _error(capsys, ["info", str(tmp_path / "long.pcd")], "PCD data does not match its header: 72 bytes for 5")
+
+
 def test_split_bag_through_cli(tmp_path, capsys):
     split = tmp_path / "split"
     split.mkdir()

@@ -195,6 +195,20 @@ def test_data_not_matching_header(tmp_path):
         read_pcd(tmp_path / "nope.pcd")
 
 
+@pytest.mark.parametrize("compressed", [False, True])
+def test_more_data_than_points_is_refused(tmp_path, compressed):
+    # reading short would drop the points beyond POINTS without a word
+    good = write_pcd(tmp_path / "m.pcd", np.ones((100, 3), np.float32), compressed=compressed)
+    assert read_pcd(good).num_points == 100
+    p = tmp_path / "long.pcd"
+    p.write_bytes(good.read_bytes() + b"\x00" * 12)
+    with pytest.raises(InputError, match="does not match its header"):
+        read_pcd(p)
+    p.write_bytes(good.read_bytes() + b"\n")  # a trailing newline is data too
+    with pytest.raises(InputError, match="does not match its header"):
+        read_pcd(p)
+
+
 def test_failed_write_leaves_no_file(tmp_path, monkeypatch):
     target = tmp_path / "map.pcd"
     with pytest.raises(ValueError, match="M=3"):

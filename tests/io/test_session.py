@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from chamelion_cli.errors import InputError, PoseError, TopicError
+from chamelion_cli.errors import ChamelionWarning, InputError, PoseError, TopicError
 from chamelion_cli.geometry.transforms import interpolate_pose, matrix_from_xyz_rpy, quat_from_matrix
 from chamelion_cli.io.bagwriter import BagWriter
 from chamelion_cli.io.pcd import write_pcd
@@ -193,7 +193,8 @@ def test_pcd_folder_with_tum_poses_and_stamped_names(tmp_path):
     )
     with open_session(tmp_path, poses=tum) as s:
         assert s.container == "folder of 4 PCD scans" and "TUM" in s.pose_source
-        scans = list(s)
+        with pytest.warns(ChamelionWarning, match="1 of 4 scans .* have no pose"):  # said, not only counted
+            scans = list(s)
         assert s.skipped_no_pose == 1  # the scan at 0.3 s is after the last pose
     assert [sc.index for sc in scans] == [0, 1, 2]
     np.testing.assert_allclose(scans[1].pose, interpolate_pose(a, b, 0.4), atol=1e-9)

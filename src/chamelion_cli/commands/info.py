@@ -1,4 +1,4 @@
-"""`chamelion info`: show what a bag, bag directory, MCAP or scan folder holds: topics, clouds, fields, pose sources."""
+"""`chamelion info`: show what a bag, bag directory, MCAP, scan folder, PCD map or KITTI scan holds."""
 
 from __future__ import annotations
 
@@ -10,15 +10,23 @@ import typer
 from chamelion_cli.commands._common import PANEL_INSPECT
 from chamelion_cli.commands._options import MAP_FRAME, map_frame_option, poses_option, topic_option
 
-HELP = """Show what a bag, bag directory, MCAP, scan folder or PCD map holds: topics, clouds, fields, pose sources.
+HELP = """Show what a bag, bag directory, MCAP, scan folder, PCD map or KITTI scan holds: topics,
+clouds, fields, pose sources.
 
-Like `ros2 bag info`, for what chamelion needs: duration and messages per topic; for each PointCloud2 topic its frame, fields (name, type, count), points per message (min/median/max) and whether a ground-truth `label` field exists; the pose sources found (odometry / pose topics, tf chains) and which one `detect` / `build-map` would pick by themselves.
+Like `ros2 bag info`, for what chamelion needs: duration and messages per topic; for each
+PointCloud2 topic its frame, fields (name, type, count), points per message (min/median/max) and
+whether a ground-truth `label` field exists; the pose sources found (odometry / pose topics, tf
+chains) and which one `detect` / `build-map` would pick by themselves.
+
+A single KITTI `.bin` scan shows its points and the folder it belongs to; a KITTI sequence folder
+(`velodyne/` beside `poses.txt`) shows its scans, the pose file found, and how to read it.
 
 [bold]Examples[/bold]
 
   chamelion info drive.bag
   chamelion info rosbag2_dir --topic /points --json
   chamelion info kitti_seq/ --poses poses.txt
+  chamelion info sequences/00/velodyne/000000.bin
   chamelion info prior.pcd
 """
 
@@ -54,6 +62,13 @@ def render(info: dict[str, Any]) -> None:
             console.print(f"ground-truth label counts: {info['label_counts']}")
         else:
             console.print("ground-truth labels: no `label` field")
+        if "scan_folder" in info:  # one KITTI scan: the commands read the folder it lies in
+            sf = info["scan_folder"]
+            # paths and commands unwrapped, so that they can be copied
+            folder = f"one of {sf['scans']:,} .bin scans in {sf['folder']}"
+            console.print(folder, markup=False, soft_wrap=True)
+            console.print(f"pose file: {sf['pose_file'] or 'none found'}", markup=False, soft_wrap=True)
+            console.print(f"read the scans as: {sf['read_as']}", markup=False, soft_wrap=True)
         return
     if info.get("stamps_from") == "synthetic":
         console.print("stamps: none in the folder (synthetic, 10 Hz from 0; add times.txt for real ones)")
@@ -134,6 +149,13 @@ def render(info: dict[str, Any]) -> None:
             console.print(f"poses for {name}: {pose['source']}")
         else:
             console.print(f"poses for {name}: none ({pose['reason']})")
+    if "kitti" in info:
+        k = info["kitti"]
+        console.print(f"pose file: {k['pose_file'] or 'none found'}", markup=False, soft_wrap=True)
+        for key, what in (("times", "scan times"), ("calib", "calibration"), ("labels", "labels")):
+            if k[key]:
+                console.print(f"{what}: {k[key]}", markup=False, soft_wrap=True)
+        console.print(f"read the scans as: {k['read_as']}", markup=False, soft_wrap=True)
     if info["metadata"]:
         console.print("metadata:")
         for k, v in info["metadata"].items():
@@ -147,7 +169,9 @@ def register(app: typer.Typer) -> None:
     @app.command("info", rich_help_panel=PANEL_INSPECT, help=HELP)
     def _cmd(
         path: Path = typer.Argument(
-            ..., help="A .bag, .mcap, rosbag2 directory, split-bag directory, scan folder or .pcd."
+            ...,
+            help="A .bag, .mcap, rosbag2 directory, split-bag directory, scan folder, .pcd, KITTI .bin "
+            "or KITTI sequence folder.",
         ),
         topic: Annotated[str | None, topic_option("Only this PointCloud2 topic.")] = None,
         poses: Annotated[

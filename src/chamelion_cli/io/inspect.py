@@ -1,7 +1,10 @@
 """What a recording or map holds, as a plain dict (``chamelion info`` renders it; ``--json`` dumps it).
 
 :func:`inspect_path` reads headers only where it can (MCAP point clouds are parsed without
-touching their point data; PCD maps are fully read for bounds and label counts).
+touching their point data; PCD maps and single KITTI scans are fully read for bounds and label
+counts). Besides what a session can be (bags, MCAP, scan folders) it describes a single KITTI
+``.bin`` scan and a KITTI sequence folder (``velodyne/`` beside ``poses.txt``), and says how to
+read them.
 """
 
 from __future__ import annotations
@@ -142,7 +145,8 @@ def _inspect_bag(path: Path, topic: str | None, map_frame: str, poses: Any) -> d
                 raise TopicError(f"{path}: no topic {topic}; PointCloud2 topics:{listing}")
             if source.topics[topic].msgtype != PC2_TYPE:
                 raise TopicError(
-                    f"{path}: topic {topic} is {source.topics[topic].msgtype}, not sensor_msgs/msg/PointCloud2"
+                    f"{path}: topic {topic} is {source.topics[topic].msgtype}, "
+                    "not sensor_msgs/msg/PointCloud2"
                 )
             clouds = [topic]
         if not clouds:
@@ -257,26 +261,113 @@ def _inspect_pcd(path: Path) -> dict[str, Any]:
     return info
 
 
+def _pose_file_near(folder: Path) -> Path | None:
+    """A poses file for the scans of ``folder``: inside it, beside it (a KITTI sequence's
+    ``poses.txt`` next to ``velodyne/``), or KITTI odometry's ``poses/<sequence>.txt``."""
+    from chamelion_cli.io.folders import POSE_FILE_NAMES
+
+    for where in (folder, folder.parent):
+        for name in POSE_FILE_NAMES:
+            if (where / name).is_file():
+                return where / name
+    seq = folder.parent if folder.name == "velodyne" else folder
+    odometry = seq.parent.parent / "poses" / f"{seq.name}.txt"  # dataset/sequences/00 -> dataset/poses/00.txt
+    return odometry if odometry.is_file() else None
+
+
+def _inspect_bin(path: Path) -> dict[str, Any]:
+    """One KITTI ``.bin`` scan: its points, fields and bounds, and the folder it belongs to."""
+    from chamelion_cli.io.folders import read_bin_scan
+
+    points, _ = read_bin_scan(path)
+    finite = np.isfinite(points).all(axis=1)
+    pts = points[finite]
+    scans = sum(1 for _ in path.parent.glob("*.bin"))
+    pose_file = _pose_file_near(path.parent)
+    return {
+        "path": str(path),
+        "container": "KITTI .bin scan (float32 x, y, z, intensity per point)",
+        "points": len(points),
+        "finite_points": int(finite.sum()),
+        "fields": [{"name": n, "type": "float32", "count": 1} for n in ("x", "y", "z", "intensity")],
+        "bounds_min": [round(float(v), 3) for v in pts.min(axis=0)] if len(pts) else None,
+        "bounds_max": [round(float(v), 3) for v in pts.max(axis=0)] if len(pts) else None,
+        "ground_truth_labels": False,
+        "scan_folder": {
+            "folder": str(path.parent),
+            "scans": scans,
+            "pose_file": None if pose_file is None else str(pose_file),
+            "read_as": _read_as(path.parent, pose_file),
+        },
+    }
+
+
+def _read_as(scans: Path, pose_file: Path | None) -> str:
+    """How the commands read a folder of scans (it is a session; a single scan is not)."""
+    if pose_file is None or pose_file.parent == scans:
+        return f"chamelion build-map {scans} ..."
+    return f"chamelion build-map {scans} --poses {pose_file} ..."
+
+
+def _kitti_scans(path: Path) -> Path | None:
+    """The ``velodyne/`` folder of a KITTI sequence folder, if ``path`` is one (and holds no
+    session itself)."""
+    velodyne = path / "velodyne"
+    if not path.is_dir() or not velodyne.is_dir() or not any(velodyne.glob("*.bin")):
+        return None
+    own = any(any(path.glob(f"*.{ext}")) for ext in ("bin", "pcd", "mcap", "bag"))
+    return None if own or (path / "metadata.yaml").exists() else velodyne
+
+
+def _inspect_kitti(path: Path, scans: Path, poses: Any) -> dict[str, Any]:
+    """A KITTI sequence: the scans of ``velodyne/`` with the poses file found beside them."""
+    pose_file = Path(poses) if poses is not None else _pose_file_near(scans)
+    info = _inspect_folder(scans, pose_file)
+    info["path"] = str(path)
+    info["container"] = f"KITTI sequence: velodyne/ holds {info['container'].removeprefix('folder of ')}"
+    times = path / "times.txt"
+    info["kitti"] = {
+        "scans": str(scans),
+        "pose_file": None if pose_file is None else str(pose_file),
+        "times": str(times) if times.is_file() else None,
+        "calib": str(path / "calib.txt") if (path / "calib.txt").is_file() else None,
+        "labels": str(path / "labels") if (path / "labels").is_dir() else None,
+        "read_as": _read_as(scans, pose_file),
+    }
+    return info
+
+
 def inspect_path(
     path: str | os.PathLike[str],
     topic: str | None = None,
     map_frame: str = "map",
     poses: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
-    """Describe a bag, MCAP, rosbag2 directory, split directory, scan folder or PCD map.
+    """Describe a bag, MCAP, rosbag2 directory, split directory, scan folder, PCD map, KITTI
+    ``.bin`` scan or KITTI sequence folder (``velodyne/`` + ``poses.txt``).
 
     Raises the same typed errors as :func:`~chamelion_cli.io.session.open_session`.
     """
     p = Path(path)
-    if p.is_file() and p.suffix.lower() == ".pcd":
+    if p.is_file() and p.suffix.lower() in (".pcd", ".bin"):
         if topic is not None:
-            raise TopicError(f"{p}: is a PCD map; --topic applies to bags only")
-        return _inspect_pcd(p)
+            raise TopicError(f"{p}: is a {p.suffix.lower()[1:].upper()} file; --topic applies to bags only")
+        return _inspect_pcd(p) if p.suffix.lower() == ".pcd" else _inspect_bin(p)
+    kitti = _kitti_scans(p)
+    if kitti is not None:
+        if topic is not None:
+            raise TopicError(f"{p}: is a KITTI sequence folder; --topic applies to bags only")
+        return _inspect_kitti(p, kitti, poses)
     kind = classify_path(p)
     if kind == "folder":
         if topic is not None:
             raise TopicError(f"{p}: is a folder of scans; --topic applies to bags only")
-        return _inspect_folder(p, poses)
+        info = _inspect_folder(p, poses)
+        near = _pose_file_near(p) if poses is None else None
+        pose = info["point_clouds"][0]["poses"]
+        if pose["source"] == "none" and near is not None and near.parent != p:
+            pose["reason"] += f"; {near} lies beside it: pass --poses {near}"
+        return info
     if kind not in ("ros1", "mcap", "rosbag2", "split-mcap", "split-ros1"):
         raise InputError(f"{p}: cannot inspect {kind}")
     return _inspect_bag(p, topic, map_frame, poses)

@@ -190,6 +190,13 @@ def read_pcd(path: str | os.PathLike[str], frame_id: str = "map") -> PriorMap:
             raise InputError(
                 f"{path}: PCD data is truncated: {len(payload)} bytes for {n} points of {dtype.itemsize} bytes"
             )
+        if len(payload) > need:
+            # more data than POINTS says: the header or the data is wrong, and reading short would
+            # silently drop points
+            raise InputError(
+                f"{path}: PCD data does not match its header: {len(payload)} bytes for {n} points of "
+                f"{dtype.itemsize} bytes ({len(payload) - need} bytes more)"
+            )
         arr = np.frombuffer(payload, dtype=dtype, count=n)
         columns = {name: arr[name] for name in dtype.names}
     elif header.data == "binary_compressed":
@@ -231,6 +238,11 @@ def _read_compressed(path: Path, payload: bytes, header: PcdHeader, dtype: np.dt
     if len(payload) < 8 + csize:
         raise InputError(
             f"{path}: PCD binary_compressed data is truncated ({len(payload) - 8} of {int(csize)} bytes)"
+        )
+    if len(payload) > 8 + csize:
+        raise InputError(
+            f"{path}: PCD binary_compressed data does not match its header: {len(payload) - 8} bytes, "
+            f"the size word says {int(csize)}"
         )
     if need == 0:
         raw = b""

@@ -11,20 +11,26 @@ Topic choice: ``topic`` if given, else the only ``sensor_msgs/PointCloud2`` topi
 (a TUM / KITTI file) or ``pose_topic`` if given; else the ``/tf`` chain from ``map_frame`` to the
 cloud's frame if it resolves; else the only odometry / pose topic; several -> :class:`PoseError`
 listing each as a ``--pose-topic`` line; none -> scans without poses (an error with
-``require_poses``). Scans outside the pose time range are skipped and counted in
-``skipped_no_pose`` (an error with ``strict_pose_range``).
+``require_poses``). A ``map_frame`` other than the default ``map`` that the bag's ``/tf`` does not
+connect to the cloud's frame is a :class:`PoseError` listing the frames ``/tf`` has (unless the
+pose topic picked instead is in that frame). Scans outside the pose time range are skipped and
+counted in ``skipped_no_pose`` (an error with ``strict_pose_range``); a finished pass that skipped
+any says so with a :class:`~chamelion_cli.errors.ChamelionWarning`, and when more than half of
+the scans have no pose in a source the caller named (``poses``, ``pose_topic``) or required
+(``require_poses``), the pass stops with a :class:`PoseError`.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from chamelion_cli.errors import InputError, PoseError, TopicError
+from chamelion_cli.errors import ChamelionWarning, InputError, PoseError, TopicError
 from chamelion_cli.io.bags import PC2_TYPE, BagSource, classify_path, open_bag
 from chamelion_cli.io.folders import ScanFolder
 from chamelion_cli.io.pointcloud2 import decode_pointcloud2
@@ -42,6 +48,9 @@ from chamelion_cli.types import Scan
 __all__ = ["TF_TYPES", "Session", "find_pose_candidates", "open_session", "read_tf_tree"]
 
 TF_TYPES = {"tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"}
+# The map frame every command assumes unless told otherwise: a bag whose /tf lacks it may still
+# take its poses from a pose topic. A map frame the user named must be one the bag has.
+DEFAULT_MAP_FRAME = "map"
 
 
 def _is_static_tf(topic: str) -> bool:
@@ -109,6 +118,9 @@ class Session:
         self.map_frame = map_frame
         self.strict_pose_range = strict_pose_range
         self.skipped_no_pose = 0
+        # a source the caller named or needs: most scans without a pose is an error, not a skip
+        self._poses_needed = require_poses or poses is not None or pose_topic is not None
+        self._pose_parent: str | None = None  # the parent frame of a pose topic's poses
         self._source: BagSource | None = None
         self._folder: ScanFolder | None = None
         self._poses: PoseSource | None = None
@@ -184,8 +196,13 @@ class Session:
         if tree is not None and tree.resolves(self.map_frame, self.frame_id):
             self._poses = tree.for_frames(self.map_frame, self.frame_id)
             return
+        # a map frame the user named that /tf does not connect to the cloud's frame
+        unknown_frame = tree is not None and self.map_frame.lstrip("/") != DEFAULT_MAP_FRAME
         if len(candidates) == 1:
             track = self._from_topic(source, candidates[0], candidates, tree)
+            if unknown_frame and (self._pose_parent or "").lstrip("/") != self.map_frame.lstrip("/"):
+                assert tree is not None
+                raise PoseError(self._no_chain(tree))
             # Picked by itself, it must at least overlap the scans' stamps (which span about the
             # bag's duration from the first scan); otherwise it is some other clock (a simulator's).
             span = (source.end_ns or 0) - (source.start_ns or 0)
@@ -194,8 +211,8 @@ class Session:
             ):
                 self.no_pose_reason = (
                     f"{self.path}: the only pose topic {candidates[0]} ({track.start_ns / 1e9:.3f}-"
-                    f"{track.end_ns / 1e9:.3f} s) does not overlap the scan stamps (from {first_stamp / 1e9:.3f} s); "
-                    "pass --pose-topic to use it anyway, or --poses FILE"
+                    f"{track.end_ns / 1e9:.3f} s) does not overlap the scan stamps "
+                    f"(from {first_stamp / 1e9:.3f} s); pass --pose-topic to use it anyway, or --poses FILE"
                 )
                 return
             self._poses = track
@@ -210,6 +227,17 @@ class Session:
                 f"{self.path}: /tf has no chain {self.map_frame} -> {self.frame_id} (frames: {frames}); "
                 "pass --map-frame, --poses FILE or --pose-topic TOPIC"
             )
+            if unknown_frame:
+                raise PoseError(self._no_chain(tree))
+
+    def _no_chain(self, tree: TfTree) -> str:
+        """Why ``map_frame`` gives no /tf poses, with the frames /tf has."""
+        frames = ", ".join(sorted(tree.frames)) or "none"
+        if self.map_frame.lstrip("/") not in tree.frames:
+            why = f"/tf has no frame {self.map_frame}"
+        else:
+            why = f"/tf has no chain {self.map_frame} -> {self.frame_id}"
+        return f"{self.path}: --map-frame {self.map_frame}: {why} (frames: {frames})"
 
     def _first_cloud(self, source: BagSource) -> tuple[str, int]:
         assert self.topic is not None
@@ -229,7 +257,10 @@ class Session:
             tree = read_tf_tree(source)
             assert tree is not None
             if not tree.resolves(self.map_frame, self.frame_id):
-                raise PoseError(f"{source.path}: /tf has no chain {self.map_frame} -> {self.frame_id}")
+                frames = ", ".join(sorted(tree.frames)) or "none"
+                raise PoseError(
+                    f"{source.path}: /tf has no chain {self.map_frame} -> {self.frame_id} (frames: {frames})"
+                )
             return tree.for_frames(self.map_frame, self.frame_id)
         if info.msgtype not in POSE_TYPES:
             raise TopicError(
@@ -240,6 +271,7 @@ class Session:
         track, parent, child = track_from_messages(
             msgs, f"pose topic {topic} ({info.msgtype.split('/')[-1]})"
         )
+        self._pose_parent = parent
         note = ""
         if child and child.lstrip("/") != self.frame_id.lstrip("/"):
             if tree is None:
@@ -268,6 +300,20 @@ class Session:
             yield from self._iter_folder()
         else:
             yield from self._iter_bag()
+        if self.skipped_no_pose:
+            warnings.warn(
+                f"{self.skipped_no_pose} of {self.num_messages} scans of {self.path} have no pose "
+                f"(outside {self._pose_span()}) and were skipped",
+                ChamelionWarning,
+                stacklevel=2,
+            )
+
+    def _pose_span(self) -> str:
+        """The pose source and, where it has one, its time range."""
+        src = self._poses
+        if isinstance(src, PoseTrack) and len(src):
+            return f"{self.pose_source}, {src.start_ns / 1e9:.3f} .. {src.end_ns / 1e9:.3f} s"
+        return self.pose_source
 
     def _pose(self, index: int, stamp_ns: int) -> tuple[bool, np.ndarray | None]:
         """(keep, pose) for one scan."""
@@ -281,6 +327,12 @@ class Session:
                 f"scan {index} (stamp {stamp_ns / 1e9:.6f} s) is outside the poses of {self.pose_source}"
             )
         self.skipped_no_pose += 1
+        if self._poses_needed and 2 * self.skipped_no_pose > self.num_messages:
+            raise PoseError(
+                f"{self.path}: more than half of its {self.num_messages} scans have no pose (outside "
+                f"{self._pose_span()}; scan {index} at {stamp_ns / 1e9:.3f} s is the "
+                f"{self.skipped_no_pose}th without): poses of another recording, or of only part of this one"
+            )
         return False, None
 
     def _iter_folder(self) -> Iterator[Scan]:
