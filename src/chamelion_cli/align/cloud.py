@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.geometry.voxels import pack_keys, voxel_coords, voxelize
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 __all__ = ["MapIndex", "cap_points", "estimate_normals", "range_filter", "subsample", "subsample_indices"]
 
@@ -51,6 +56,7 @@ def estimate_normals(points: np.ndarray, k: int = 12, radius: float | None = Non
     import open3d as o3d
 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    param: o3d.geometry.KDTreeSearchParam
     if radius is None:
         param = o3d.geometry.KDTreeSearchParamKNN(knn=k)
     else:
@@ -85,8 +91,8 @@ class MapIndex:
         self.upper = self.points.max(axis=0)
         self.max_target_points = max_target_points
         self.crop_margin = 10.0
-        self._cloud = None
-        self._crop = None
+        self._cloud: o3d.geometry.PointCloud | None = None
+        self._crop: tuple[np.ndarray, float, o3d.geometry.PointCloud] | None = None
 
     def target(self, center: np.ndarray, radius: float):  # -> open3d.geometry.PointCloud
         """The map (points + normals) as an open3d cloud; a square crop around ``center`` when large.

@@ -23,9 +23,9 @@ def _features(points: np.ndarray, voxel: float):  # -> (open3d cloud, open3d fea
 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
-    feature = o3d.pipelines.registration.compute_fpfh_feature(
+    feature = o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
         cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100)
-    )
+    )  # open3d's stub leaves out the default of ``indices`` (all points)
     return cloud, feature
 
 

@@ -68,7 +68,10 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
 def evaluate(
     source: np.ndarray, index: MapIndex, transform: np.ndarray, distance: float = 0.3
 ) -> tuple[float, float]:
-    """Fitness (inlier fraction within ``distance``) and point-to-plane RMSE of ``source`` at ``transform``."""
+    """Fitness and point-to-plane RMSE of ``source`` at ``transform``.
+
+    Fitness is the fraction of inliers, points within ``distance`` of the map.
+    """
     if len(source) == 0:
         return 0.0, float("inf")
     q = source @ transform[:3, :3].T + transform[:3, 3]

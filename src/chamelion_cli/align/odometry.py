@@ -9,7 +9,7 @@ previous scan, so it drifts less. ``Open3dOdometry`` is kept for the comparison.
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -49,7 +49,7 @@ class KissOdometry:
         self.voxel_size = voxel_size
         self.min_range = min_range
         self.max_range = max_range
-        self._kiss = None
+        self._kiss: Any = None  # a kiss_icp.KissICP (the package ships no types)
 
     def _start(self, points: np.ndarray) -> None:
         from kiss_icp.config.parser import load_config
@@ -80,7 +80,7 @@ class Open3dOdometry:
     def __init__(self, voxel_size: float = 0.3, max_distance: float = 1.0) -> None:
         self.voxel_size = voxel_size
         self.max_distance = max_distance
-        self._prev = None
+        self._prev: np.ndarray | None = None
         self._pose = np.eye(4)
         self._delta = np.eye(4)
 

@@ -42,7 +42,7 @@ SHARD_SIZE = 32
 def write_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
     """``np.savez`` to a temporary file beside ``path``, then rename it into place."""
     with atomic_path(path, suffix=".npz") as tmp, tmp.open("wb") as fh:
-        np.savez(fh, **arrays)
+        np.savez(fh, **arrays)  # type: ignore[arg-type]  # numpy's stub matches ** to allow_pickle
 
 
 def _write_shard(path: Path, samples: list[Sample]) -> None:

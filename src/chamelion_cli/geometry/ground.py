@@ -11,7 +11,7 @@ import contextlib
 import os
 import sys
 from collections.abc import Iterator
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -108,7 +108,7 @@ class PatchworkGround:
         self._params.min_range = float(min_range)
         self._params.max_range = float(max_range)
         self._lib = pypatchworkpp
-        self._seg = None
+        self._seg: Any = None  # a pypatchworkpp.patchworkpp (the package ships no types)
         self.sensor_height = sensor_height
         if sensor_height is not None:
             self._build(sensor_height)

@@ -23,9 +23,9 @@ class NearestNeighbors:
         """Distances and indices of the k nearest reference points; inf / len(ref) where none."""
         q = np.ascontiguousarray(queries, dtype=np.float32)
         n = len(q)
-        if self._empty or n == 0:
+        if self._tree is None or n == 0:
             shape = (n,) if k == 1 else (n, k)
             return np.full(shape, np.inf, np.float32), np.full(shape, len(self._pts), np.int64)
-        kwargs = {} if max_distance is None else {"distance_upper_bound": float(max_distance)}
-        dist, idx = self._tree.query(q, k=k, **kwargs)
+        bound = None if max_distance is None else float(max_distance)
+        dist, idx = self._tree.query(q, k=k, distance_upper_bound=bound)
         return dist.astype(np.float32), idx.astype(np.int64)

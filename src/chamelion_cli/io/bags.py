@@ -24,9 +24,12 @@ import struct
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from chamelion_cli.errors import InputError
+
+if TYPE_CHECKING:
+    from mcap.summary import Summary
 
 __all__ = [
     "PC2_TYPE",
@@ -123,7 +126,8 @@ class _CloudFromMsg:
 
     @property
     def frame_id(self) -> str:
-        return self.msg.header.frame_id
+        frame: str = self.msg.header.frame_id
+        return frame
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.msg, name)
@@ -145,7 +149,8 @@ def _check_mcap_file(path: Path) -> None:
         raise InputError(f"{path}: cannot read ({exc.strerror})") from None
     if size < 16 or tail != MCAP_MAGIC:
         raise InputError(
-            f"{path}: MCAP file is truncated (no footer: the recording was cut short or is still being written)"
+            f"{path}: MCAP file is truncated "
+            "(no footer: the recording was cut short or is still being written)"
         )
 
 
@@ -184,7 +189,7 @@ class McapSource(BagSource):
                 self._handles.append(fh)
                 try:
                     reader = make_reader(fh)
-                    summary = reader.get_summary()
+                    summary: Summary | _LinearSummary | None = reader.get_summary()
                     if summary is None:
                         # A valid file written without a summary section: one linear pass for the index.
                         summary = _scan_summary(fh)
@@ -449,7 +454,8 @@ def _decompress(compression: str, data: memoryview, size: int) -> bytes:
     if compression == "lz4":
         import lz4.frame
 
-        return lz4.frame.decompress(data)
+        raw: bytes = lz4.frame.decompress(data)
+        return raw
     raise InputError(f"MCAP chunk compression {compression!r} is not supported (zstd, lz4)")
 
 
@@ -508,7 +514,7 @@ class RosbagsSource(BagSource):
 
     def close(self) -> None:
         """Close the reader."""
-        reader, self._reader = getattr(self, "_reader", None), None
+        reader, self._reader = getattr(self, "_reader", None), None  # type: ignore[assignment]  # closed
         if reader is not None:
             reader.close()
 

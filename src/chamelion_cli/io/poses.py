@@ -102,7 +102,8 @@ class PoseTrack:
             return None
         j = int(np.searchsorted(self.stamps_ns, stamp_ns, side="left"))
         if self.stamps_ns[j] == stamp_ns:
-            return self.poses[j].copy()
+            exact: np.ndarray = self.poses[j].copy()
+            return exact
         i = j - 1
         t0, t1 = int(self.stamps_ns[i]), int(self.stamps_ns[j])
         s = (stamp_ns - t0) / (t1 - t0)
@@ -116,7 +117,8 @@ class PoseTrack:
         p = self.at(stamp_ns)
         if p is None or self.extrinsic is None:
             return p
-        return p @ self.extrinsic
+        sensor: np.ndarray = p @ self.extrinsic
+        return sensor
 
 
 @dataclass
@@ -333,7 +335,7 @@ class TfTree:
         return chain
 
     def path(self, target: str, source: str) -> tuple[list[str], list[str]] | None:
-        """Frames from ``source`` up to the common ancestor, and from ``target`` up to it; None if unconnected."""
+        """Frames from ``source`` and from ``target`` up to their common ancestor; None if unconnected."""
         target, source = _strip(target), _strip(source)
         up_s = self._chain_to_root(source)
         up_t = self._chain_to_root(target)
@@ -380,7 +382,8 @@ class TfTree:
         b = self._up(up_t, stamp_ns)
         if a is None or b is None:
             return None
-        return invert(b) @ a
+        source_in_target: np.ndarray = invert(b) @ a
+        return source_in_target
 
     def for_frames(self, target: str, source: str) -> TfChainPoses:
         """A :class:`PoseSource` giving ``source`` (the cloud frame) in ``target`` (the map frame)."""

@@ -142,7 +142,7 @@ def make_removal(
         raise TypeError(
             f"{name}: settings must be a {cls.config_type.__name__}, got a {type(config).__name__}"
         )
-    return cls(accumulator, config=config)  # type: ignore[call-arg]
+    return cls(accumulator, config=config)
 
 
 @register_removal

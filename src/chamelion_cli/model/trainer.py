@@ -69,7 +69,10 @@ class TrainConfig:
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         """The configuration :meth:`to_dict` wrote (lists back to tuples)."""
         d = dict(d)
-        ex = ExampleConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.pop("example").items()})
+        example: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in d.pop("example").items()
+        }
+        ex = ExampleConfig(**example)
         d["widths"] = tuple(d["widths"])
         # Runs saved before the option existed used residual blocks in every decoder stage.
         dc = d.get("decoder_convs", [2] * len(d["widths"]))
@@ -227,7 +230,7 @@ def train(
     net = _new_network(cfg, device, fresh=saved is None)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=1, gamma=cfg.lr_gamma)
-    loss_cfg = LossConfig(alpha=cfg.alpha, class_weights=tuple(cfg.class_weights), tau_vox=cfg.example.voxel)
+    loss_cfg = LossConfig(alpha=cfg.alpha, class_weights=cfg.class_weights, tau_vox=cfg.example.voxel)
     step, epoch, history = 0, 0, []
     best: dict[str, Any] = {"score": -1.0}
     if saved is not None:

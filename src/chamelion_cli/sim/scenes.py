@@ -192,7 +192,7 @@ def _ground(
 
 
 def _fill_block_edges(
-    scene: Scene, rng: np.random.Generator, block, kinds: dict[str, int], count: int
+    scene: Scene, rng: np.random.Generator, block, kinds: dict[str, float], count: int
 ) -> None:
     x0, y0, x1, y1 = block
     names = list(kinds)
@@ -272,8 +272,9 @@ def _site_block(scene: Scene, rng: np.random.Generator, block, theme: str) -> No
         sparts, shalf = lib.scaffold(rng, bays=int(lx // 2.5), lifts=int(rng.integers(2, 4)))
         scene.put("scaffolding", "structure", sparts, shalf, cx, cy - ly / 2 - 0.9, 0.0)
         for _ in range(3):
-            scene.place(str(rng.choice(["pallet_stack", "barrel", "timber_stack"])), "object", rng,
-                        (cx - lx / 2 + 0.5, cy - ly / 2 + 0.5, cx + lx / 2 - 0.5, cy + ly / 2 - 0.5))  # fmt: skip
+            kind = str(rng.choice(["pallet_stack", "barrel", "timber_stack"]))
+            area = (cx - lx / 2 + 0.5, cy - ly / 2 + 0.5, cx + lx / 2 - 0.5, cy + ly / 2 - 0.5)
+            scene.place(kind, "object", rng, area)
     elif theme == "yard":
         scene.place("site_hut", "structure", rng, inner, yaw=0.0)
         for _ in range(2):
@@ -424,8 +425,8 @@ def _office_block(scene: Scene, rng: np.random.Generator, block, theme: str, hei
     # a structural column at one corner of most blocks
     if rng.random() < 0.7:
         corner = [(x0 + 0.3, y0 + 0.3), (x1 - 0.3, y1 - 0.3)][int(rng.integers(2))]
-        scene.put("column", "structure", [box_part((0, 0, height / 2), (0.4, 0.4, height), lib.M["concrete"])],
-                  (0.2, 0.2, height), corner[0], corner[1], 0.0)  # fmt: skip
+        column = [box_part((0, 0, height / 2), (0.4, 0.4, height), lib.M["concrete"])]
+        scene.put("column", "structure", column, (0.2, 0.2, height), corner[0], corner[1], 0.0)
     inner = (x0 + 0.25, y0 + 0.25, x1 - 0.25, y1 - 0.25)
     if theme in ("meeting", "lab") and rng.random() < 0.8:
         _room_walls(scene, rng, block, height, glazed=theme == "meeting" and rng.random() < 0.6)

@@ -78,7 +78,9 @@ def cone_part(x: float, y: float, z0: float, z1: float, r0: float, r1: float, re
     return Part(REV, np.array([x, y, 0.0]), float(refl), z0=z0, z1=z1, r0=r0, r1=r1)
 
 
-def place_parts(parts: list[Part], x: float, y: float, z: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+def place_parts(
+    parts: list[Part], x: float, y: float, z: float, yaw: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Local parts -> world rows: (kinds (P,) int32, params (P, 15) float64, refl (P,) float64)."""
     r = rot_z(yaw)
     t = np.array([x, y, z])

@@ -14,6 +14,8 @@ use (cached on disk by Numba).
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 import torch
 
@@ -31,7 +33,7 @@ def _build():
     if "NUMBA_THREADING_LAYER" not in os.environ:
         # Numba's "omp" layer brings a second OpenMP runtime next to torch's; the two pools
         # spinning against each other were measured several times slower here.
-        numba.config.THREADING_LAYER = "workqueue"
+        numba.config.THREADING_LAYER = "workqueue"  # type: ignore[attr-defined]  # set at import time
 
     @numba.njit(parallel=True, cache=True, nogil=True, boundscheck=False)
     def conv_rows(x, w, crow, src, koff, out):  # pragma: no cover - compiled
@@ -66,14 +68,14 @@ def available() -> bool:
 
 def _csr_arrays(km: KernelMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """CSR over output rows: row pointers, input row and offset of each pair (cached on the map)."""
-    arrs = km._csr.get(("fused", torch.int64))
+    arrs = cast("tuple[np.ndarray, np.ndarray, np.ndarray] | None", km._csr.get(("fused", torch.int64)))
     if arrs is None:
         crow, order = km.row_order("out")
         counts = torch.tensor([km.bounds[k + 1] - km.bounds[k] for k in range(km.volume)])
         kid = torch.repeat_interleave(torch.arange(km.volume, dtype=torch.int32), counts)
         arrs = (crow.numpy(), km.in_idx[order].to(torch.int32).numpy(), kid[order].numpy())
-        km._csr[("fused", torch.int64)] = arrs  # type: ignore[assignment]
-    return arrs  # type: ignore[return-value]
+        km._csr[("fused", torch.int64)] = arrs
+    return arrs
 
 
 def _run(x: np.ndarray, w: np.ndarray, km: KernelMap, out: np.ndarray) -> None:
@@ -96,7 +98,8 @@ def fused_conv(
 
     if not available():
         raise RuntimeError("numba is not installed")
-    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+    ceiling = numba.config.NUMBA_NUM_THREADS  # type: ignore[attr-defined]  # set at import time
+    numba.set_num_threads(max(1, min(torch.get_num_threads(), ceiling)))
     if bias is not None:
         out = bias.detach().to(torch.float32).expand(kmap.n_out, -1).contiguous()
     else:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 import warnings
+from typing import cast
 
 import numpy as np
 import torch
@@ -69,7 +70,8 @@ class KernelMap:
         self.bounds = bounds
         self.n_in = int(n_in)
         self.n_out = int(n_out)
-        self._csr: dict[tuple[str, torch.dtype], torch.Tensor] = {}
+        # Cached layouts by (kind, side or dtype): CSR matrices, row orders, fused-kernel arrays.
+        self._csr: dict[tuple[str, str | torch.dtype], object] = {}
         # A composite map is a list of (map, first input row, first output row) blocks; see compose().
         self.parts: list[tuple[KernelMap, int, int]] | None = None
 
@@ -120,7 +122,7 @@ class KernelMap:
         Pairs of one row keep their pair order, so sums run in a fixed order. Every offset has at
         most one pair per row (keys are unique), so a counting pass per offset replaces a sort.
         """
-        hit = self._csr.get(("order", side))
+        hit = cast("tuple[torch.Tensor, torch.Tensor] | None", self._csr.get(("order", side)))
         if hit is None:
             rows, n = (self.out_idx, self.n_out) if side == "out" else (self.in_idx, self.n_in)
             dev = rows.device
@@ -137,11 +139,11 @@ class KernelMap:
                     col[fill[r]] = torch.arange(s, e, device=dev)
                     fill[r] += 1
             hit = (crow, col)
-            self._csr[("order", side)] = hit  # type: ignore[assignment]
-        return hit  # type: ignore[return-value]
+            self._csr[("order", side)] = hit
+        return hit
 
     def _matrix(self, side: str, dtype: torch.dtype) -> torch.Tensor:
-        m = self._csr.get((side, dtype))
+        m = cast("torch.Tensor | None", self._csr.get((side, dtype)))
         if m is None:
             crow, col = self.row_order(side)
             n = crow.shape[0] - 1
@@ -314,7 +316,8 @@ def _search_pieces_numba(
     """:func:`search_pieces` on CPU through the compiled column walk (same pieces, same order)."""
     from chamelion_cli.model.sparse.search_numba import search_columns
 
-    col_lo, col_span, col_tab, tabs, slot_k = [], [], [], [], []
+    col_lo, col_span, col_tab, tabs = [], [], [], []
+    slot_k: list[int] = []
     start = 0
     for col, members in columns.items():
         base = int(key_delta(torch.tensor([[*col, 0, 0]]))[0])
@@ -416,8 +419,8 @@ def down_kernel_map(coords: Coords, kernel: KernelSize, factor: int = 2) -> tupl
     coarse, inverse = coords.downsample(factor)
     s = coords.stride
     volume = 1
-    for k in kernel:
-        volume *= k
+    for extent in kernel:
+        volume *= extent
     if tuple(kernel[:3]) == (factor,) * 3 and kernel[3] == 1:
         rel = torch.div(coords.coords[:, 1:4] - coarse.coords[inverse, 1:4], s, rounding_mode="floor")
         k = (rel[:, 0] * factor + rel[:, 1]) * factor + rel[:, 2]

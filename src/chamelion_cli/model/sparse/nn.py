@@ -41,7 +41,7 @@ def _as_kernel(kernel: int | tuple[int, ...]) -> KernelSize:
         k = (*k, 1)
     if len(k) != 4 or min(k) < 1:
         raise ValueError(f"kernel size must be an int or 3/4 positive ints, got {kernel}")
-    return k  # type: ignore[return-value]
+    return k
 
 
 class _ConvBase(nn.Module):
@@ -57,6 +57,7 @@ class _ConvBase(nn.Module):
     @torch.no_grad()
     def fold_bn(self, bn: nn.BatchNorm1d) -> None:
         """Merge an eval-mode batch norm that follows this layer into weight and bias."""
+        assert bn.running_mean is not None and bn.running_var is not None  # track_running_stats
         scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
         shift = bn.bias - bn.running_mean * scale
         self.weight.mul_(scale.view(1, 1, -1))
@@ -133,6 +134,7 @@ class Linear(nn.Linear):
     @torch.no_grad()
     def fold_bn(self, bn: nn.BatchNorm1d) -> None:
         """Merge an eval-mode batch norm that follows this layer into weight and bias."""
+        assert bn.running_mean is not None and bn.running_var is not None  # track_running_stats
         scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
         shift = bn.bias - bn.running_mean * scale
         self.weight.mul_(scale.view(-1, 1))

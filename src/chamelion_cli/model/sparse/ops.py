@@ -160,13 +160,13 @@ def _weight_grad(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap) -> to
 
 class _SparseConvFunction(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:  # type: ignore[override]
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
         ctx.save_for_backward(x, weight)
         ctx.kmap = kmap
         return _conv_forward(x, weight, kmap)
 
     @staticmethod
-    def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
+    def backward(ctx, grad_out: torch.Tensor):
         x, weight = ctx.saved_tensors
         kmap: KernelMap = ctx.kmap
         gx, gw = _conv_backward(

@@ -51,14 +51,14 @@ def _rows_times(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
 
 class _Linear(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, weight, bias):  # type: ignore[override]
+    def forward(ctx, x, weight, bias):
         ctx.save_for_backward(x, weight)
         ctx.has_bias = bias is not None
         out = _rows_times(x, weight)
         return out + bias if bias is not None else out
 
     @staticmethod
-    def backward(ctx, g):  # type: ignore[override]
+    def backward(ctx, g):
         x, weight = ctx.saved_tensors
         g = g.contiguous()
         gx = g @ weight if ctx.needs_input_grad[0] else None
@@ -77,7 +77,7 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> 
 
 class _BatchNorm(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, weight, bias, eps):  # type: ignore[override]
+    def forward(ctx, x, weight, bias, eps):
         n = x.shape[0]
         mean = colsum(x) / n
         xc = x - mean
@@ -88,7 +88,7 @@ class _BatchNorm(torch.autograd.Function):
         return xhat * weight + bias, mean, var
 
     @staticmethod
-    def backward(ctx, g, _gm, _gv):  # type: ignore[override]
+    def backward(ctx, g, _gm, _gv):
         xhat, invstd, weight = ctx.saved_tensors
         n = xhat.shape[0]
         g = g.contiguous()
@@ -104,6 +104,8 @@ def batch_norm_train(x: torch.Tensor, bn: torch.nn.BatchNorm1d) -> torch.Tensor:
     if n < 2:
         raise ValueError(f"batch norm in training needs more than 1 voxel, got {n}")
     y, mean, var = _BatchNorm.apply(x, bn.weight, bn.bias, bn.eps)
+    # BatchNorm1d built with track_running_stats (the default) has all three buffers.
+    assert bn.running_mean is not None and bn.running_var is not None and bn.num_batches_tracked is not None
     with torch.no_grad():
         m = bn.momentum if bn.momentum is not None else 0.1
         bn.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
