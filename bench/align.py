@@ -89,7 +89,8 @@ def bench_levels(
 
     lines = [
         "| session B | poses in | published error (median) | aligned error median / p90 / max"
-        " | fallbacks | initial | scans/s (wall, all) | per scan after the initial alignment: wall / CPU ms |",
+        " | fallbacks | initial | scans/s (wall, all)"
+        " | per scan after the initial alignment: wall / CPU ms |",
         "|---|---|---|---|---|---|---|---|",
     ]
     keep = {}
@@ -127,7 +128,8 @@ def bench_levels(
                 f"| {scene}, --pose-noise {level:g} | {name} | {pub} | "
                 f"{np.median(et) * 100:.2f} / {np.percentile(et, 90) * 100:.2f} / {et.max() * 100:.2f} cm, "
                 f"{np.median(er):.3f} / {np.percentile(er, 90):.3f} / {er.max():.3f}° | "
-                f"{res.fallbacks}/{len(res)} | {res.initial.method} ({res.initial.seconds:.1f} s) | {speed:.1f} | "
+                f"{res.fallbacks}/{len(res)} | {res.initial.method} ({res.initial.seconds:.1f} s) | "
+                f"{speed:.1f} | "
                 f"{wall * 1000:.0f} / {cpu * 1000:.0f} |"
             )
     return lines, keep
@@ -157,7 +159,8 @@ def bench_odometry(workdir: Path, level: float, frames: int) -> list[str]:
         end_t, end_r = _errors([invert(poses[0]) @ poses[-1]], [invert(truth[0]) @ truth[-1]])
         lines.append(
             f"| {name} | {np.median(st) * 100:.2f} cm / {np.median(sr):.3f}° | "
-            f"{end_t[0] * 100:.1f} cm / {end_r[0]:.2f}° over {len(pts)} scans | {np.median(times[1:]) * 1000:.0f} |"
+            f"{end_t[0] * 100:.1f} cm / {end_r[0]:.2f}° over {len(pts)} scans | "
+            f"{np.median(times[1:]) * 1000:.0f} |"
         )
     return lines
 
@@ -190,7 +193,8 @@ def bench_detect_f1(workdir: Path, levels: list[float], frames: int) -> list[str
             m = map_counts(gt, pred)
             base = m.f1 if base is None else base
             lines.append(
-                f"| --pose-noise {level:g} | {name} | {m.pr:.3f} | {m.rr:.3f} | {m.f1:.3f} | {m.f1 - base:+.3f} |"
+                f"| --pose-noise {level:g} | {name} | {m.pr:.3f} | {m.rr:.3f} | {m.f1:.3f} | "
+                f"{m.f1 - base:+.3f} |"
             )
     return lines
 

@@ -75,7 +75,8 @@ def accuracy(
             rows.append(row)
             print(
                 f"{sensor} {scene:7s} {seed} {method:9s} SA {v.sa:.4f} DA {v.da:.4f} AA {v.aa:.4f} | points "
-                f"SA {p.sa:.4f} DA {p.da:.4f} | {len(scans) / dt:5.1f} scans/s, {1000 * cpu / len(scans):4.0f} ms CPU/scan",
+                f"SA {p.sa:.4f} DA {p.da:.4f} | {len(scans) / dt:5.1f} scans/s, "
+                f"{1000 * cpu / len(scans):4.0f} ms CPU/scan",
                 flush=True,
             )
     return rows
@@ -187,7 +188,8 @@ def main() -> None:
     root = args.work or Path(tempfile.mkdtemp(prefix="bench_build_map_"))
     root.mkdir(parents=True, exist_ok=True)
     print(
-        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus; {time.strftime('%Y-%m-%d')}"
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus; "
+        f"{time.strftime('%Y-%m-%d')}"
     )
     result: dict = {
         "accuracy": accuracy(root, args.scenes, args.methods, args.frames, args.seeds, args.sensor)

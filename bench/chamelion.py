@@ -169,8 +169,10 @@ def speed(args: argparse.Namespace) -> None:
             rows = list(csv.DictReader(fh))
         stages = {k[2:]: 1000 * np.mean([float(r[k]) for r in rows]) for k in rows[0] if k.startswith("t_")}
         crop = np.mean([int(r["num_map_local"]) for r in rows])
-        line = (f"{name:12s} {summ.num_scans / wall:5.2f} scans/s end to end; {crop:,.0f} map points/crop; ms/scan "
-                + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))  # fmt: skip
+        line = (
+            f"{name:12s} {summ.num_scans / wall:5.2f} scans/s end to end; {crop:,.0f} map points/crop; "
+            "ms/scan " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+        )
         if method == "chamelion":
             t = captured["det"].timings
             line += (
@@ -208,9 +210,13 @@ def _search_ab(sc: Path, args: argparse.Namespace, rounds: int = 3) -> None:
     kernel_map.SEARCH_ENGINE = "auto"
     med = {e: (1000 * float(np.median([a for a, _ in v])), 1000 * float(np.median([b for _, b in v])))
            for e, v in res.items()}  # fmt: skip
-    print(f"kernel-map search, learned detector alone, {rounds} alternating rounds, median ms/scan: "
-          f"compiled detect {med['auto'][0]:.1f} (voxelize {med['auto'][1]:.1f}), torch detect {med['torch'][0]:.1f} "
-          f"(voxelize {med['torch'][1]:.1f}); ratio {med['torch'][0] / med['auto'][0]:.2f}x", flush=True)  # fmt: skip
+    print(
+        f"kernel-map search, learned detector alone, {rounds} alternating rounds, median ms/scan: "
+        f"compiled detect {med['auto'][0]:.1f} (voxelize {med['auto'][1]:.1f}), "
+        f"torch detect {med['torch'][0]:.1f} (voxelize {med['torch'][1]:.1f}); "
+        f"ratio {med['torch'][0] / med['auto'][0]:.2f}x",
+        flush=True,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

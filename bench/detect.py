@@ -68,8 +68,10 @@ def accuracy(args: argparse.Namespace) -> None:
                     sc / "session_b", sc / "prior_map.pcd", run, DetectConfig(method=method), force=True
                 )
                 s = score_run(run, sc / "session_b", sc / "prior_map.pcd", keep_bev=False)
-                rows.append((scene, sensor, method, s.scan.iou, s.scan.precision, s.scan.recall, s.map.pr, s.map.rr,
-                             s.map.f1, summ.scans_per_second))  # fmt: skip
+                rows.append(
+                    (scene, sensor, method, s.scan.iou, s.scan.precision, s.scan.recall,
+                     s.map.pr, s.map.rr, s.map.f1, summ.scans_per_second)
+                )  # fmt: skip
                 print(f"{scene} {sensor} {method}: IoU {s.scan.iou:.3f} PR {s.map.pr:.3f} RR {s.map.rr:.3f} "
                       f"F1 {s.map.f1:.3f} ({summ.scans_per_second:.1f} scans/s)", flush=True)  # fmt: skip
     print()
@@ -125,8 +127,10 @@ def speed(args: argparse.Namespace) -> None:
     root = Path(args.out)
     sc = _scenario(root, "site", args.sensor, args.frames, args.seed)
     threads = os.environ.get("NUMBA_NUM_THREADS", "all"), os.environ.get("OMP_NUM_THREADS", "all")
-    print(f"{platform.machine()}, {len(os.sched_getaffinity(0))} cores, load average {os.getloadavg()[0]:.1f}, "
-          f"numba/OpenMP threads {threads[0]}/{threads[1]}")  # fmt: skip
+    print(
+        f"{platform.machine()}, {len(os.sched_getaffinity(0))} cores, "
+        f"load average {os.getloadavg()[0]:.1f}, numba/OpenMP threads {threads[0]}/{threads[1]}"
+    )
     for method in ("bench-noop", *METHODS):
         run = sc / f"speed_{method}"
         config = DetectConfig(method=method)
@@ -149,7 +153,8 @@ def speed(args: argparse.Namespace) -> None:
         cpu_stages = {k: 1000 * v / n for k, v in stages.cpu.items()}
         print(
             f"{method:12s} end to end (prepare and final map files included): {n / wall:5.1f} scans/s wall, "
-            f"{n / cpu:5.1f} scans per CPU-second ({1000 * cpu / n:.1f} ms CPU/scan); {pts:,.0f} points/scan, "
+            f"{n / cpu:5.1f} scans per CPU-second ({1000 * cpu / n:.1f} ms CPU/scan); "
+            f"{pts:,.0f} points/scan, "
             f"{crop:,.0f} map points/crop\n"
             f"{'':12s} CPU ms/scan "
             + ", ".join(f"{k} {v:.1f}" for k, v in cpu_stages.items())
@@ -212,8 +217,10 @@ def memory(args: argparse.Namespace) -> None:
         for key in ("VmRSS", "RssAnon", "RssFile"):
             v = np.array([s[1][key] for s in samples])
             early = v[t <= early_t].max()
-            parts.append(f"{key} before {base[key]:.0f}, after the first 5 % {early:.0f}, peak {v.max():.0f}, "
-                         f"growth {v.max() - early:.0f} MB")  # fmt: skip
+            parts.append(
+                f"{key} before {base[key]:.0f}, after the first 5 % {early:.0f}, peak {v.max():.0f}, "
+                f"growth {v.max() - early:.0f} MB"
+            )
         print(f"{method}: {summ.num_scans} scans in {summ.seconds:.0f} s; " + "; ".join(parts), flush=True)
 
 

@@ -121,7 +121,8 @@ def main() -> None:
         size = sum(f.stat().st_size for f in bag.iterdir())
         n_pts = args.scans * args.points
         print(
-            f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python {platform.python_version()}"
+            f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
+            f"python {platform.python_version()}"
         )
         print(
             f"bag: {args.scans} scans x {args.points} points, {size / 1e6:.1f} MB, written in {wt:.2f} s "
@@ -144,10 +145,12 @@ def main() -> None:
                 f"cpu {c * 1e3:7.1f} ms {n_pts / c / 1e6:6.1f} M points/s"
             )
         print(
-            f"ratio (wall) vs AnyReader+deserialize: {t_any / t_ours:.1f}x, vs AnyReader+decode: {t_dec / t_ours:.1f}x"
+            f"ratio (wall) vs AnyReader+deserialize: {t_any / t_ours:.1f}x, "
+            f"vs AnyReader+decode: {t_dec / t_ours:.1f}x"
         )
         print(
-            f"ratio (cpu)  vs AnyReader+deserialize: {c_any / c_ours:.1f}x, vs AnyReader+decode: {c_dec / c_ours:.1f}x"
+            f"ratio (cpu)  vs AnyReader+deserialize: {c_any / c_ours:.1f}x, "
+            f"vs AnyReader+decode: {c_dec / c_ours:.1f}x"
         )
         per = min(write_detect_clouds(tmp / f"w{k}") for k in range(args.repeat))
         print(

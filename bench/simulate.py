@@ -76,7 +76,8 @@ def main() -> None:
     import numba
 
     print(
-        f"# {platform.node()} {platform.processor() or platform.machine()}, numba threads {numba.get_num_threads()}"
+        f"# {platform.node()} {platform.processor() or platform.machine()}, "
+        f"numba threads {numba.get_num_threads()}"
     )
     print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, scene {args.scene}, {args.frames} frames")
     import open3d as o3d

@@ -280,12 +280,14 @@ def main() -> None:
             f"{r['map_voxels']:,} map voxels = {r['voxels']:,}"
         )
         print(
-            f"- default, build_input {cell(r['build_input'])}; uncached (build_input + forward) {cell(r['uncached_fused'])}"
+            f"- default, build_input {cell(r['build_input'])}; "
+            f"uncached (build_input + forward) {cell(r['uncached_fused'])}"
         )
         for name in CONFIGS:
             print(f"- {name}: MapCache build {r[name + '_cache_build'][0]:.0f} ms")
         print(
-            "\n| network | backend | forward ms | per 100k voxels | scan-side input ms | per frame ms | forward vs default |"
+            "\n| network | backend | forward ms | per 100k voxels | scan-side input ms | per frame ms "
+            "| forward vs default |"
         )
         print("|---|---|---:|---:|---:|---:|---:|")
         for backend in ("torch", "auto"):
