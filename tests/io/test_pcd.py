@@ -119,8 +119,8 @@ def test_written_pcds_read_by_other_tools(tmp_path):
 def test_ascii_with_counts_and_comments(tmp_path):
     p = tmp_path / "a.pcd"
     p.write_text(
-        "# made by hand\nVERSION .7\nFIELDS x y z normal label\nSIZE 4 4 8 4 2\nTYPE F F F F U\nCOUNT 1 1 1 3 1\n"
-        "WIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA ascii\n"
+        "# made by hand\nVERSION .7\nFIELDS x y z normal label\nSIZE 4 4 8 4 2\nTYPE F F F F U\n"
+        "COUNT 1 1 1 3 1\nWIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA ascii\n"
         "1 2 3 0.1 0.2 0.3 7\nnan 5 6 0.4 0.5 0.6 65535\n"
     )
     m = read_pcd(p)
@@ -150,7 +150,10 @@ def test_organized_pcd_and_padding_fields(tmp_path):
     np.testing.assert_array_equal(m.fields["intensity"], np.arange(6) * 2)
 
 
-GOOD = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA {data}\n"
+GOOD = (
+    "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\n"
+    "DATA {data}\n"
+)
 
 
 @pytest.mark.parametrize(

@@ -48,8 +48,8 @@ def scored(small_scenario, tmp_path_factory):
         assert code == 0
         runs[method] = rd
     code = run(
-        ["score", *map(str, runs.values()), "--session", str(sc / "session_b"), "--map", str(sc / "prior_map.pcd"),
-         "-o", str(root / "scores")]
+        ["score", *map(str, runs.values()), "--session", str(sc / "session_b"),
+         "--map", str(sc / "prior_map.pcd"), "-o", str(root / "scores")]
     )  # fmt: skip
     assert code == 0
     return sc, root, runs

@@ -12,8 +12,9 @@ database, a sample is:
 Objects are placed on ground points of the scan or, for a share of them, of the prior map's floor
 (``ComposeConfig.map_ground_share``), raised by their ``elevation``, with a random yaw (a snapshot
 is turned so the side its sensor saw faces the new sensor, then jittered), never overlapping
-existing structure (map or scan) or another inserted object. Scan points with no map point near them are things the
-map builder removed as moving; they get 255 (ignored by training) rather than a wrong "static".
+existing structure (map or scan) or another inserted object. Scan points with no map point near
+them are things the map builder removed as moving; they get 255 (ignored by training) rather than
+a wrong "static".
 All randomness comes from the ``numpy.random.Generator`` passed in, so a seed reproduces a sample.
 """
 

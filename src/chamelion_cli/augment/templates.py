@@ -4,9 +4,9 @@ Points are in the object frame: x, y centred on the object, z = 0 at its base (l
 placing an object is a yaw about z plus a translation onto a ground point, raised by the object's
 ``elevation``: how far its base was above the ground where it was found. Sparse sensors often miss
 a desk's or a table's thin legs, so the object found is the top alone; dropped onto the floor it
-would become a low box, not the raised surface over open floor that a real such object is. ``views`` holds, per
-snapshot, the sensor position in the object frame when it was taken (when known); a pasted
-snapshot is turned so that its seen side faces the new sensor.
+would become a low box, not the raised surface over open floor that a real such object is.
+``views`` holds, per snapshot, the sensor position in the object frame when it was taken (when
+known); a pasted snapshot is turned so that its seen side faces the new sensor.
 """
 
 from __future__ import annotations

@@ -368,8 +368,11 @@ def build_scenario(
     for session, agents in (("a", agents_a), ("b", agents_b)):
         for a in agents:
             x, y = a.path.pts[0]
-            inst = Instance(0, a.kind, "agent", float(x), float(y), 0.0, 0.0, (0.3, 0.3, 1.8) if a.kind == "pedestrian" else (2.3, 1.0, 1.9),
-                            in_a=session == "a", in_b=session == "b", status="dynamic")  # fmt: skip
+            half_size = (0.3, 0.3, 1.8) if a.kind == "pedestrian" else (2.3, 1.0, 1.9)
+            inst = Instance(
+                0, a.kind, "agent", float(x), float(y), 0.0, 0.0, half_size,
+                in_a=session == "a", in_b=session == "b", status="dynamic",
+            )  # fmt: skip
             a.instance = sc.world.add(inst, []).id
 
     # session B's published poses: a constant rigid offset about its start plus small jitter
@@ -402,9 +405,9 @@ def build_scenario(
         del sessions["b"]
     return Scenario(
         sc, model, int(seed), sessions, change_lists, float(pose_noise), offset, float(voxel),
-        options={"requested": list(counts), "scene": scene, "sensor": model.name, "platform": plat.name, "size": size,
-                 "changes": changes, "mix": list(mix), "pedestrians": pedestrians, "vehicles": vehicles,
-                 "frames": frames, "frames_b": frames_b, "single_session": single_session},
+        options={"requested": list(counts), "scene": scene, "sensor": model.name, "platform": plat.name,
+                 "size": size, "changes": changes, "mix": list(mix), "pedestrians": pedestrians,
+                 "vehicles": vehicles, "frames": frames, "frames_b": frames_b, "single_session": single_session},
     )  # fmt: skip
 
 

@@ -199,8 +199,9 @@ SENSORS: dict[str, SensorModel] = {
         ),
     )
 }  # fmt: skip
-_ALIASES = {"vlp-16": "vlp16", "vlp-32c": "vlp32", "vlp32c": "vlp32", "hdl-32e": "hdl32", "hdl-64e": "hdl64",
-            "os1_32": "os1-32", "os1_64": "os1-64", "mid70": "livox", "livox-mid70": "livox", "avia": "livox-avia"}  # fmt: skip
+_ALIASES = {"vlp-16": "vlp16", "vlp-32c": "vlp32", "vlp32c": "vlp32", "hdl-32e": "hdl32",
+            "hdl-64e": "hdl64", "os1_32": "os1-32", "os1_64": "os1-64", "mid70": "livox",
+            "livox-mid70": "livox", "avia": "livox-avia"}  # fmt: skip
 
 
 def sensor_names() -> list[str]:
