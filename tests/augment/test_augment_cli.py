@@ -17,7 +17,8 @@ def mapped(small_scenario: Path, tmp_path_factory) -> dict[str, Path]:
     session = small_scenario / "session_a"
     prior, objects = root / "prior.pcd", root / "objects"
     code = run(["build-map", str(session), "-o", str(prior), "--objects", str(objects),
-                "--object-min-points", "200", "--object-max-side", "4", "--max-scans", "12", "-q"])  # fmt: skip
+                "--object-min-points", "200", "--object-max-side", "4", "--max-scans", "12",
+                "-q"])  # fmt: skip
     assert code == 0
     return {"session": session, "prior": prior, "objects": objects, "root": root}
 

@@ -407,7 +407,8 @@ def build_scenario(
         sc, model, int(seed), sessions, change_lists, float(pose_noise), offset, float(voxel),
         options={"requested": list(counts), "scene": scene, "sensor": model.name, "platform": plat.name,
                  "size": size, "changes": changes, "mix": list(mix), "pedestrians": pedestrians,
-                 "vehicles": vehicles, "frames": frames, "frames_b": frames_b, "single_session": single_session},
+                 "vehicles": vehicles, "frames": frames, "frames_b": frames_b,
+                 "single_session": single_session},
     )  # fmt: skip
 
 
