@@ -127,11 +127,15 @@ class DetectAlignment:
             "max_correction_deg": round(float(corr[:, 1].max()), 4) if len(corr) else None,
         }
 
-    def write_poses(self, path) -> None:
-        """The aligned poses as a TUM file (atomic)."""
+    def write_poses(self, path, origin: np.ndarray | None = None) -> None:
+        """The aligned poses as a TUM file (atomic); ``origin``: where the frame the scans were
+        aligned in lies in the map frame (the poses are written in the map frame)."""
         from chamelion_cli.align.output import write_tum
 
-        write_tum(path, np.array(self.stamps_ns, dtype=np.int64), np.array(self.poses).reshape(-1, 4, 4))
+        poses = np.array(self.poses, dtype=np.float64).reshape(-1, 4, 4)
+        if origin is not None and np.any(origin):
+            poses[:, :3, 3] += np.asarray(origin, dtype=np.float64)
+        write_tum(path, np.array(self.stamps_ns, dtype=np.int64), poses)
 
 
 def plan_alignment(

@@ -249,6 +249,8 @@ def print_summary(console: Console, summary: RunSummary) -> None:
     )
     table.add_row("scan points (judged)", f"{s.num_points:,} ({s.num_valid:,})")
     table.add_row("positive-change points", f"{s.num_pc:,}")
+    if s.skipped_bad_pose:
+        table.add_row("scans skipped: pose not finite or far from the map", f"{s.skipped_bad_pose:,}")
     if s.free_space is not None:
         table.add_row("kept static: unseen when mapped", f"{s.num_pc_unseen:,}")
     table.add_row("map points observed", f"{s.num_map_observed:,} of {s.num_map_points:,}")

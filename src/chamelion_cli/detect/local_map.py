@@ -2,8 +2,9 @@
 
 The map points are bucketed once into square ``cell`` × ``cell`` columns (x, y) and stored sorted
 by (cell x, cell y). Cells of one x column with consecutive y are then one contiguous slice, so a
-crop of radius R gathers about 2R/cell slices (no per-point search) and filters only the points of
-the cells the disc touches by exact horizontal distance and height window.
+crop of radius R gathers about 2R/cell slices (two binary searches each, no per-point search) and
+filters only the points of the cells the disc touches by exact horizontal distance and height
+window. Nothing is sized by the map's extent: memory is per point, whatever the coordinates.
 
 Why not a k-d tree ball query: a 50 m ball returns ~10^5 to 10^6 indices per frame; pykdtree has no
 ball query and scipy's ``query_ball_point`` builds Python lists, slower per crop, and
@@ -14,7 +15,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from chamelion_cli.errors import InputError
+
 __all__ = ["LocalMapIndex"]
+
+# A column's key is (cell x) << 32 | (cell y), both counted from the map's lowest cell: a map may
+# span up to 2^31 cells per axis (10^7 km at 5 m), far beyond any sane map.
+_Y_BITS = 32
+_MAX_CELLS = 1 << 31
 
 
 class LocalMapIndex:
@@ -29,21 +37,25 @@ class LocalMapIndex:
         if self.num_points == 0:
             self._order = np.zeros(0, dtype=np.int64)
             self._sorted = np.zeros((0, 3), dtype=np.float32)
+            self._keys = np.zeros(0, dtype=np.int64)
             self._lo = np.zeros(2, dtype=np.int64)
-            self._starts = np.zeros((1, 2), dtype=np.int64)
             return
-        ij = np.floor(pts[:, :2].astype(np.float64) / self.cell).astype(np.int64)
-        self._lo = ij.min(axis=0)
-        ij -= self._lo
+        cells = np.floor(pts[:, :2].astype(np.float64) / self.cell)
+        if not np.isfinite(cells).all():
+            raise InputError("the prior-map index needs finite map points")
+        lo, hi = cells.min(axis=0), cells.max(axis=0)
+        if np.any(hi - lo >= _MAX_CELLS):
+            span = float(np.max((hi - lo + 1) * self.cell))
+            raise InputError(
+                f"the prior map spans {span:.3g} m, more than {_MAX_CELLS:,} cells of {cell:g} m"
+            )
+        ij = (cells - lo).astype(np.int64)
+        self._lo = lo.astype(np.int64)
         nx, ny = (ij.max(axis=0) + 1).tolist()
-        flat = ij[:, 0] * ny + ij[:, 1]
+        flat = (ij[:, 0] << _Y_BITS) | ij[:, 1]  # sorts like (cell x, cell y)
         self._order = np.argsort(flat, kind="stable")
         self._sorted = np.ascontiguousarray(pts[self._order])
-        # starts[i, j] = first sorted position of cell (i, j); one extra row/column closes the ranges.
-        counts = np.bincount(flat, minlength=nx * ny)
-        starts = np.zeros(nx * ny + 1, dtype=np.int64)
-        np.cumsum(counts, out=starts[1:])
-        self._starts = starts
+        self._keys = flat[self._order]
         self._nx, self._ny = nx, ny
         self.bounds_min = pts.min(axis=0)
         self.bounds_max = pts.max(axis=0)
@@ -71,8 +83,7 @@ class LocalMapIndex:
         j0, j1 = max(j0, 0), min(j1, self._ny - 1)
         if i0 > i1 or j0 > j1:
             return empty
-        ny = self._ny
-        slices = []
+        columns = []
         for i in range(i0, i1 + 1):
             # narrow the y range of this column to the chord of the disc
             x_lo = (i + self._lo[0]) * self.cell
@@ -82,11 +93,15 @@ class LocalMapIndex:
             half = np.sqrt(radius * radius - dx * dx)
             ja = max(j0, int(np.floor((c[1] - half) / self.cell)) - self._lo[1])
             jb = min(j1, int(np.floor((c[1] + half) / self.cell)) - self._lo[1])
-            if ja > jb:
-                continue
-            a, b = self._starts[i * ny + ja], self._starts[i * ny + jb + 1]
-            if b > a:
-                slices.append((a, b))
+            if ja <= jb:
+                columns.append(((i << _Y_BITS) | ja, (i << _Y_BITS) | jb))
+        if not columns:
+            return empty
+        # first sorted position of each column's first cell, and one past its last cell
+        bounds = np.asarray(columns, dtype=np.int64)
+        starts = np.searchsorted(self._keys, bounds[:, 0], side="left")
+        ends = np.searchsorted(self._keys, bounds[:, 1], side="right")
+        slices = [(int(a), int(b)) for a, b in zip(starts, ends, strict=True) if b > a]
         if not slices:
             return empty
         # contiguous copies of whole column slices (memcpy), then one exact test on the candidates

@@ -7,6 +7,14 @@ output into the log-odds filter) and writes the run directory of the data contra
 :class:`~chamelion_cli.detect.rundir.RunDirWriter` (built beside ``out_dir``, renamed into place
 at the end).
 
+Georeferenced maps: the run works in a local frame. :func:`_load_map` reads the map in float64,
+picks an origin (:func:`chamelion_cli.geometry.local_frame.choose_origin`: 0 for a map that is
+already local) and subtracts it before anything becomes float32; the session's poses and the
+free space are moved by the same origin, and every output is written back in the input's frame.
+Map points that are not finite or lie absurdly far from the origin, and scans whose pose does, are
+skipped and counted (run.json: ``local_origin``, ``skipped_map_points``, ``skipped_bad_pose``,
+``skipped_scan_points``).
+
 Where the pieces live: :mod:`~chamelion_cli.detect.config` (the options and their defaults),
 :mod:`~chamelion_cli.detect.processor` (the loop body), :mod:`~chamelion_cli.detect.decision`
 (the pure decision), :mod:`~chamelion_cli.detect.evidence` (evidence fusion, the free-space
@@ -32,6 +40,7 @@ from chamelion_cli.detect.evidence import resolve_free_space
 from chamelion_cli.detect.processor import FrameProcessor, detector_options
 from chamelion_cli.detect.rundir import STAGES, RunDirWriter, RunInputs, RunSummary, versions
 from chamelion_cli.errors import InputError, NoOverlapError, PoseError
+from chamelion_cli.geometry.local_frame import MAX_EXTENT, choose_origin, is_zero, within_extent
 from chamelion_cli.io.atomic import check_output_dir
 from chamelion_cli.types import Label, PriorMap, Scan
 
@@ -77,9 +86,14 @@ def detect(
     # record every option, defaults included
     config = dataclasses.replace(config, options=detector_options(detector, config.options))
     check_output_dir(out, force=force)  # before any work
-    prior = _load_map(map_path, map_frame)
+    map_in = _load_map(map_path, map_frame)
     free, free_path = resolve_free_space(map_path, free_space)
-    session = open_session(session_path, topic=topic, poses=poses, pose_topic=pose_topic, map_frame=map_frame)
+    if free is not None and not is_zero(map_in.origin):
+        # the free space's keys count from its own origin: express it in the run's local frame
+        free = dataclasses.replace(free, origin=tuple((np.asarray(free.origin) - map_in.origin).tolist()))
+    seed = _local_initial_pose(initial_pose, map_in.origin)
+    opened = open_session(session_path, topic=topic, poses=poses, pose_topic=pose_topic, map_frame=map_frame)
+    session = _LocalPoses(opened, map_in.origin)
     pose_source = str(getattr(session, "pose_source", "none") or "none")
     # Multi-session alignment (see chamelion_cli.align.hook): poses aligned to the prior map when
     # asked for (align=True / initial_pose) or, with align=None, when the session's poses are
@@ -87,10 +101,11 @@ def detect(
     from chamelion_cli.align.hook import plan_alignment
 
     try:
-        aligner = plan_alignment(session, prior, align=align, initial_pose=initial_pose, notice=notice)
+        aligner = plan_alignment(session, map_in.local, align=align, initial_pose=seed, notice=notice)
     except BaseException:
         session.close()
         raise
+    session.for_alignment = aligner is not None
     if pose_source == "none" and aligner is None:
         session.close()
         reason = getattr(session, "no_pose_reason", None) or f"{session_path}: the scans have no poses"
@@ -98,14 +113,80 @@ def detect(
     inputs = RunInputs(Path(session_path), Path(map_path), free_path, topic, poses, pose_topic, map_frame)
     try:
         t_start = time.perf_counter()
-        processor = FrameProcessor(prior, detector, config, free_space=free)
+        processor = FrameProcessor(map_in.local, detector, config, free_space=free)
         clock = _Clock(t_start, prepare=time.perf_counter() - t_start)
         writer = RunDirWriter(
-            out, force=force, map_frame=map_frame, extra_columns=_align_columns() if aligner else ()
+            out,
+            force=force,
+            map_frame=map_frame,
+            extra_columns=_align_columns() if aligner else (),
+            origin=map_in.origin,
         )
-        return _stream(_Source(session, aligner, pose_source), processor, inputs, writer, clock, progress)
+        source = _Source(session, aligner, pose_source)
+        return _stream(source, processor, map_in, inputs, writer, clock, progress)
     finally:
         session.close()
+
+
+@dataclasses.dataclass(frozen=True)
+class _MapInput:
+    """The prior map as read and as the run uses it.
+
+    ``prior``: in the input's frame and order, what the outputs are written from (points float64
+    where the file's are, else float32). ``local``: the same points minus ``origin`` as float32,
+    NaN where skipped (the processor never observes NaN points, and keeps them at the prior).
+    ``skipped``: how many points were skipped, by reason (``non_finite``, ``far``).
+    """
+
+    prior: PriorMap
+    local: PriorMap
+    origin: np.ndarray
+    skipped: dict[str, int]
+
+
+class _LocalPoses:
+    """A session whose scans' poses are moved into the run's local frame (minus ``origin``).
+
+    Scans whose pose is not finite or puts the sensor farther than
+    :data:`~chamelion_cli.geometry.local_frame.MAX_EXTENT` from the origin are skipped and counted
+    (:attr:`skipped_bad_pose`, of the latest pass): no map point lies there. With
+    :attr:`for_alignment` they are kept instead (a far pose still gives the aligner its odometry
+    increments; a non-finite one is dropped from its scan). Everything else is the session's
+    (re-iterable, like the session).
+    """
+
+    def __init__(self, session: Any, origin: np.ndarray) -> None:
+        self._session = session
+        self._origin = np.asarray(origin, dtype=np.float64)
+        self._shift = not is_zero(origin)
+        self.skipped_bad_pose = 0
+        self.for_alignment = False
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._session, name)
+
+    def __iter__(self) -> Any:
+        self.skipped_bad_pose = 0
+        for scan in self._session:
+            if scan.pose is not None:
+                pose = np.asarray(scan.pose, dtype=np.float64)
+                finite = bool(np.isfinite(pose).all())
+                if self.for_alignment and not finite:
+                    scan = dataclasses.replace(scan, pose=None)
+                    yield scan
+                    continue
+                if not self.for_alignment and not (finite and within_extent(pose[:3, 3], self._origin)[0]):
+                    self.skipped_bad_pose += 1
+                    continue
+                if self._shift:
+                    local = pose.copy()
+                    local[:3, 3] -= self._origin
+                    scan = dataclasses.replace(scan, pose=local)
+            yield scan
+
+    def close(self) -> None:
+        """Close the session."""
+        self._session.close()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +219,7 @@ def _align_columns() -> list[str]:
 def _stream(
     source: _Source,
     processor: FrameProcessor,
+    map_in: _MapInput,
     inputs: RunInputs,
     writer: RunDirWriter,
     clock: _Clock,
@@ -146,9 +228,10 @@ def _stream(
     """Every scan of ``source`` through ``processor``, written by ``writer``; returns the summary
     run.json holds."""
     session, aligner = source.session, source.aligner
-    cfg, prior = processor.config, processor.prior_map
+    cfg, prior = processor.config, map_in.prior
     stage_total = dict.fromkeys(STAGES, 0.0)
     totals = {"scans": 0, "points": 0, "valid": 0, "pc": 0, "unseen": 0, "overlap": 0}
+    skipped_points = {"non_finite": 0, "out_of_range": 0}
     num_messages = getattr(session, "num_messages", None)
     with writer, _progress(progress, num_messages) as bar:
         task = bar.add_task("detect", total=num_messages, rate=0.0) if bar else None
@@ -165,7 +248,9 @@ def _stream(
             if res.map_indices.size:
                 totals["overlap"] += 1
             elif totals["overlap"] == 0 and n_done + 1 >= _OVERLAP_PATIENCE:
-                raise NoOverlapError(_no_overlap_message(processor, scan, n_done + 1, inputs.map_frame))
+                raise NoOverlapError(
+                    _no_overlap_message(processor, map_in, scan, n_done + 1, inputs.map_frame)
+                )
             t1 = time.perf_counter()
             writer.write_scan(scan, res.change, res.confidence, res.p_change)
             last_stamp = scan.stamp_ns
@@ -194,12 +279,25 @@ def _stream(
             totals["valid"] += res.num_valid
             totals["pc"] += res.num_pc
             totals["unseen"] += res.num_unseen
+            finite = int(np.count_nonzero(scan.valid))
+            skipped_points["non_finite"] += scan.num_points - finite
+            skipped_points["out_of_range"] += finite - res.num_valid
             if bar is not None:
                 bar.update(task, advance=1, rate=totals["scans"] / max(clock.elapsed(), 1e-9))
+        bad_pose = int(getattr(session, "skipped_bad_pose", 0))
         if totals["scans"] == 0:
-            raise InputError(f"{inputs.session}: no scans with poses to process")
+            why = "no scans with poses to process"
+            if bad_pose:
+                why += (
+                    f" ({bad_pose} skipped: their poses are not finite or lie more than "
+                    f"{MAX_EXTENT / 1000:g} km from the map, origin {_xyz(map_in.origin)} in frame "
+                    f"'{inputs.map_frame}'; are the poses in the map's frame?)"
+                )
+            raise InputError(f"{inputs.session}: {why}")
         if totals["overlap"] == 0:
-            raise NoOverlapError(_no_overlap_message(processor, None, totals["scans"], inputs.map_frame))
+            raise NoOverlapError(
+                _no_overlap_message(processor, map_in, None, totals["scans"], inputs.map_frame)
+            )
         t1 = time.perf_counter()
         change, p_removed = processor.map_change()
         writer.write_map(last_stamp, prior.points, change, p_removed)
@@ -208,7 +306,7 @@ def _stream(
         pose_source = source.pose_source
         if aligner is not None:  # the aligned poses and how they were found
             pose_source = aligner.pose_source
-            aligner.write_poses(writer.path / "poses_aligned.tum")
+            aligner.write_poses(writer.path / "poses_aligned.tum", origin=map_in.origin)
         summary = RunSummary(
             run_dir=writer.out,
             method=cfg.method,
@@ -225,6 +323,10 @@ def _stream(
             pose_source=pose_source,
             seconds=seconds,
             stage_seconds={"prepare": clock.prepare, **stage_total},
+            local_origin=_origin_list(map_in.origin),
+            skipped_map_points=dict(map_in.skipped),
+            skipped_bad_pose=bad_pose,
+            skipped_scan_points=skipped_points,
         )
         run_info: dict[str, Any] = {
             "method": cfg.method,
@@ -232,6 +334,10 @@ def _stream(
             "inputs": inputs.to_dict(),
             "pose_source": pose_source,
             "skipped_no_pose": skipped,
+            "skipped_bad_pose": bad_pose,
+            "local_origin": summary.local_origin,
+            "skipped_map_points": summary.skipped_map_points,
+            "skipped_scan_points": skipped_points,
             "versions": versions(),
             "summary": summary.to_dict(),
         }
@@ -247,13 +353,45 @@ def _stream(
     return summary
 
 
-def _load_map(map_path: str | os.PathLike[str], map_frame: str) -> PriorMap:
-    from chamelion_cli.io.pcd import read_pcd
+def _load_map(map_path: str | os.PathLike[str], map_frame: str) -> _MapInput:
+    """The map as read (float64 where the file's coordinates are) and in the run's local frame."""
+    from chamelion_cli.io.pcd import read_pcd, read_pcd_header
 
-    prior = read_pcd(map_path, frame_id=map_frame)
-    if not np.isfinite(prior.points).all(axis=1).any():
+    header = read_pcd_header(map_path)
+    wide = any(s > 4 for f, s in zip(header.fields, header.sizes, strict=True) if f in ("x", "y", "z"))
+    prior = read_pcd(map_path, frame_id=map_frame, points_dtype=np.float64)
+    p64 = prior.points
+    finite = np.isfinite(p64).all(axis=1)
+    if not finite.any():
         raise InputError(f"{map_path}: the prior map has no (finite) points")
-    return prior
+    origin = choose_origin(p64)
+    keep = within_extent(p64, origin)
+    local = np.full(p64.shape, np.nan, dtype=np.float32)
+    local[keep] = p64[keep] if is_zero(origin) else p64[keep] - origin
+    skipped = {"non_finite": int(np.count_nonzero(~finite)), "far": int(np.count_nonzero(finite & ~keep))}
+    if not wide:  # float32 coordinates: the outputs keep them as they were
+        prior = dataclasses.replace(prior, points=p64.astype(np.float32))
+    return _MapInput(prior, PriorMap(local, prior.fields, map_frame), origin, skipped)
+
+
+def _local_initial_pose(initial_pose: str | None, origin: np.ndarray) -> np.ndarray | None:
+    """``--initial-pose`` (map frame) as a pose in the run's local frame."""
+    if initial_pose is None:
+        return None
+    from chamelion_cli.align.pipeline import parse_initial_pose
+
+    seed = np.asarray(parse_initial_pose(initial_pose), dtype=np.float64).copy()
+    if not is_zero(origin):
+        seed[:3, 3] -= origin
+    return seed
+
+
+def _origin_list(origin: np.ndarray) -> list[float]:
+    return [float(v) for v in origin]
+
+
+def _xyz(p: np.ndarray) -> str:
+    return f"({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f})"
 
 
 def _progress(enabled: bool, total: int | None) -> Any:
@@ -271,13 +409,15 @@ def _progress(enabled: bool, total: int | None) -> Any:
     )
 
 
-def _no_overlap_message(processor: FrameProcessor, scan: Scan | None, frames: int, map_frame: str) -> str:
+def _no_overlap_message(
+    processor: FrameProcessor, map_in: _MapInput, scan: Scan | None, frames: int, map_frame: str
+) -> str:
     idx = processor.index
     where = ""
     if scan is not None and scan.pose is not None:
-        p = scan.pose[:3, 3]
+        p = scan.pose[:3, 3] + map_in.origin  # in the input's frame, as the user knows it
         where = f" (sensor at {p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f})"
-    lo, hi = idx.bounds_min, idx.bounds_max
+    lo, hi = idx.bounds_min + map_in.origin, idx.bounds_max + map_in.origin
     return (
         f"no overlap: the first {frames} scans{where} see no prior-map point within max_range; the map "
         f"spans x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} in frame '{map_frame}' — is it the "

@@ -23,7 +23,8 @@ from chamelion_cli.detect.detectors.base import DetectionOutput, Detector, Frame
 from chamelion_cli.detect.evidence import FUSE_METHOD, FreeSpaceLookup, fused_map_confidence
 from chamelion_cli.detect.local_map import LocalMapIndex
 from chamelion_cli.detect.map_update import LogOddsMap
-from chamelion_cli.errors import PoseError
+from chamelion_cli.errors import InputError, PoseError
+from chamelion_cli.geometry.voxels import KeyRangeError
 from chamelion_cli.mapping.free_space import FreeSpace
 from chamelion_cli.types import Label, PriorMap, Scan
 
@@ -135,14 +136,19 @@ class FrameProcessor:
         self._crop_center: np.ndarray | None = None
         self._crop: tuple[np.ndarray, np.ndarray] | None = None
         self.map_state = LogOddsMap(work.num_points, config.map_update())
-        detector.prepare(work, config)
         # The second detector of evidence fusion (none when off or when it is the main one).
         if fused is None:
             fused = bool(config.fuse_scan or config.fuse_map)
         self.fusion: Detector | None = None
         if fused and detector.name != FUSE_METHOD:
             self.fusion = get_detector(FUSE_METHOD)
-            self.fusion.prepare(work, config)
+        for det in (detector, self.fusion):
+            if det is None:
+                continue
+            try:
+                det.prepare(work, config)
+            except KeyRangeError:
+                raise InputError(_too_wide(det, "the prior map's points", work.points)) from None
 
     def _local_crop(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cfg, slack = self.config, self.crop_slack
@@ -168,6 +174,8 @@ class FrameProcessor:
             rng = np.linalg.norm(np.nan_to_num(pts.astype(np.float64), nan=np.inf), axis=1)
             valid &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
         pose = np.asarray(scan.pose, dtype=np.float64)
+        if not np.isfinite(pose).all():
+            raise PoseError(f"scan {scan.index} (stamp {scan.stamp_ns}) has a pose that is not finite")
         p64 = np.nan_to_num(pts.astype(np.float64))
         points_map = np.empty_like(p64)
         # Explicit columns, not geometry.transforms.transform_points: BLAS threads on tiny matmuls
@@ -195,10 +203,13 @@ class FrameProcessor:
     def infer(self, frame: FrameInput) -> FrameOutputs:
         """The detector's outputs on ``frame``, with the fused detector's evidence (its map
         confidence limited to ``fuse_map_range``) and the frame's free-space lookup."""
-        out = self.detector.detect(frame).check(frame)
-        fused = None
-        if self.fusion is not None:
-            fused = self.fusion.detect(frame).check(frame)
+        try:
+            out = self.detector.detect(frame).check(frame)
+            fused = None if self.fusion is None else self.fusion.detect(frame).check(frame)
+        except KeyRangeError:
+            what = f"scan {frame.index}'s points"
+            raise InputError(_too_wide(self.detector, what, frame.points_map[frame.valid])) from None
+        if fused is not None:
             fused.map_confidence = fused_map_confidence(
                 fused.map_confidence, frame.map_points, frame.pose[:3, 3], self.config.fuse_map_range
             )
@@ -240,3 +251,12 @@ class FrameProcessor:
     def map_change(self) -> tuple[np.ndarray, np.ndarray]:
         """Per prior point: change code (0 kept, 2 removed) and P(removed)."""
         return map_change(self.map_state, self.full_index, self.prior_map.num_points)
+
+
+def _too_wide(detector: Detector, what: str, points: np.ndarray) -> str:
+    """Why a detector could not pack the voxel keys of ``points`` (one line)."""
+    reach = float(np.max(np.abs(points))) if len(points) else 0.0
+    return (
+        f"{what} reach {reach:,.0f} m from the origin, beyond the voxel keys of the {detector.name} "
+        "detector (21 bits per axis): choose a coarser voxel option (--opt) or crop the map"
+    )

@@ -22,10 +22,10 @@ import csv
 import os
 import platform
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -92,6 +92,19 @@ class RunSummary:
     pose_source: str
     seconds: float
     stage_seconds: dict[str, float]
+    # What the run moved and skipped; run.json holds these at its top level, beside
+    # skipped_no_pose, so that ``summary`` keeps the keys readers already know.
+    local_origin: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    skipped_map_points: dict[str, int] = field(default_factory=dict)  # non_finite, far
+    skipped_bad_pose: int = 0  # scans whose pose is not finite or lies far from the map
+    skipped_scan_points: dict[str, int] = field(default_factory=dict)  # non_finite, out_of_range
+
+    _TOP_LEVEL: ClassVar[tuple[str, ...]] = (
+        "local_origin",
+        "skipped_map_points",
+        "skipped_bad_pose",
+        "skipped_scan_points",
+    )
 
     @property
     def scans_per_second(self) -> float:
@@ -99,8 +112,10 @@ class RunSummary:
         return self.num_scans / self.seconds if self.seconds > 0 else float("nan")
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict."""
+        """JSON-ready dict (run.json's ``summary``)."""
         d = asdict(self)
+        for key in self._TOP_LEVEL:
+            del d[key]
         d["run_dir"] = str(self.run_dir)
         d["scans_per_second"] = self.scans_per_second
         return d
@@ -132,8 +147,18 @@ class RunDirWriter:
     or replaced with ``force``), an error removes it.
     """
 
-    def __init__(self, out: Path, *, force: bool, map_frame: str, extra_columns: Sequence[str] = ()) -> None:
+    def __init__(
+        self,
+        out: Path,
+        *,
+        force: bool,
+        map_frame: str,
+        extra_columns: Sequence[str] = (),
+        origin: np.ndarray | None = None,
+    ) -> None:
         self.out = Path(out)
+        # the run's local origin in the map frame: poses come in local, /tf goes out in the map frame
+        self.origin = None if origin is None or not np.any(origin) else np.asarray(origin, dtype=np.float64)
         self.force = force
         self.map_frame = map_frame
         self.extra_columns = list(extra_columns)
@@ -184,12 +209,16 @@ class RunDirWriter:
     def write_scan(
         self, scan: Scan, change: np.ndarray, confidence: np.ndarray, p_change: np.ndarray
     ) -> None:
-        """One annotated scan and its pose, into the bag."""
+        """One annotated scan and its pose (local frame: written in the map frame), into the bag."""
         intensity = scan.fields.get("intensity")
         self._bag.write_scan(
             scan.stamp_ns, scan.frame_id, scan.points, change, confidence, p_change, intensity
         )
-        self._bag.write_pose(scan.stamp_ns, scan.frame_id, scan.pose)
+        pose = scan.pose
+        if self.origin is not None and pose is not None:
+            pose = np.array(pose, dtype=np.float64)
+            pose[:3, 3] += self.origin
+        self._bag.write_pose(scan.stamp_ns, scan.frame_id, pose)
 
     def write_map(self, stamp_ns: int, points: np.ndarray, change: np.ndarray, p_removed: np.ndarray) -> None:
         """The updated map, into the bag."""
@@ -204,13 +233,17 @@ class RunDirWriter:
         self._bag.set_config(config)
 
     def write_map_files(self, prior: PriorMap, change: np.ndarray, p_removed: np.ndarray) -> None:
-        """map_updated.pcd (the points kept) and map_labels.pcd (every point, labelled)."""
+        """map_updated.pcd (the points kept) and map_labels.pcd (every point, labelled), in the
+        prior's frame; float64 coordinates where ``prior``'s points are float64 (a georeferenced
+        map's), else float32."""
         from chamelion_cli.io.pcd import write_pcd
 
+        xyz = np.float64 if prior.points.dtype == np.float64 else np.float32
         keep = change != Label.NEGATIVE
         kept_fields = {k: v[keep] for k, v in prior.fields.items() if k != "label"}
-        write_pcd(self.path / "map_updated.pcd", prior.points[keep], kept_fields)
-        write_pcd(self.path / "map_labels.pcd", prior.points, {"change": change, "p_removed": p_removed})
+        write_pcd(self.path / "map_updated.pcd", prior.points[keep], kept_fields, xyz_dtype=xyz)
+        labels = {"change": change, "p_removed": p_removed}
+        write_pcd(self.path / "map_labels.pcd", prior.points, labels, xyz_dtype=xyz)
 
     def write_run_json(self, info: dict[str, Any]) -> None:
         """run.json."""

@@ -16,7 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RangeImage", "RangeImageSpec", "project", "spherical"]
+__all__ = ["MAX_PIXELS", "RangeImage", "RangeImageSpec", "project", "spherical"]
+
+# Pixels a range image may have: 0.05 degrees (finer than any spinning LiDAR's beam spacing) over
+# the whole sphere is 2.6e7; a finer grid would cost gigabytes per scan, so it is refused.
+MAX_PIXELS = 1 << 25
 
 
 @dataclass(frozen=True)
@@ -31,10 +35,19 @@ class RangeImageSpec:
     max_range: float = float("inf")
 
     def __post_init__(self) -> None:
-        if self.h_res_deg <= 0 or self.v_res_deg <= 0:
+        if not (self.h_res_deg > 0 and self.v_res_deg > 0):
             raise ValueError("range image resolutions must be positive")
-        if self.v_max_deg <= self.v_min_deg:
+        if not self.v_max_deg > self.v_min_deg:
             raise ValueError("v_max_deg must be above v_min_deg")
+        pixels = float(np.ceil(360.0 / self.h_res_deg)) * float(
+            np.ceil((self.v_max_deg - self.v_min_deg) / self.v_res_deg)
+        )
+        if not pixels <= MAX_PIXELS:  # also catches an infinite field of view
+            raise ValueError(
+                f"a range image of {self.h_res_deg:g} x {self.v_res_deg:g} degrees over "
+                f"{self.v_min_deg:g}..{self.v_max_deg:g} degrees has {pixels:.3g} pixels, more than "
+                f"{MAX_PIXELS:,} (use coarser resolutions)"
+            )
 
     @property
     def width(self) -> int:

@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "KeyRangeError",
     "VoxelGrid",
     "VoxelIndex",
     "lookup_keys",
     "pack_keys",
     "packable",
+    "packable_extent",
     "unpack_keys",
     "voxel_coords",
     "voxelize",
@@ -21,6 +23,15 @@ _OFFSET = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
 
 
+class KeyRangeError(ValueError):
+    """Voxel coordinates beyond what :func:`pack_keys` packs (callers say which input was too wide)."""
+
+
+def packable_extent(voxel: float) -> float:
+    """How far from 0 (per axis, metres) points of voxels of edge ``voxel`` still pack."""
+    return (_OFFSET - 1) * float(voxel)
+
+
 def voxel_coords(points: np.ndarray, voxel: float) -> np.ndarray:
     """Integer voxel coordinates (N, 3) int64 of points (floor division by the voxel size)."""
     return np.floor(np.asarray(points, dtype=np.float64) / voxel).astype(np.int64)
@@ -30,7 +41,7 @@ def pack_keys(coords: np.ndarray) -> np.ndarray:
     """Pack (N, 3) int64 voxel coordinates into one int64 key each; raises if out of range."""
     c = np.asarray(coords, dtype=np.int64) + _OFFSET
     if c.size and (c.min() < 0 or c.max() > _MASK):
-        raise ValueError("voxel coordinates exceed the packable range (+-2^20 voxels per axis)")
+        raise KeyRangeError("voxel coordinates exceed the packable range (+-2^20 voxels per axis)")
     return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
 
 

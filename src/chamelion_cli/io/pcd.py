@@ -169,10 +169,13 @@ def _parse_header(path: Path, head: bytes) -> PcdHeader:
     return PcdHeader(fields, sizes, types, counts, width, height, points, viewpoint, data, pos)
 
 
-def read_pcd(path: str | os.PathLike[str], frame_id: str = "map") -> PriorMap:
+def read_pcd(
+    path: str | os.PathLike[str], frame_id: str = "map", *, points_dtype: type[np.floating] = np.float32
+) -> PriorMap:
     """Read a PCD file into a :class:`PriorMap`.
 
-    ``points`` is (M, 3) float32 from x, y, z (in file order, NaN points kept); every other field
+    ``points`` is (M, 3) ``points_dtype`` (float32; float64 keeps a georeferenced map's float64
+    coordinates exact) from x, y, z (in file order, NaN points kept); every other field
     is in ``fields`` with its declared type, shape (M,) or (M, count). Padding fields named ``_``
     are dropped. Raises :class:`InputError` for a missing file, a broken header, or data that does
     not match the header's point count.
@@ -208,7 +211,7 @@ def read_pcd(path: str | os.PathLike[str], frame_id: str = "map") -> PriorMap:
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise InputError(f"{path}: PCD has no {', '.join(missing)} field (fields: {' '.join(header.fields)})")
-    points = np.empty((n, 3), dtype=np.float32)
+    points = np.empty((n, 3), dtype=points_dtype)
     with np.errstate(over="ignore", invalid="ignore"):
         for k, c in enumerate("xyz"):
             points[:, k] = columns[c]
@@ -293,8 +296,12 @@ def write_pcd(
     compressed: bool = False,
     *,
     viewpoint: tuple[float, ...] = (0, 0, 0, 1, 0, 0, 0),
+    xyz_dtype: type[np.floating] = np.float32,
 ) -> Path:
     """Write ``points`` (M, 3) as float32 x y z plus any extra per-point ``fields`` to a PCD file.
+
+    ``xyz_dtype`` np.float64 writes x y z as float64 (TYPE F SIZE 8): georeferenced coordinates,
+    which float32 would round to decimetres.
 
     Fields may be (M,) or (M, k) of any numeric dtype (bool is written as uint8, float16 as
     float32). ``compressed`` writes ``binary_compressed`` (LZF), else ``binary``. The file is
@@ -322,7 +329,7 @@ def write_pcd(
             )
         cols[name] = a
     cols["x"], cols["y"], cols["z"] = (
-        c.astype(np.float32, copy=False) for c in (cols["x"], cols["y"], cols["z"])
+        c.astype(xyz_dtype, copy=False) for c in (cols["x"], cols["y"], cols["z"])
     )
 
     names, sizes, types, counts, descr = [], [], [], [], []

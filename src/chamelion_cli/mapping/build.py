@@ -4,6 +4,13 @@ Each scan is transformed to the map frame with its pose, cropped by range and he
 sensor, handed to the chosen high-dynamic removal method, and reduced into a voxel hash (one
 centroid per voxel). Memory holds the voxel hash and the method's small state, never the scans.
 The voxels the scans' rays crossed (the session's free space) are written beside the map.
+
+Georeferenced poses: the build works in a local frame, the first pose's position rounded
+(:func:`chamelion_cli.geometry.local_frame.choose_origin`; 0 when it is already local), and writes
+the map in float64 and the free space with that origin. Scans whose pose is not finite or lies
+farther than :data:`~chamelion_cli.geometry.local_frame.MAX_EXTENT` from the origin, and points
+beyond :data:`~chamelion_cli.geometry.local_frame.MAX_SENSOR_RANGE` of their sensor, are skipped
+and counted.
 """
 
 from __future__ import annotations
@@ -11,13 +18,14 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from chamelion_cli.errors import InputError, OutputExistsError, PoseError
+from chamelion_cli.geometry.local_frame import MAX_SENSOR_RANGE, choose_origin, is_zero, within_extent
 from chamelion_cli.mapping.accumulator import UNLABELLED, VoxelAccumulator
 from chamelion_cli.mapping.free_space import FreeSpaceBuilder, free_space_path, map_sha256, write_free_space
 from chamelion_cli.mapping.removal import MapFrame, make_removal
@@ -57,6 +65,9 @@ class BuildMapSummary:
     free_voxels: int = 0
     seconds: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+    local_origin: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # map frame
+    scans_skipped: int = 0  # pose not finite, or far from the first one
+    points_skipped_far: int = 0  # valid points beyond MAX_SENSOR_RANGE of their sensor
 
     @property
     def scans_per_second(self) -> float:
@@ -79,8 +90,23 @@ class BuildMapSummary:
             ),
             ("voxel", f"{self.voxel:g} m"),
             ("scans used", f"{self.scans:,}"),
+            *(
+                [("scans skipped (pose not finite or far away)", f"{self.scans_skipped:,}")]
+                if self.scans_skipped
+                else []
+            ),
+            *(
+                [("local origin (map frame)", ", ".join(f"{v:.0f}" for v in self.local_origin))]
+                if any(self.local_origin)
+                else []
+            ),
             ("points in", f"{self.points_in:,}"),
             ("points mapped (after crop)", f"{self.points_mapped:,}"),
+            *(
+                [(f"points skipped (beyond {MAX_SENSOR_RANGE:g} m)", f"{self.points_skipped_far:,}")]
+                if self.points_skipped_far
+                else []
+            ),
             ("points removed (high-dynamic)", f"{self.points_removed:,}"),
             ("map voxels (points out)", f"{self.voxels:,}"),
         ]
@@ -106,12 +132,10 @@ def frame_from_scan(scan: Scan, crop: CropOptions, carry_labels: bool = False) -
     valid = np.asarray(scan.valid, bool) if scan.valid is not None else np.ones(scan.num_points, bool)
     sensor = np.asarray(scan.points, np.float32)[valid]
     world = sensor.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
-    keep = np.ones(len(sensor), bool)
-    if crop.min_range > 0 or crop.max_range is not None:
-        r = np.linalg.norm(sensor.astype(np.float64), axis=1)
-        keep &= r >= crop.min_range
-        if crop.max_range is not None:
-            keep &= r <= crop.max_range
+    # a return beyond any sensor's range is a corrupt value: never mapped, whatever the crop
+    max_range = MAX_SENSOR_RANGE if crop.max_range is None else min(crop.max_range, MAX_SENSOR_RANGE)
+    r = np.linalg.norm(sensor.astype(np.float64), axis=1)
+    keep = (r >= crop.min_range) & (r <= max_range)
     if crop.min_height is not None or crop.max_height is not None:
         h = world[:, 2] - pose[2, 3]
         if crop.min_height is not None:
@@ -128,6 +152,27 @@ def frame_from_scan(scan: Scan, crop: CropOptions, carry_labels: bool = False) -
     if intensity is not None:
         intensity = np.asarray(intensity, np.float32).reshape(len(valid), -1)[:, 0][valid][keep]
     return MapFrame(scan.index, int(scan.stamp_ns), pose, sensor[keep], world[keep], labels, intensity)
+
+
+def _local_scan(scan: Scan, origin: np.ndarray) -> Scan | None:
+    """``scan`` with its pose moved into the build's local frame (minus ``origin``); None when its
+    pose is not finite or puts the sensor farther than MAX_EXTENT from the origin."""
+    pose = np.asarray(scan.pose, dtype=np.float64)
+    if not (np.isfinite(pose).all() and within_extent(pose[:3, 3], origin)[0]):
+        return None
+    if is_zero(origin):
+        return scan
+    local = pose.copy()
+    local[:3, 3] -= origin
+    return replace(scan, pose=local)
+
+
+def _far_points(scan: Scan) -> int:
+    """Valid points of ``scan`` farther than MAX_SENSOR_RANGE from its sensor."""
+    pts = np.asarray(scan.points, np.float32)
+    if scan.valid is not None:
+        pts = pts[np.asarray(scan.valid, bool)]
+    return int(np.count_nonzero(np.linalg.norm(pts.astype(np.float64), axis=1) > MAX_SENSOR_RANGE))
 
 
 def _check_outputs(output: Path, objects_dir: Path | None, force: bool) -> None:
@@ -256,8 +301,18 @@ def build_map(
     summary = BuildMapSummary(
         str(output), None if objects_path is None else str(objects_path), hd_removal, voxel
     )
+    origin: np.ndarray | None = None  # of the local frame, set by the first usable pose
     for scan in scans:
+        if scan.pose is not None:
+            if origin is None and np.isfinite(scan.pose).all():
+                origin = choose_origin(np.asarray(scan.pose, dtype=np.float64)[:3, 3])
+            local = None if origin is None else _local_scan(scan, origin)
+            if local is None:
+                summary.scans_skipped += 1
+                continue
+            scan = local
         frame = frame_from_scan(scan, crop, carry_labels)
+        summary.points_skipped_far += _far_points(scan)
         summary.scans += 1
         summary.points_in += int(np.count_nonzero(scan.valid)) if scan.valid is not None else scan.num_points
         summary.points_mapped += len(frame.points_map)
@@ -266,6 +321,11 @@ def build_map(
             free.add(frame.origin, frame.points_map)
         if progress is not None:
             progress(summary.scans)
+    if summary.scans == 0 and summary.scans_skipped:
+        raise PoseError(
+            f"session {source}: every scan was skipped ({summary.scans_skipped}): their poses are not "
+            "finite or lie more than 100 km from the first usable one"
+        )
     if summary.scans == 0:
         raise InputError(f"session {source} has no scans")
     if summary.points_mapped == 0:
@@ -276,6 +336,11 @@ def build_map(
 
     ids = acc.alive_ids()
     points = acc.centroids_f32(ids)
+    origin = np.zeros(3) if origin is None else origin
+    summary.local_origin = [float(v) for v in origin]
+    xyz = np.float32
+    if not is_zero(origin):  # back in the map frame, in float64 (float32 would round to decimetres)
+        points, xyz = points.astype(np.float64) + origin, np.float64
     fields: dict[str, np.ndarray] = {"observations": acc.observations(ids).astype(np.uint32)}
     if carry_labels:
         lab = acc.majority_labels(ids)
@@ -286,6 +351,9 @@ def build_map(
     from chamelion_cli.io.pcd import write_pcd
 
     objects = method.objects()
+    if not is_zero(origin):
+        for rec in objects:
+            rec.base = np.asarray(rec.base, dtype=np.float64) + origin
     if objects_path is not None:
         from chamelion_cli.mapping.object_db import write_object_db
 
@@ -301,11 +369,13 @@ def build_map(
     from chamelion_cli.testhooks import pause_point
 
     fs = free.result() if free is not None else None
+    if fs is not None and not is_zero(origin):
+        fs = replace(fs, origin=(float(origin[0]), float(origin[1]), float(origin[2])))
     # The map first, then the free space that names the map's bytes (or, without one, the old
     # file removed): a run cut short between the two leaves a free space naming the old map beside
     # the new map, which detect refuses instead of gating with it.
     pause_point("build-map:before-writes")
-    write_pcd(output, points, fields, compressed=compressed)
+    write_pcd(output, points, fields, compressed=compressed, xyz_dtype=xyz)
     pause_point("build-map:between-writes")
     if fs is not None:
         write_free_space(free_out, fs, map_sha256(output))

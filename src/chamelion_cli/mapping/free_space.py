@@ -16,6 +16,8 @@ File format (``.npz``, numpy's zip of arrays), version 1:
   :func:`chamelion_cli.geometry.voxels.pack_keys` packs ``floor(xyz / voxel)`` (map frame);
 - ``margin``: how far short of each return a ray stopped (metres); ``scans``: scans recorded;
 - ``map_sha256``: the SHA-256 (hex) of the bytes of the map file it was written with;
+- ``origin`` (only where not 0): float64 (3,), the map-frame point the keys count from: the keys
+  pack ``floor((xyz - origin) / voxel)``, so a georeferenced map's free space stays packable.
 
 A map and its free space are two files, written one after the other; a run cut short between the
 two, or files copied apart, would pair a map with another map's free space. ``map_sha256`` ties
@@ -38,6 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from chamelion_cli.errors import InputError
+from chamelion_cli.geometry.local_frame import is_zero
 from chamelion_cli.geometry.voxels import lookup_keys, pack_keys, packable, voxel_coords
 
 if TYPE_CHECKING:
@@ -70,6 +73,9 @@ class FreeSpace:
     margin: float = 0.3
     scans: int = 0
     map_sha256: str | None = None  # the map file it belongs to (None: not known)
+    # The point (frame of the points asked about) the keys count from: they pack
+    # floor((xyz - origin) / voxel), so a georeferenced map's free space stays packable.
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -81,7 +87,7 @@ class FreeSpace:
         ok = np.flatnonzero(np.isfinite(pts).all(axis=1))
         if len(ok) == 0 or len(self.keys) == 0:
             return out
-        c = voxel_coords(pts[ok], self.voxel)
+        c = voxel_coords(pts[ok] if is_zero(self.origin) else pts[ok] - np.asarray(self.origin), self.voxel)
         # a point beyond the packable range lies in no recorded voxel
         fits = packable(c)
         out[ok[fits]] = lookup_keys(self.keys, pack_keys(c[fits])) >= 0
@@ -197,6 +203,7 @@ def write_free_space(path: str | os.PathLike, free: FreeSpace, digest: str | Non
             scans=np.array(free.scans, dtype=np.int64),
             keys=np.asarray(free.keys, dtype=np.int64),
             map_sha256=np.array(digest),
+            **({} if is_zero(free.origin) else {"origin": np.asarray(free.origin, dtype=np.float64)}),
         )
     return path
 
@@ -233,6 +240,7 @@ def read_free_space(path: str | os.PathLike, map_path: str | os.PathLike | None 
             margin = float(z["margin"])
             scans = int(z["scans"])
             digest = str(z["map_sha256"]) if "map_sha256" in z.files else None
+            origin = np.asarray(z["origin"], dtype=np.float64) if "origin" in z.files else np.zeros(3)
     except InputError:
         raise
     except _CORRUPT as exc:
@@ -241,7 +249,11 @@ def read_free_space(path: str | os.PathLike, map_path: str | os.PathLike | None 
         raise InputError(f"cannot read free-space file {path} (damaged or cut short: {why}){hint}") from None
     if not voxel > 0 or keys.ndim != 1 or (len(keys) > 1 and np.any(np.diff(keys) <= 0)):
         raise InputError(f"{path}: malformed free-space file (voxel {voxel}, keys not sorted and unique)")
-    free = FreeSpace(voxel, keys, margin, scans, digest)
+    if origin.shape != (3,) or not np.isfinite(origin).all():
+        raise InputError(f"{path}: malformed free-space file (origin {origin.tolist()})")
+    free = FreeSpace(
+        voxel, keys, margin, scans, digest, (float(origin[0]), float(origin[1]), float(origin[2]))
+    )
     if map_path is not None:
         check_map(free, path, map_path)
     return free

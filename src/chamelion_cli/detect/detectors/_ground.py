@@ -8,13 +8,27 @@ scan point within ``clearance`` of the map's ground height in its cell as explai
 The height per ``cell`` × ``cell`` column is a low percentile of the map points' z (robust to a
 few points below the surface); columns with no map point take the lowest of their 8 neighbours'
 heights, once, so a gap between rings is bridged; columns still empty have no ground (NaN).
+
+Only the columns that have a height are stored (sorted column keys), so memory follows the map's
+points, not its extent; a map whose columns fit a small dense grid also gets that grid, for
+lookups by index.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from chamelion_cli.errors import InputError
+
 __all__ = ["MapGround"]
+
+# A column's key is (column x) << 32 | (column y), both counted from below the map's lowest column.
+_Y_BITS = 32
+_MAX_COLUMNS = 1 << 31
+# Up to this many columns in the map's bounding box, heights are also kept as a dense grid
+# (float32: 16 MiB at the limit, a 2 km square at 1 m).
+_DENSE_COLUMNS = 1 << 22
+_NEIGHBOURS = [(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1) if (di, dj) != (0, 0)]
 
 
 class MapGround:
@@ -24,44 +38,66 @@ class MapGround:
         self.cell = float(cell)
         pts = np.asarray(points, dtype=np.float64)
         pts = pts[np.isfinite(pts).all(axis=1)]
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._heights = np.zeros(0, dtype=np.float32)
+        self._lo = np.zeros(2, dtype=np.int64)
+        self._shape = (0, 0)
+        self.height: np.ndarray | None = None  # the dense grid, where the map is small enough
         if len(pts) == 0:
-            self._lo = np.zeros(2, dtype=np.int64)
-            self.height = np.full((1, 1), np.nan, dtype=np.float32)
             return
-        ij = np.floor(pts[:, :2] / self.cell).astype(np.int64)
-        self._lo = ij.min(axis=0) - 1
-        ij -= self._lo
-        nx, ny = (ij.max(axis=0) + 2).tolist()
-        flat = ij[:, 0] * ny + ij[:, 1]
+        cells = np.floor(pts[:, :2] / self.cell)
+        lo, hi = cells.min(axis=0) - 1, cells.max(axis=0) + 1  # one empty column around the map
+        if np.any(hi - lo >= _MAX_COLUMNS):
+            span = float(np.max((hi - lo - 1) * self.cell))
+            raise InputError(f"the prior map spans {span:.3g} m, more than {_MAX_COLUMNS:,} ground cells")
+        self._lo = lo.astype(np.int64)
+        ij = (cells - lo).astype(np.int64)
+        flat = (ij[:, 0] << _Y_BITS) | ij[:, 1]
         order = np.lexsort((pts[:, 2], flat))
         f_sorted = flat[order]
         z_sorted = pts[order, 2]
         starts = np.flatnonzero(np.r_[True, f_sorted[1:] != f_sorted[:-1]])
         counts = np.diff(np.r_[starts, len(f_sorted)])
         pick = starts + np.floor((counts - 1) * percentile / 100.0).astype(np.int64)
-        h = np.full(nx * ny, np.nan)
-        h[f_sorted[starts]] = z_sorted[pick]
-        h = h.reshape(nx, ny)
-        # bridge one-column gaps with the lowest neighbour
-        pad = np.pad(h, 1, constant_values=np.nan)
-        neigh = np.stack(
-            [pad[1 + di : 1 + di + nx, 1 + dj : 1 + dj + ny] for di in (-1, 0, 1) for dj in (-1, 0, 1)]
+        own_keys, own_z = f_sorted[starts], z_sorted[pick]
+        # bridge one-column gaps: an empty column next to columns with a height takes the lowest
+        own_ij = np.c_[own_keys >> _Y_BITS, own_keys & ((1 << _Y_BITS) - 1)]
+        near = np.concatenate(
+            [((own_ij[:, 0] + di) << _Y_BITS) | (own_ij[:, 1] + dj) for di, dj in _NEIGHBOURS]
         )
-        with np.errstate(all="ignore"):
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbourhoods stay NaN
-                fill = np.nanmin(neigh, axis=0)
-        self.height = np.where(np.isnan(h), fill, h).astype(np.float32)
+        near_z = np.tile(own_z, len(_NEIGHBOURS))
+        empty = np.searchsorted(own_keys, near)
+        empty = own_keys[np.minimum(empty, len(own_keys) - 1)] != near
+        near, near_z = near[empty], near_z[empty]
+        order = np.lexsort((near_z, near))
+        near, near_z = near[order], near_z[order]
+        first = np.r_[True, near[1:] != near[:-1]]
+        keys = np.concatenate([own_keys, near[first]])
+        heights = np.concatenate([own_z, near_z[first]])
+        order = np.argsort(keys)
+        self._keys = keys[order]
+        self._heights = heights[order].astype(np.float32)
+        self._shape = (int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1)
+        nx, ny = self._shape
+        if nx * ny <= _DENSE_COLUMNS:
+            grid = np.full((nx, ny), np.nan, dtype=np.float32)
+            grid[self._keys >> _Y_BITS, self._keys & ((1 << _Y_BITS) - 1)] = self._heights
+            self.height = grid
 
     def at(self, xy: np.ndarray) -> np.ndarray:
         """Ground height under each (x, y) (NaN where the map has no ground there)."""
-        ij = np.floor(np.asarray(xy, dtype=np.float64)[:, :2] / self.cell).astype(np.int64) - self._lo
-        nx, ny = self.height.shape
-        inside = (ij[:, 0] >= 0) & (ij[:, 0] < nx) & (ij[:, 1] >= 0) & (ij[:, 1] < ny)
-        out = np.full(len(ij), np.nan, dtype=np.float32)
-        out[inside] = self.height[ij[inside, 0], ij[inside, 1]]
+        with np.errstate(invalid="ignore"):
+            cells = np.floor(np.asarray(xy, dtype=np.float64)[:, :2] / self.cell) - self._lo
+        nx, ny = self._shape
+        inside = (cells[:, 0] >= 0) & (cells[:, 0] < nx) & (cells[:, 1] >= 0) & (cells[:, 1] < ny)
+        out = np.full(len(cells), np.nan, dtype=np.float32)
+        ij = cells[inside].astype(np.int64)
+        if self.height is not None:
+            out[inside] = self.height[ij[:, 0], ij[:, 1]]
+        elif len(self._keys):
+            keys = (ij[:, 0] << _Y_BITS) | ij[:, 1]
+            pos = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
+            out[inside] = np.where(self._keys[pos] == keys, self._heights[pos], np.float32(np.nan))
         return out
 
     def near_ground(self, points: np.ndarray, clearance: float) -> np.ndarray:

@@ -14,8 +14,9 @@ The prior map and each scan are voxelized on one grid (``voxel`` metres, map sid
   no scan points is a negative change only where the scan observed that space: its points were seen
   through by the scan's rays (free-space test in the scan's range image, the same window and
   range-dependent tolerance as ``visibility``; the ray in the point's own pixel must pass within
-  ``lateral_abs + lateral_rel * r`` of it, half a voxel by default: a ray through the voxel). Otherwise (occluded, outside the field of view, no
-  returns) the voxel gets confidence 0 and the map update ignores it.
+  ``lateral_abs + lateral_rel * r`` of it, half a voxel by default: a ray through the voxel).
+  Otherwise (occluded, outside the field of view, no returns) the voxel gets confidence 0 and the
+  map update ignores it.
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ class OccupancyOptions:
             raise ValueError("voxel and known_cell must be positive")
         if self.dilate not in (0, 1):
             raise ValueError("dilate must be 0 or 1")
+        RangeImageSpec(self.h_res_deg, self.v_res_deg, -90.0, 90.0)  # refuses a grid of gigabytes
 
 
 @register_detector
@@ -76,11 +78,11 @@ class OccupancyDetector:
 
     def __init__(self, **options: object) -> None:
         self.options: OccupancyOptions = build_options(OccupancyOptions, dict(options), self.name)
-        self._config = None
+        self._config: DetectConfig | None = None
         self._map_keys = np.zeros(0, dtype=np.int64)
         self._map_voxel = np.zeros(0, dtype=np.int64)
         self._known = np.zeros(0, dtype=np.int64)
-        self._ground = None
+        self._ground: MapGround | None = None
 
     def prepare(self, prior_map: PriorMap, config: DetectConfig) -> None:
         """Voxelize the whole prior map once: sorted voxel keys, each point's voxel, known columns."""
@@ -109,6 +111,7 @@ class OccupancyDetector:
         """Voxel comparison of one scan with its local map crop."""
         o = self.options
         cfg = self._config
+        assert cfg is not None, "prepare() runs before detect()"
         n, k = frame.num_points, frame.num_map_points
         p_change = np.full(n, 0.5, dtype=np.float32)
         confidence = np.zeros(n, dtype=np.float32)

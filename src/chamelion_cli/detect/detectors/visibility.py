@@ -45,6 +45,8 @@ from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec, proje
 from chamelion_cli.geometry.voxels import lookup_keys, pack_keys, voxel_coords
 
 if TYPE_CHECKING:
+    from pykdtree.kdtree import KDTree
+
     from chamelion_cli.detect.config import DetectConfig
     from chamelion_cli.types import PriorMap
 
@@ -82,6 +84,7 @@ class VisibilityOptions:
         for name in ("h_res_deg", "v_res_deg", "tol_abs", "static_dist", "conf_decay", "max_nn_dist"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
+        RangeImageSpec(self.h_res_deg, self.v_res_deg, -90.0, 90.0)  # refuses a grid of gigabytes
 
 
 def cross_visibility(dist: np.ndarray, static_dist: float, decay: float) -> np.ndarray:
@@ -93,7 +96,7 @@ def cross_visibility(dist: np.ndarray, static_dist: float, decay: float) -> np.n
     return np.nan_to_num(c, nan=0.0, posinf=1.0, neginf=0.0).astype(np.float32)
 
 
-def nearest_map_distance(tree: object, points: np.ndarray, max_dist: float) -> np.ndarray:
+def nearest_map_distance(tree: KDTree | None, points: np.ndarray, max_dist: float) -> np.ndarray:
     """Distance of each point to the nearest prior-map point (inf beyond ``max_dist``)."""
     n = len(points)
     if tree is None or n == 0:
@@ -139,8 +142,8 @@ class VisibilityDetector:
 
     def __init__(self, **options: object) -> None:
         self.options: VisibilityOptions = build_options(VisibilityOptions, dict(options), self.name)
-        self._tree = None
-        self._config = None
+        self._tree: KDTree | None = None
+        self._config: DetectConfig | None = None
 
     def prepare(self, prior_map: PriorMap, config: DetectConfig) -> None:
         """Build the k-d tree over the whole prior map once (map-side work cached across frames)."""
@@ -161,6 +164,7 @@ class VisibilityDetector:
         """Per-ray comparison of one scan with its local map crop."""
         o = self.options
         cfg = self._config
+        assert cfg is not None, "prepare() runs before detect()"
         n, k = frame.num_points, frame.num_map_points
         p_change = np.full(n, 0.5, dtype=np.float32)
         confidence = np.zeros(n, dtype=np.float32)
