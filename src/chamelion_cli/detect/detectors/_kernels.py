@@ -3,17 +3,21 @@
 
 The map side touches every point of the local crop (10^5 to 10^6 per frame): transform to the
 sensor frame, spherical projection, lookup in the scan's range images and the comparison. In numpy
-that is some twenty passes over the crop with temporaries; one fused pass is several times faster. Semantics are
-exactly those of :func:`chamelion_cli.geometry.range_image.project` followed by
+that is some twenty passes over the crop with temporaries; one fused pass is several times faster.
+Semantics are exactly those of :func:`chamelion_cli.geometry.range_image.project` followed by
 :func:`chamelion_cli.detect.detectors.visibility.ray_compare_map` (tested against them).
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numba import njit
+
+if TYPE_CHECKING:
+    from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec
 
 __all__ = ["HIT", "NONE", "OCCLUDED", "SEEN", "map_ray_pass"]
 
@@ -26,7 +30,8 @@ _DEG = 180.0 / math.pi
 # (its threads wait on each other whenever one is descheduled), and it compiles several times slower.
 @njit(cache=True)
 def _map_ray_pass(pts, rot_t, origin, h_res, v_res, v_max, height, width, min_range, max_range,
-                  own, wmin, tol_abs, tol_rel, require_own, scan_pts, index, lat_abs, lat_rel, flat, rng, state, margin):  # fmt: skip
+                  own, wmin, tol_abs, tol_rel, require_own, scan_pts, index, lat_abs, lat_rel,
+                  flat, rng, state, margin):  # fmt: skip
     n = pts.shape[0]
     for i in range(n):
         # float32 math after the float64 subtraction: ranges of a 50 m crop need no more (and it is
@@ -138,7 +143,7 @@ def zbuffer(flat: np.ndarray, rng: np.ndarray, height: int, width: int) -> np.nd
 def map_ray_pass(
     map_points: np.ndarray,
     pose: np.ndarray,
-    spec: object,
+    spec: RangeImageSpec,
     own: np.ndarray,
     wmin: np.ndarray,
     tol_abs: float,
@@ -197,8 +202,31 @@ def map_ray_pass(
     return flat, rng, state, margin
 
 
+class RayTestOptions(Protocol):
+    """The ray-test tolerances that occupancy's and visibility's options both carry."""
+
+    @property
+    def window_h_deg(self) -> float: ...
+    @property
+    def window_v_deg(self) -> float: ...
+    @property
+    def tol_abs(self) -> float: ...
+    @property
+    def tol_rel(self) -> float: ...
+    @property
+    def require_ray(self) -> bool: ...
+    @property
+    def lateral_abs(self) -> float: ...
+    @property
+    def lateral_rel(self) -> float: ...
+
+
 def frame_ray_pass(
-    map_points: np.ndarray, pose: np.ndarray, scan_points: np.ndarray, scan_img: object, options: object
+    map_points: np.ndarray,
+    pose: np.ndarray,
+    scan_points: np.ndarray,
+    scan_img: RangeImage,
+    options: RayTestOptions,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`map_ray_pass` of map points against one scan's range image, tolerances from ``options``.
 

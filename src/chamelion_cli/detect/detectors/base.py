@@ -71,7 +71,7 @@ import dataclasses
 import importlib
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -79,6 +79,8 @@ from chamelion_cli.detect.detectors import DEFAULT_METHOD
 from chamelion_cli.errors import InputError
 
 if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
     from chamelion_cli.detect.config import DetectConfig
     from chamelion_cli.types import PriorMap
 
@@ -103,6 +105,7 @@ _BUILTIN: dict[str, str] = {
     "chamelion": "chamelion_cli.detect.detectors.learned",
 }
 _REGISTRY: dict[str, type] = {}
+_Options = TypeVar("_Options", bound="DataclassInstance")
 
 
 class UnknownMethodError(InputError):
@@ -148,7 +151,8 @@ class FrameInput:
         # The result is a Fortran-ordered view (columns contiguous), which is what per-axis math wants.
         rel = self.map_points - self.pose[:3, 3].astype(np.float32)
         rot_t = np.ascontiguousarray(self.pose[:3, :3].T, dtype=np.float32)
-        return (rot_t @ rel.T).T
+        sensor: np.ndarray = (rot_t @ rel.T).T
+        return sensor
 
 
 @dataclass
@@ -232,10 +236,11 @@ def get_detector(name: str, **options: Any) -> Detector:
         raise UnknownMethodError(
             f"unknown detection method {name!r}; available: {', '.join(available_methods())}"
         )
-    return cls(**options)
+    detector: Detector = cls(**options)
+    return detector
 
 
-def build_options(options_cls: type, options: dict[str, Any], method: str) -> Any:
+def build_options(options_cls: type[_Options], options: dict[str, Any], method: str) -> _Options:
     """Build a detector's options dataclass from keyword options, as a typed error when one is unknown.
 
     String values (from the command line) are converted to the field's default's type.
@@ -244,7 +249,8 @@ def build_options(options_cls: type, options: dict[str, Any], method: str) -> An
     unknown = sorted(set(options) - set(known))
     if unknown:
         raise InputError(
-            f"unknown option(s) for method {method!r}: {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+            f"unknown option(s) for method {method!r}: {', '.join(unknown)}; "
+            f"known: {', '.join(sorted(known))}"
         )
     defaults = options_cls()
     values: dict[str, Any] = {}
