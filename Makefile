@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: example test typecheck lint bench clean system-deps
+.PHONY: example test test-fast typecheck lint bench clean system-deps
 
 system-deps:
 	@# open3d imports only with libusb present (Debian package libusb-1.0-0).
@@ -27,6 +27,10 @@ example: $(STAMP)
 test: $(STAMP)
 	@# exit code 5 = "no tests collected": not a failure of the code under test.
 	$(BIN)/python -m pytest -n 2 -q; rc=$$?; if [ $$rc -eq 5 ]; then exit 0; else exit $$rc; fi
+
+test-fast: $(STAMP)
+	@# the edit-test loop: all but the tests marked slow (end-to-end runs); `make test` runs those too.
+	$(BIN)/python -m pytest -n 2 -q -m "not slow"; rc=$$?; if [ $$rc -eq 5 ]; then exit 0; else exit $$rc; fi
 
 typecheck: $(STAMP)
 	$(BIN)/mypy src

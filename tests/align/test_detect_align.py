@@ -6,6 +6,7 @@ import csv
 import json
 
 import numpy as np
+import pytest
 
 from chamelion_cli.align.hook import ALIGN_COLUMNS
 from chamelion_cli.cli import run
@@ -25,6 +26,7 @@ def _frames(run_dir):
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.slow
 def test_detect_align_on_noisy_published_poses(small_office_scenario, tmp_path, capsys):
     sc = small_office_scenario  # session B publishes poses with --pose-noise 1
     assert _median_error_m(sc / "poses_b_published.tum", sc / "poses_b.tum") > 0.05
@@ -45,6 +47,7 @@ def test_detect_align_on_noisy_published_poses(small_office_scenario, tmp_path, 
     assert _median_error_m(out / "poses_aligned.tum", sc / "poses_b.tum") < 0.03
 
 
+@pytest.mark.slow
 def test_detect_aligns_by_itself_when_poses_are_in_another_frame(small_scenario, tmp_path, capsys):
     from chamelion_cli.align.output import write_tum
     from chamelion_cli.io.poses import load_pose_file

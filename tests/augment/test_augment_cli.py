@@ -28,6 +28,7 @@ def _augment(m: dict[str, Path], out: Path, seed: int, *extra: str) -> int:
                 "-o", str(out), "-n", "5", "--seed", str(seed), *extra])  # fmt: skip
 
 
+@pytest.mark.slow
 def test_augment_writes_samples_reproducibly(mapped, capsys):
     a, b = mapped["root"] / "a", mapped["root"] / "b"
     assert _augment(mapped, a, 7) == 0

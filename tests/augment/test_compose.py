@@ -251,6 +251,7 @@ def test_map_floor_placement_reaches_where_the_scan_sees_no_ground(scene):
     np.testing.assert_array_equal(again.scan_points, scan_only[0].scan_points)
 
 
+@pytest.mark.slow
 def test_objects_stand_beside_the_sensor_but_clear_of_it(scene):
     scan, pose, scan_map, objects = scene
     ground = scan[:, 2] < -SENSOR_HEIGHT + 0.05

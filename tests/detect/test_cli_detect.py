@@ -293,6 +293,7 @@ class _Recommends:
         )
 
 
+@pytest.mark.slow
 def test_detector_recommended_thresholds_apply_unless_given(inputs, tmp_path, registered_detector):
     registered_detector(_Recommends)
     assert _detect(inputs, "-o", str(tmp_path / "r"), "--method", "test-recommends") == 0

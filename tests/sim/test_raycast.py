@@ -71,6 +71,7 @@ def test_nearest_hit_wins_and_thin_parts_occlude() -> None:
     assert t[1] == pytest.approx(9.9 * math.sqrt(1 + 0.15**2), abs=1e-9)
 
 
+@pytest.mark.slow
 def test_ray_from_inside_hits_the_wall_on_the_way_out() -> None:
     w = _world()
     _add(w, [box_part((0, 0, 1.5), (4, 4, 3), 0.5)])

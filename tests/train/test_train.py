@@ -78,6 +78,7 @@ def _mean_loss(net, data: TrainData, cfg: TrainConfig) -> float:
     return float(np.mean(total))
 
 
+@pytest.mark.slow
 def test_short_run_lowers_loss_and_writes_loadable_checkpoint(tiny_set, tmp_path):
     from chamelion_cli.model.network import ChangeNet, ChangeNetConfig
 
@@ -101,6 +102,7 @@ def test_short_run_lowers_loss_and_writes_loadable_checkpoint(tiny_set, tmp_path
     assert last_path(out).is_file()
 
 
+@pytest.mark.slow
 def test_select_last_keeps_the_final_weights(tiny_set, tmp_path):
     out = tmp_path / "last.pt"
     train([tiny_set], out, _cfg(epochs=2, select="last"))
@@ -144,6 +146,7 @@ def test_train_cli(tiny_set, tmp_path, capsys):
     assert "not a training directory" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_init_starts_from_given_weights_and_refuses_other_architectures(tiny_set, tmp_path):
     first = tmp_path / "a.pt"
     train([tiny_set], first, _cfg(epochs=1))
