@@ -89,6 +89,7 @@ class MapCache:
         self._volume = vol
         # Level 0 (the finest) is convolved with the block kernel only by a last decoder stage
         # that has convolutions; skipping its map is most of the per-frame input cost.
+        assert cfg.decoder_convs is not None  # resolved in ChangeNetConfig.__post_init__
         self._sub_levels = [lvl for lvl in range(cfg.levels + 1) if lvl > 0 or cfg.decoder_convs[-1] > 0]
         for c in (self.levels[lvl] for lvl in self._sub_levels):
             km = submanifold_kernel_map(c, cfg.block_kernel)

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -110,7 +111,7 @@ class ChangeNetConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> ChangeNetConfig:
+    def from_dict(cls, d: dict[str, Any]) -> ChangeNetConfig:
         """Inverse of :meth:`to_dict`; unknown keys are an error."""
         names = {f for f in cls.__dataclass_fields__}
         extra = set(d) - names
@@ -119,7 +120,8 @@ class ChangeNetConfig:
         if "decoder_convs" not in d and "widths_up" in d:
             # Checkpoints written before the knob existed had a residual block in every stage.
             d = {**d, "decoder_convs": [2] * len(d["widths_up"])}
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**fields)
 
     @property
     def levels(self) -> int:
@@ -130,7 +132,7 @@ class ChangeNetConfig:
 class _ConvBN(nn.Module):
     """conv -> batch norm (-> ReLU); the batch norm folds into the conv for inference."""
 
-    def __init__(self, conv: nn.Module, channels: int, relu: bool = True) -> None:
+    def __init__(self, conv: SubmConv | DownConv | UpConv | Linear, channels: int, relu: bool = True) -> None:
         super().__init__()
         self.conv = conv
         self.bn: nn.Module = BatchNorm(channels)
@@ -362,6 +364,7 @@ class ChangeNet(nn.Module):
             enc_widths.append(w)
         self.up = nn.ModuleList()
         self.dec = nn.ModuleList()
+        assert cfg.decoder_convs is not None  # resolved in ChangeNetConfig.__post_init__
         for i, w in enumerate(cfg.widths_up):
             skip = enc_widths[cfg.levels - 1 - i]
             self.up.append(_ConvBN(UpConv(prev, w, cfg.down_kernel), w))
