@@ -66,7 +66,7 @@ def _cloud_topic(source: BagSource, topic: str) -> dict[str, Any]:
     return {
         "topic": topic,
         "messages": len(points),
-        "frame_id": max(frames, key=frames.get) if frames else "",
+        "frame_id": max(frames, key=lambda f: frames[f]) if frames else "",
         "frames": frames,
         "fields": fields,
         "points_per_message": _stats(points),

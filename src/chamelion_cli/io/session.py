@@ -121,6 +121,7 @@ class Session:
         # a source the caller named or needs: most scans without a pose is an error, not a skip
         self._poses_needed = require_poses or poses is not None or pose_topic is not None
         self._pose_parent: str | None = None  # the parent frame of a pose topic's poses
+        self.topic: str | None = None  # the cloud topic (None for folders)
         self._source: BagSource | None = None
         self._folder: ScanFolder | None = None
         self._poses: PoseSource | None = None
@@ -178,8 +179,9 @@ class Session:
         source = open_bag(self.path)
         self._source = source
         self.container = source.kind
-        self.topic = _pick_topic(source, topic)
-        self.num_messages = source.topics[self.topic].count
+        picked = _pick_topic(source, topic)
+        self.topic = picked
+        self.num_messages = source.topics[picked].count
         self.frame_id, first_stamp = self._first_cloud(source)
         candidates = find_pose_candidates(source)
         self.no_pose_reason = (
