@@ -215,8 +215,8 @@ def score_run(
         gt_map = transfer_labels(prior.points, gt_map, pred_map.points, label_radius)
         labelled = int(np.count_nonzero(gt_map != _UNLABELLED))
         map_gt_note = (
-            f"labels of {prior_map} carried to the run's {pred_map.num_points:,} map points by nearest neighbour "
-            f"within {label_radius} m ({labelled:,} labelled)"
+            f"labels of {prior_map} carried to the run's {pred_map.num_points:,} map points "
+            f"by nearest neighbour within {label_radius} m ({labelled:,} labelled)"
         )
     pm = np.asarray(pred_map.fields["change"]).reshape(-1)
     _check_codes(pm, MAP_CHANGE_CODES, f"{labels_path}: `change`")
@@ -321,8 +321,9 @@ def _no_match_message(run: Path, session: Any, run_stamps: list[int], session_st
     if not run_stamps:
         return f"{run}: the run holds no annotated scans, nothing to score against {session}"
     return (
-        f"{run}: none of its {len(run_stamps):,} annotated scans ({span(run_stamps)}) has the stamp of a scan "
-        f"of {session} ({len(session_stamps):,} scans, {span(session_stamps)}): a run of another session?"
+        f"{run}: none of its {len(run_stamps):,} annotated scans ({span(run_stamps)}) "
+        f"has the stamp of a scan of {session} ({len(session_stamps):,} scans, {span(session_stamps)}): "
+        "a run of another session?"
     )
 
 

@@ -32,7 +32,7 @@ _MAP_COLORS = {0: "#b4b4b4", 1: "#1a9850", 2: "#d73027", 3: "#4575b4", 4: "#e0e0
 _SCAN_COLORS = {0: "#c8c8c8", 1: "#1a9850", 2: "#d73027", 3: "#4575b4"}
 
 
-def _atomic(path: Path, write: Callable[[Path], None]) -> Path:
+def _atomic(path: Path, write: Callable[[Path], object]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     # The temporary name keeps the target's suffix: matplotlib picks its format from it.
     with atomic_path(path, suffix=path.suffix) as tmp:
@@ -159,7 +159,8 @@ def _report_markdown(score: RunScore, images: list[tuple[str, str]]) -> str:
         "",
         "| Scan IoU_PC | PC precision | PC recall | Map PR | Map RR | Map F1 |",
         "|---:|---:|---:|---:|---:|---:|",
-        f"| {_fmt(s.iou)} | {_fmt(s.precision)} | {_fmt(s.recall)} | {_fmt(m.pr)} | {_fmt(m.rr)} | {_fmt(m.f1)} |",
+        f"| {_fmt(s.iou)} | {_fmt(s.precision)} | {_fmt(s.recall)} "
+        f"| {_fmt(m.pr)} | {_fmt(m.rr)} | {_fmt(m.f1)} |",
         "",
         f"Map ground truth: {score.map_gt}." if score.map_gt else "",
         "",
@@ -231,7 +232,8 @@ def print_score(console: Any, score: RunScore) -> None:
     console.print(t)
     console.print(
         f"scans {len(score.frames)} (missing {score.missing_frames}); TC/FC/FS {s.tc:,}/{s.fc:,}/{s.fs:,}; "
-        f"map kept-static/false-rem/true-rem/missed {m.kept_static:,}/{m.removed_static:,}/{m.removed_nc:,}/{m.kept_nc:,}"
+        "map kept-static/false-rem/true-rem/missed "
+        f"{m.kept_static:,}/{m.removed_static:,}/{m.removed_nc:,}/{m.kept_nc:,}"
     )
 
 
