@@ -1,4 +1,4 @@
-"""`chamelion score`: score one or more detect runs against ground-truth labels; write score.json and report.md."""
+"""`chamelion score`: score detect runs against ground-truth labels; write score.json and report.md."""
 
 from __future__ import annotations
 
@@ -12,9 +12,14 @@ from chamelion_cli.commands._options import MAP_FRAME, MapFrame, topic_option
 
 HELP = """Score one or more detect runs against ground-truth labels; write score.json and report.md.
 
-Predictions come from each run's bag (the annotated scans' `change` field) and map_labels.pcd, so runs of any tool that follows the data contract can be scored. Ground truth comes from the session's per-point `label` field and the prior map's `label` field. Metrics: scan-wise IoU_PC (micro average over frames), PC precision/recall, map-wise PR, RR, F1.
+Predictions come from each run's bag (the annotated scans' `change` field) and map_labels.pcd, so runs \
+of any tool that follows the data contract can be scored. Ground truth comes from the session's \
+per-point `label` field and the prior map's `label` field. Metrics: scan-wise IoU_PC (micro average \
+over frames), PC precision/recall, map-wise PR, RR, F1.
 
-Each run gets score.json, report.md and pictures (in the run directory, or OUT/<run name>/ with --output). Several runs also give one comparison table (comparison.md/.json in --output, default the first run's parent directory).
+Each run gets score.json, report.md and pictures (in the run directory, or OUT/<run name>/ with \
+--output). Several runs also give one comparison table (comparison.md/.json in --output, default the \
+first run's parent directory).
 
 [bold]Example[/bold]
 
@@ -37,7 +42,8 @@ def register(app: typer.Typer) -> None:
             ...,
             "--map",
             "-m",
-            help="The ground-truth prior map (`label` field). If the run used another map (e.g. from build-map), labels are carried to its points by nearest neighbour.",
+            help="The ground-truth prior map (`label` field). If the run used another map (e.g. from "
+            "build-map), labels are carried to its points by nearest neighbour.",
         ),
         output: Path | None = typer.Option(
             None, "--output", "-o", help="Where to write reports (see above)."

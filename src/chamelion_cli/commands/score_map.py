@@ -1,4 +1,4 @@
-"""`chamelion score-map`: score a built map's high-dynamic removal (SA, DA, AA) against a raw ground-truth map."""
+"""`chamelion score-map`: score a built map's high-dynamic removal (SA, DA, AA) against a raw map."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ simulate's prior_map_raw.pcd) is the ground truth. As in the DynamicMap Benchmar
 share of static ground truth kept in the built map, DA the share of high-dynamic ground truth
 removed, AA = sqrt(SA x DA). By default the unit is the ground-truth voxel (the raw map binned at
 [bold]--voxel[/bold], each voxel labelled by the majority of its points) and a voxel is kept when the built
-map has a point in it (exact for build-map output at the same voxel size). [bold]--unit point[/bold] counts raw
+map has a point in it (exact for build-map output at the same voxel size). \
+[bold]--unit point[/bold] counts raw
 points instead, and [bold]--match nn --radius R[/bold] is the benchmark's own nearest-neighbour rule, for maps
 that are not on this voxel grid.
 
