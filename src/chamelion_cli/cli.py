@@ -4,11 +4,15 @@ Each command lives in ``chamelion_cli/commands/<name>.py`` and imports heavy pac
 its body, so ``chamelion --help`` is instant. Library code raises typed exceptions
 (:mod:`chamelion_cli.errors`); :func:`run` turns them into one line on stderr and exit code 2, and
 each :class:`~chamelion_cli.errors.ChamelionWarning` into one line ``chamelion: warning: ...``.
+
+SIGTERM (``kill``, ``docker stop``, systemd) is handled like Ctrl-C: the command stops where it
+is, its temporary outputs are removed on the way out, and it exits with 143 (130 for Ctrl-C).
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import traceback
 import warnings
@@ -44,6 +48,20 @@ app = typer.Typer(
 )
 
 _state = {"debug": False}
+
+
+class Terminated(BaseException):
+    """Raised in the main thread when SIGTERM arrives (see :func:`main`).
+
+    A BaseException like KeyboardInterrupt, so no ``except Exception`` swallows it and every
+    clean-up that Ctrl-C runs runs for it too.
+    """
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    # A second SIGTERM must not cut the clean-up of the first short.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise Terminated()
 
 
 def _version(value: bool) -> None:
@@ -131,6 +149,9 @@ def _run(argv: list[str] | None) -> int:
     except KeyboardInterrupt:
         print("chamelion: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("chamelion: terminated", file=sys.stderr)
+        return 143
     except Exception as exc:  # a bug, not bad input: still one line unless --debug
         if debug:
             traceback.print_exc()
@@ -143,9 +164,14 @@ def _run(argv: list[str] | None) -> int:
 
 
 def main() -> None:
-    """Console-script entry point."""
-    _omp_wait_policy()
-    sys.exit(run())
+    """Console-script entry point: SIGTERM stops the command like Ctrl-C (exit 143)."""
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        _omp_wait_policy()
+        code = run()
+    except Terminated:
+        code = 143
+    sys.exit(code)
 
 
 def _omp_wait_policy() -> None:
@@ -164,3 +190,7 @@ def _omp_wait_policy() -> None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if load >= 0.75 * cores:
         os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+
+
+if __name__ == "__main__":
+    main()

@@ -11,6 +11,7 @@ __all__ = [
     "NoOverlapError",
     "OutputExistsError",
     "PoseError",
+    "ReplaceRefusedError",
     "TopicError",
 ]
 
@@ -39,6 +40,12 @@ class NoOverlapError(InputError):
 
 class OutputExistsError(ChamelionError):
     """The output exists and ``--force`` was not given."""
+
+
+class ReplaceRefusedError(OutputExistsError):
+    """The output names something that even ``--force`` may not replace: an input of the call, a
+    folder holding one, the current directory or one above it, or anything that is not a previous
+    output of the same command."""
 
 
 class CheckpointError(ChamelionError):

@@ -122,7 +122,7 @@ def test_exception_leaves_nothing_and_existing_is_refused(tmp_path):
         raise RuntimeError("boom")
     assert list(tmp_path.iterdir()) == []
     target.mkdir()
-    (target / "keep.txt").write_text("old")
+    (target / "metadata.yaml").write_text("old")  # overwrite replaces only a bag
     with pytest.raises(OutputExistsError, match="exists"):
         BagWriter(target)
     with BagWriter(target, overwrite=True) as bag:

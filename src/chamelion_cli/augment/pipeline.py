@@ -20,11 +20,13 @@ import numpy as np
 from chamelion_cli.augment.compose import ComposeConfig, Sample, compose_sample
 from chamelion_cli.augment.dataset import write_training_set
 from chamelion_cli.augment.templates import ObjectTemplate, ground_elevation
-from chamelion_cli.errors import InputError, OutputExistsError, PoseError
+from chamelion_cli.errors import InputError, PoseError
 from chamelion_cli.geometry.neighbors import NearestNeighbors
+from chamelion_cli.io.atomic import atomic_dir, check_output, dir_marker
 from chamelion_cli.types import Scan
 
 __all__ = [
+    "TRAINING_SET_MARKER",
     "AugmentResult",
     "augment_files",
     "augment_session",
@@ -33,6 +35,9 @@ __all__ = [
     "map_provenance",
     "templates_from_db",
 ]
+
+# What ``augment --force`` may replace: a previous training set.
+TRAINING_SET_MARKER = dir_marker("a chamelion training directory", "manifest.json")
 
 
 @dataclass
@@ -201,18 +206,11 @@ def augment_session(
     return AugmentResult(manifest, time.perf_counter() - t0)
 
 
-def check_training_output(output: Path, force: bool) -> None:
-    """Refuse an ``output`` that is not ours to replace: a file, or without ``force`` a non-empty
-    directory (:class:`OutputExistsError`), or with ``force`` a directory that is not a training set
-    (:class:`InputError`)."""
-    if output.exists():
-        if not output.is_dir():
-            raise OutputExistsError(f"{output} exists and is not a directory")
-        if any(output.iterdir()):
-            if not force:
-                raise OutputExistsError(f"{output} exists and is not empty (use --force)")
-            if not (output / "manifest.json").is_file() and not (output / "shards").is_dir():
-                raise InputError(f"refusing to replace {output}: it is not a training directory")
+def check_training_output(output: Path, force: bool, inputs: Sequence[Path | None] = ()) -> None:
+    """Refuse an ``output`` that is not ours to write: without ``force`` any non-empty directory
+    (:class:`OutputExistsError`), and whatever ``force`` anything but a previous training set, or
+    a path touching one of ``inputs`` (:func:`~chamelion_cli.io.atomic.check_output`)."""
+    check_output(output, force=force, marker=TRAINING_SET_MARKER, inputs=inputs, empty_ok=True)
 
 
 def augment_files(
@@ -235,17 +233,17 @@ def augment_files(
     ``poses`` choose the cloud topic and pose file as in :func:`~chamelion_cli.io.session.open_session`;
     ``ground`` names the ground segmentation used for placement. The output is checked before any
     input is read (:func:`check_training_output`) and written through
-    :func:`~chamelion_cli.io.atomic.atomic_dir`: an existing set is replaced only once the new one
-    is complete. ``progress(done, total)`` is called after each sample.
+    :func:`~chamelion_cli.io.atomic.atomic_dir`: an existing set is replaced (with ``force``) only
+    once the new one is complete. ``progress(done, total)`` is called after each sample.
     """
     from chamelion_cli.geometry.ground import make_ground_segmenter
-    from chamelion_cli.io.atomic import atomic_dir
     from chamelion_cli.io.pcd import read_pcd
     from chamelion_cli.io.session import open_session
     from chamelion_cli.mapping.object_db import load_object_db
 
     output = Path(output)
-    check_training_output(output, force)
+    read = [session, map_path, objects, poses]
+    check_training_output(output, force, read)
     prior = read_pcd(map_path)
     db = load_object_db(objects)
     templates = templates_from_db(db, map_points=prior.points)
@@ -265,7 +263,7 @@ def augment_files(
         "scans": len(scans),
         "ground": ground,
     }
-    with atomic_dir(output, force=force, empty_ok=True) as tmp:
+    with atomic_dir(output, marker=TRAINING_SET_MARKER, force=force, empty_ok=True, inputs=read) as tmp:
         result = augment_session(
             scans,
             prior.points,

@@ -45,7 +45,9 @@ def register(app: typer.Typer) -> None:
             None, "--report", help="Per-scan CSV report (default: OUTPUT with .csv suffix)."
         ),
         max_scans: int | None = typer.Option(None, "--max-scans", help="Align only the first N scans."),
-        force: bool = typer.Option(False, "--force", "-f", help="Overwrite existing outputs."),
+        force: bool = typer.Option(
+            False, "--force", "-f", help="Replace the poses and report of an earlier align (only those)."
+        ),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary."),
     ) -> None:
         run_align(
@@ -90,15 +92,13 @@ def run_align(
 
     from chamelion_cli.align import AlignConfig, MapIndex, align_session, parse_initial_pose
     from chamelion_cli.align.output import write_report, write_tum
-    from chamelion_cli.errors import InputError, OutputExistsError
+    from chamelion_cli.errors import InputError
     from chamelion_cli.io.pcd import read_pcd
     from chamelion_cli.io.session import open_session
 
     console = Console(stderr=True, quiet=quiet)
     report = report if report is not None else output.with_suffix(".csv")
-    for path in (output, report):
-        if path.exists() and not force:
-            raise OutputExistsError(f"{path} exists; pass --force to overwrite it")
+    _check_outputs(output, report, force=force, inputs=[session, map_path, poses])
     if odometry not in ("auto", "session", "kiss-icp", "open3d-gicp"):
         raise InputError(f"unknown --odometry {odometry!r}: use auto, session, kiss-icp or open3d-gicp")
     if ignore_poses and odometry == "session":
@@ -172,6 +172,40 @@ def run_align(
     table.add_row("poses", str(output))
     table.add_row("report", str(report))
     console.print(table)
+
+
+def _tum_file(path: Path) -> bool:
+    """Whether ``path`` starts like a TUM pose file: its first data row is 8 numbers."""
+    from chamelion_cli.io.atomic import read_head
+
+    for line in read_head(path).decode("utf-8", "replace").splitlines():
+        fields = line.split()
+        if fields and not fields[0].startswith("#"):
+            numbers = [float(v) for v in fields]  # ValueError: not a TUM row
+            return len(numbers) == 8
+    return False
+
+
+def _align_report(path: Path) -> bool:
+    """Whether ``path`` starts with the header of align's per-scan report."""
+    from chamelion_cli.align.output import REPORT_COLUMNS
+    from chamelion_cli.io.atomic import read_head
+
+    return read_head(path).decode("utf-8", "replace").split("\n", 1)[0] == ",".join(REPORT_COLUMNS)
+
+
+def _check_outputs(output: Path, report: Path, *, force: bool, inputs: list[Path | None]) -> None:
+    """What ``align --force`` may replace: a previous TUM poses file and report, never an input."""
+    from chamelion_cli.io.atomic import check_output, file_marker
+
+    poses = file_marker("a TUM poses file", "no row of 8 numbers first", _tum_file)
+    check_output(output, force=force, marker=poses, inputs=inputs)
+    check_output(
+        report,
+        force=force,
+        marker=file_marker("an align report", "no report header", _align_report),
+        inputs=inputs,
+    )
 
 
 def _without_pose(scan):

@@ -66,7 +66,9 @@ def register(app: typer.Typer) -> None:
             help="Share of placements on the prior map's floor instead of the scan's ground"
             " (reaches where a sparse sensor sees no ground; 0: scan ground only, as the paper).",
         ),
-        force: bool = typer.Option(False, "--force", "-f", help="Replace an existing training directory."),
+        force: bool = typer.Option(
+            False, "--force", "-f", help="Replace an earlier training directory (only that)."
+        ),
     ) -> None:
         run_augment(
             session=session,
@@ -124,7 +126,7 @@ def run_augment(
     from rich.table import Table
 
     from chamelion_cli.augment.compose import ComposeConfig
-    from chamelion_cli.augment.pipeline import augment_files
+    from chamelion_cli.augment.pipeline import augment_files, check_training_output
 
     pc = parse_range(pc_range, "--pc")
     nc = parse_range(nc_range, "--nc")
@@ -141,6 +143,8 @@ def run_augment(
         max_range=max_range,
         map_ground_share=map_ground_share,
     )
+    # before the progress bar, so that a refusal is the only line
+    check_training_output(Path(output), force, [session, map_path, objects, poses])
     console = Console(stderr=True)
     with Progress(
         TextColumn("composing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console

@@ -79,7 +79,12 @@ def register(app: typer.Typer) -> None:
             " beside the map, as MAP.free.npz; detect calls points new only there (0: none).",
         ),
         json_out: Path | None = typer.Option(None, "--summary-json", help="Also write the summary as JSON."),
-        force: bool = typer.Option(False, "--force", "-f", help="Overwrite existing outputs."),
+        force: bool = typer.Option(
+            False,
+            "--force",
+            "-f",
+            help="Replace an earlier map, free space and object database (only those).",
+        ),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary."),
     ) -> None:
         run_build_map(**locals())
@@ -176,6 +181,7 @@ def run_build_map(
                 progress=progress,
                 source=str(session),
                 map_frame=map_frame,
+                inputs=[session, poses],
             )
         except InputError as exc:
             skipped = getattr(sess, "skipped_no_pose", 0)

@@ -176,7 +176,9 @@ def register(app: typer.Typer) -> None:
         initial_pose: str | None = typer.Option(
             None, "--initial-pose", help="With alignment: first scan's pose in the map, x,y,z,yaw (deg)."
         ),
-        force: bool = typer.Option(False, "--force", "-f", help="Overwrite an existing run directory."),
+        force: bool = typer.Option(
+            False, "--force", "-f", help="Replace an earlier run directory (only that: one with run.json)."
+        ),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary."),
     ) -> None:
         from rich.console import Console

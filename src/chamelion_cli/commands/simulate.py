@@ -75,7 +75,9 @@ def register(app: typer.Typer) -> None:
         ),
         size: str = typer.Option("small", "--size", help="small or large layout."),
         voxel: float = typer.Option(0.1, "--voxel", help="Prior-map voxel size in metres."),
-        force: bool = typer.Option(False, "--force", help="Replace OUT_DIR if it exists."),
+        force: bool = typer.Option(
+            False, "--force", help="Replace an earlier scenario at OUT_DIR (only that)."
+        ),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary table."),
     ) -> None:
         from rich.console import Console

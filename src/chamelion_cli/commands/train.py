@@ -95,7 +95,9 @@ def register(app: typer.Typer) -> None:
             0.0, "--max-minutes", min=0.0, help="Stop this run after this long (0: none)."
         ),
         resume: bool = typer.Option(False, "--resume", help="Continue from MODEL's .last.pt training state."),
-        force: bool = typer.Option(False, "--force", "-f", help="Overwrite an existing model file."),
+        force: bool = typer.Option(
+            False, "--force", "-f", help="Replace an earlier model and its training state (only those)."
+        ),
     ) -> None:
         run_train(
             train_dirs=train_dirs,
@@ -162,12 +164,13 @@ def run_train(
     from rich.table import Table
 
     from chamelion_cli.model.examples import ExampleConfig
-    from chamelion_cli.model.train_state import last_path
+    from chamelion_cli.model.train_state import check_outputs, last_path
     from chamelion_cli.model.trainer import TrainConfig, train
 
     output = Path(output)
     if output.exists() and not (force or resume):
         raise OutputExistsError(f"{output} exists (use --force to overwrite or --resume to continue)")
+    check_outputs(output, force=force or resume, inputs=[*train_dirs, init])
     w = _int_list(widths, "--widths")
     if not w or min(w) < 1:
         raise InputError(f"--widths must be positive integers, got {widths!r}")

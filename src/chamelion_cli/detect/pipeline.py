@@ -38,10 +38,10 @@ from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors.base import get_detector
 from chamelion_cli.detect.evidence import resolve_free_space
 from chamelion_cli.detect.processor import FrameProcessor, detector_options
-from chamelion_cli.detect.rundir import STAGES, RunDirWriter, RunInputs, RunSummary, versions
+from chamelion_cli.detect.rundir import RUN_MARKER, STAGES, RunDirWriter, RunInputs, RunSummary, versions
 from chamelion_cli.errors import InputError, NoOverlapError, PoseError
 from chamelion_cli.geometry.local_frame import MAX_EXTENT, choose_origin, is_zero, within_extent
-from chamelion_cli.io.atomic import check_output_dir
+from chamelion_cli.io.atomic import check_output
 from chamelion_cli.types import Label, PriorMap, Scan
 
 __all__ = ["RunSummary", "detect"]
@@ -85,7 +85,8 @@ def detect(
     detector = get_detector(config.method, **config.options)  # unknown method / options fail before any work
     # record every option, defaults included
     config = dataclasses.replace(config, options=detector_options(detector, config.options))
-    check_output_dir(out, force=force)  # before any work
+    read = [session_path, map_path, poses, free_space or None, config.options.get("model") or None]
+    check_output(out, force=force, marker=RUN_MARKER, inputs=read)  # before any work
     map_in = _load_map(map_path, map_frame)
     free, free_path = resolve_free_space(map_path, free_space)
     if free is not None and not is_zero(map_in.origin):
@@ -120,6 +121,7 @@ def detect(
             force=force,
             map_frame=map_frame,
             extra_columns=_align_columns() if aligner else (),
+            inputs=[*read, free_path],
             origin=map_in.origin,
         )
         source = _Source(session, aligner, pose_source)

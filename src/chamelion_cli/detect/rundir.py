@@ -21,7 +21,7 @@ from __future__ import annotations
 import csv
 import os
 import platform
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -29,10 +29,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from chamelion_cli.io.atomic import AtomicDir, atomic_dir
+from chamelion_cli.io.atomic import AtomicDir, atomic_dir, dir_marker
 from chamelion_cli.types import Label, PriorMap, Scan
 
-__all__ = ["FRAME_COLUMNS", "STAGES", "RunDirWriter", "RunInputs", "RunSummary", "versions"]
+__all__ = ["FRAME_COLUMNS", "RUN_MARKER", "STAGES", "RunDirWriter", "RunInputs", "RunSummary", "versions"]
+
+# What ``detect --force`` may replace: a previous run directory.
+RUN_MARKER = dir_marker("a chamelion detect run", "run.json")
 
 STAGES = ("read", "crop", "detect", "decide", "update", "write")
 # frames.csv's columns before the per-stage seconds (t_<stage>) and any alignment columns.
@@ -143,8 +146,10 @@ class RunDirWriter:
 
     ``extra_columns``: frames.csv columns after the stage times (the alignment's). Inside the
     block the files are written under :attr:`path` (the temp directory); a clean exit closes the
-    bag and renames the directory to ``out`` (an existing run is refused with OutputExistsError,
-    or replaced with ``force``), an error removes it.
+    bag and renames the directory to ``out``, an error removes it. An existing run is refused
+    with OutputExistsError, or replaced with ``force``; anything else at ``out``, or ``out``
+    touching one of ``inputs`` (the run's session, map, ...), is refused
+    (:func:`chamelion_cli.io.atomic.check_output` with :data:`RUN_MARKER`).
     """
 
     def __init__(
@@ -154,12 +159,14 @@ class RunDirWriter:
         force: bool,
         map_frame: str,
         extra_columns: Sequence[str] = (),
+        inputs: Iterable[str | os.PathLike[str] | None] = (),
         origin: np.ndarray | None = None,
     ) -> None:
         self.out = Path(out)
         # the run's local origin in the map frame: poses come in local, /tf goes out in the map frame
         self.origin = None if origin is None or not np.any(origin) else np.asarray(origin, dtype=np.float64)
         self.force = force
+        self.inputs = list(inputs)
         self.map_frame = map_frame
         self.extra_columns = list(extra_columns)
         self.path = self.out
@@ -171,7 +178,7 @@ class RunDirWriter:
     def __enter__(self) -> RunDirWriter:
         from chamelion_cli.io.runbag import BAG_DIRNAME, RunBagWriter
 
-        self._dir = atomic_dir(self.out, force=self.force)
+        self._dir = atomic_dir(self.out, marker=RUN_MARKER, force=self.force, inputs=self.inputs)
         self.path = self._dir.open()
         try:
             self._bag = RunBagWriter(self.path / BAG_DIRNAME, map_frame=self.map_frame).__enter__()

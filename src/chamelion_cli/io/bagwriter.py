@@ -29,11 +29,14 @@ from typing import Any
 import numpy as np
 
 from chamelion_cli.geometry.transforms import quat_from_matrix
-from chamelion_cli.io.atomic import atomic_dir
+from chamelion_cli.io.atomic import atomic_dir, dir_marker
 from chamelion_cli.io.cdr import serialize_pointcloud2
 from chamelion_cli.io.pointcloud2 import pack_pointcloud2
 
-__all__ = ["BagWriter"]
+__all__ = ["BAG_MARKER", "BagWriter"]
+
+# What ``overwrite`` may replace: a rosbag2 directory.
+BAG_MARKER = dir_marker("a rosbag2 directory", "metadata.yaml")
 
 PC2 = "sensor_msgs/msg/PointCloud2"
 ODOM = "nav_msgs/msg/Odometry"
@@ -59,13 +62,14 @@ class BagWriter:
     def __init__(self, path: str | os.PathLike[str], overwrite: bool = False, compression: str | None = None):
         """Prepare to write the bag directory ``path`` (created on close).
 
-        ``overwrite`` replaces an existing ``path``; without it an existing path raises
-        :class:`OutputExistsError` here. ``compression="zstd"`` compresses MCAP chunks (smaller,
+        ``overwrite`` replaces an existing bag (a folder with ``metadata.yaml``, or an empty one);
+        without it an existing path raises :class:`OutputExistsError` here, and anything else at
+        ``path`` is refused (:func:`chamelion_cli.io.atomic.check_output`). ``compression="zstd"`` compresses MCAP chunks (smaller,
         slower); the default writes them uncompressed, the fastest to write and to read.
         """
         self.path = Path(path)
         self.overwrite = overwrite
-        self._out = atomic_dir(self.path, force=overwrite)
+        self._out = atomic_dir(self.path, marker=BAG_MARKER, force=overwrite)
         if compression not in (None, "zstd"):
             raise ValueError(f"unknown compression {compression!r} (None or 'zstd')")
         self.compression = compression

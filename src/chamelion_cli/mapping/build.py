@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from chamelion_cli.errors import InputError, OutputExistsError, PoseError
+from chamelion_cli.errors import InputError, PoseError
 from chamelion_cli.geometry.local_frame import MAX_SENSOR_RANGE, choose_origin, is_zero, within_extent
+from chamelion_cli.io.atomic import check_output, file_marker, read_head
 from chamelion_cli.mapping.accumulator import UNLABELLED, VoxelAccumulator
 from chamelion_cli.mapping.free_space import FreeSpaceBuilder, free_space_path, map_sha256, write_free_space
 from chamelion_cli.mapping.removal import MapFrame, make_removal
@@ -154,6 +155,22 @@ def frame_from_scan(scan: Scan, crop: CropOptions, carry_labels: bool = False) -
     return MapFrame(scan.index, int(scan.stamp_ns), pose, sensor[keep], world[keep], labels, intensity)
 
 
+def _pcd_header(head: bytes) -> bool:
+    """Whether ``head`` starts like a PCD file: comment lines, then VERSION or FIELDS."""
+    for line in head.splitlines():
+        words = line.split()
+        if words and not words[0].startswith(b"#"):
+            return words[0] in (b"VERSION", b"FIELDS")
+    return False
+
+
+# What build-map --force may replace: a PCD map and the free space beside it (an .npz archive).
+_MAP_MARKER = file_marker("a PCD map", "no PCD header", lambda p: _pcd_header(read_head(p, 1024)))
+_FREE_MARKER = file_marker(
+    "a free-space file", "not an .npz archive", lambda p: read_head(p, 4) == b"PK\x03\x04"
+)
+
+
 def _local_scan(scan: Scan, origin: np.ndarray) -> Scan | None:
     """``scan`` with its pose moved into the build's local frame (minus ``origin``); None when its
     pose is not finite or puts the sensor farther than MAX_EXTENT from the origin."""
@@ -175,23 +192,22 @@ def _far_points(scan: Scan) -> int:
     return int(np.count_nonzero(np.linalg.norm(pts.astype(np.float64), axis=1) > MAX_SENSOR_RANGE))
 
 
-def _check_outputs(output: Path, objects_dir: Path | None, force: bool) -> None:
-    if output.exists() and not force:
-        raise OutputExistsError(f"{output} exists (use --force to overwrite)")
+def _check_outputs(output: Path, objects_dir: Path | None, force: bool, inputs: list) -> None:
     if output.is_dir():
         raise InputError(f"output {output} is a directory")
+    check_output(output, force=force, marker=_MAP_MARKER, inputs=inputs)
+    check_output(free_space_path(output), force=force, marker=_FREE_MARKER, inputs=inputs)
     if not output.parent.exists():
         raise InputError(f"output folder {output.parent} does not exist")
     if objects_dir is not None:
+        from chamelion_cli.mapping.object_db import OBJECT_DB_MARKER
+
         if objects_dir.exists() and not objects_dir.is_dir():
             raise InputError(f"objects directory {objects_dir} exists and is not a directory")
         if objects_dir.is_dir():
             if not os.access(objects_dir, os.R_OK | os.W_OK | os.X_OK):
                 raise InputError(f"objects directory {objects_dir} is not readable and writable")
-            if any(objects_dir.iterdir()) and not force:
-                raise OutputExistsError(
-                    f"objects directory {objects_dir} exists and is not empty (use --force)"
-                )
+            check_output(objects_dir, force=force, marker=OBJECT_DB_MARKER, inputs=inputs, empty_ok=True)
         parent = objects_dir.parent
         while not parent.exists():
             parent = parent.parent
@@ -242,6 +258,7 @@ def build_map(
     progress: Callable[[int], None] | None = None,
     source: str | None = None,
     free_voxel: float = 0.5,
+    inputs: Iterable[str | os.PathLike | None] = (),
 ) -> BuildMapSummary:
     """Build ``output`` (binary PCD: x y z, ``observations``, and ``label`` with ``carry_labels``).
 
@@ -255,7 +272,10 @@ def build_map(
     session in the object database's index when ``session`` is not a path. ``free_voxel`` > 0 also
     writes the session's free space at that voxel size beside the map (``prior.free.npz`` for
     ``prior.pcd``, :mod:`chamelion_cli.mapping.free_space`), which ``detect`` gates with; 0 writes
-    none (and removes a stale one under ``force``).
+    none (and removes a stale one under ``force``). ``inputs``: paths the caller read the scans
+    from (a session path and ``poses`` count by themselves); ``force`` never replaces one of them
+    nor anything but a previous map, free space and object database
+    (:func:`~chamelion_cli.io.atomic.check_output`).
     """
     t0 = time.perf_counter()
     if not voxel > 0:
@@ -264,10 +284,9 @@ def build_map(
         raise InputError(f"free-space voxel must be >= 0 (0: none), got {free_voxel}")
     output = Path(output)
     objects_path = None if objects_dir is None else Path(objects_dir)
-    _check_outputs(output, objects_path, force)
+    read = [*inputs, *((session, poses) if isinstance(session, (str, os.PathLike)) else ())]
+    _check_outputs(output, objects_path, force, read)
     free_out = free_space_path(output)
-    if free_out.exists() and not force:
-        raise OutputExistsError(f"{free_out} exists (use --force to overwrite)")
     free = FreeSpaceBuilder(free_voxel) if free_voxel > 0 else None
     crop = crop or CropOptions()
 
@@ -364,7 +383,7 @@ def build_map(
             "min_points": object_min_points,
             "max_side": object_max_side,
         }
-        write_object_db(objects_path, objects, meta=meta, force=force)
+        write_object_db(objects_path, objects, meta=meta, force=force, inputs=read)
         summary.objects = len(objects)
     from chamelion_cli.testhooks import pause_point
 

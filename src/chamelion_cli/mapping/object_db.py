@@ -9,16 +9,18 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from chamelion_cli.errors import InputError, OutputExistsError
-from chamelion_cli.io.atomic import atomic_dir
+from chamelion_cli.errors import InputError
+from chamelion_cli.io.atomic import atomic_dir, dir_marker
 
 __all__ = [
     "FORMAT",
+    "OBJECT_DB_MARKER",
     "VERSION",
     "ObjectDatabase",
     "ObjectRecord",
@@ -29,6 +31,8 @@ __all__ = [
 
 FORMAT = "chamelion-object-db"
 VERSION = 1
+# What ``build-map --objects DIR --force`` may replace: a previous object database.
+OBJECT_DB_MARKER = dir_marker("an object database", "index.json")
 
 
 @dataclass
@@ -114,23 +118,19 @@ def write_object_db(
     objects: list[ObjectRecord],
     meta: dict | None = None,
     force: bool = False,
+    inputs: Sequence[str | os.PathLike | None] = (),
 ) -> Path:
     """Write the database (``index.json`` + one ``object_NNNNN.npz`` each) atomically.
 
     Everything is written to a temporary folder beside ``directory`` and renamed into place, so a
     failed run leaves no half-written database. An existing ``directory`` is replaced only with
-    ``force`` and only if it is empty or an object database.
+    ``force`` and only if it is empty or an object database, and never when it touches one of
+    ``inputs`` (the paths the call reads; :func:`~chamelion_cli.io.atomic.check_output`).
     """
     final = Path(directory)
-    if final.exists():
-        if not final.is_dir():
-            raise InputError(f"objects directory {final} exists and is not a directory")
-        if any(final.iterdir()):
-            if not force:
-                raise OutputExistsError(f"objects directory {final} exists and is not empty (use --force)")
-            if not (final / "index.json").is_file():
-                raise InputError(f"refusing to replace {final}: it is not an object database (no index.json)")
-    out = atomic_dir(final, force=force, empty_ok=True)
+    if final.exists() and not final.is_dir():
+        raise InputError(f"objects directory {final} exists and is not a directory")
+    out = atomic_dir(final, marker=OBJECT_DB_MARKER, force=force, empty_ok=True, inputs=inputs)
     try:
         tmp = out.open()
     except OSError as exc:

@@ -6,22 +6,61 @@ optimizer, scheduler, step and epoch counters, the position inside the epoch, th
 best score so far, the run's configuration and the loss sampler's random state. It holds only
 tensors, numbers, strings and plain containers, so it loads with ``torch.load(weights_only=True)``
 and no pickled code runs. It is written atomically.
+
+:func:`check_outputs` is what ``train --force`` may replace: those three files, each only when it
+is of its kind (a torch archive, checkpoint metadata).
 """
 
 from __future__ import annotations
 
 import json
+import os
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from chamelion_cli.io.atomic import atomic_path
+from chamelion_cli.io.atomic import Marker, atomic_path, check_output, file_marker, read_head
 
-__all__ = ["last_path", "load_state", "save_state", "training_state"]
+__all__ = ["check_outputs", "last_path", "load_state", "save_state", "training_state"]
+
+
+def _torch_archive(path: Path) -> bool:
+    return read_head(path, 4) == b"PK\x03\x04"  # torch.save writes a zip archive
+
+
+def _checkpoint_metadata(path: Path) -> bool:
+    from chamelion_cli.model.checkpoint import FORMAT
+
+    meta = json.loads(path.read_text(encoding="utf-8"))
+    return isinstance(meta, dict) and meta.get("format") == FORMAT
+
+
+MODEL_MARKER = file_marker("a model checkpoint", "not a torch archive", _torch_archive)
+METADATA_MARKER = file_marker("checkpoint metadata", "no chamelion checkpoint format", _checkpoint_metadata)
+STATE_MARKER = file_marker("a training state", "not a torch archive", _torch_archive)
 
 
 def last_path(output: Path) -> Path:
     """Where the resumable training state of model file ``output`` lives (``<stem>.last.pt``)."""
     return Path(output).with_name(Path(output).stem + ".last.pt")
+
+
+def check_outputs(output: Path, *, force: bool, inputs: Iterable[str | os.PathLike[str] | None] = ()) -> None:
+    """Raise unless ``train`` may write model file ``output``, its ``.json`` and its ``.last.pt``.
+
+    ``force`` (or a resumed run) replaces a previous model, metadata and training state; nothing
+    else, and never one of ``inputs`` (:func:`chamelion_cli.io.atomic.check_output`).
+    """
+    from chamelion_cli.model.checkpoint import metadata_path
+
+    outputs: list[tuple[Path, Marker]] = [
+        (Path(output), MODEL_MARKER),
+        (metadata_path(output), METADATA_MARKER),
+        (last_path(output), STATE_MARKER),
+    ]
+    read = list(inputs)
+    for path, marker in outputs:
+        check_output(path, force=force, marker=marker, inputs=read)
 
 
 def training_state(

@@ -16,14 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
-from chamelion_cli.errors import OutputExistsError
 from chamelion_cli.geometry.transforms import quat_from_matrix
-from chamelion_cli.io.atomic import atomic_dir, check_output_dir
+from chamelion_cli.io.atomic import atomic_dir, check_output, dir_marker
 from chamelion_cli.sim import object_library as lib
 from chamelion_cli.sim.scenario import Frame, Scenario, SessionPlan, build_scenario, simulate_session
 from chamelion_cli.types import Label
 
-__all__ = ["MAP_FRAME", "SENSOR_FRAME", "TOPIC_ODOM", "TOPIC_POINTS", "simulate_scenario"]
+__all__ = ["MAP_FRAME", "SCENARIO_MARKER", "SENSOR_FRAME", "TOPIC_ODOM", "TOPIC_POINTS", "simulate_scenario"]
+
+# What ``simulate --force`` may replace: a previous scenario directory.
+SCENARIO_MARKER = dir_marker("a chamelion simulate scenario", "scenario.json")
 
 FORMAT_VERSION = 1
 TOPIC_POINTS = "/lidar/points"
@@ -151,12 +153,12 @@ def simulate_scenario(
 
     ``progress(stage, done, total)`` is called after each frame. The directory is assembled under a
     temporary name beside ``out_dir`` and renamed at the end, so a failed run leaves nothing behind.
-    Raises :class:`OutputExistsError` when ``out_dir`` exists and is not empty, unless ``force``.
+    Raises :class:`OutputExistsError` when ``out_dir`` exists and is not empty, unless ``force``;
+    even with ``force`` only a previous scenario is replaced (:data:`SCENARIO_MARKER`), never
+    the current directory or a folder above it (:func:`~chamelion_cli.io.atomic.check_output`).
     """
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise OutputExistsError(f"{out} exists and is not a directory")
-    check_output_dir(out, force=force, empty_ok=True)
+    check_output(out, force=force, marker=SCENARIO_MARKER, empty_ok=True)
     t_start = time.perf_counter()
     sc = build_scenario(
         scene=scene, sensor=sensor, seed=seed, frames=frames, frames_b=frames_b, pose_noise=pose_noise,
@@ -164,7 +166,7 @@ def simulate_scenario(
         voxel=voxel, single_session=single_session,
     )  # fmt: skip
     t_plan = time.perf_counter() - t_start
-    with atomic_dir(out, force=force, empty_ok=True) as tmp:
+    with atomic_dir(out, marker=SCENARIO_MARKER, force=force, empty_ok=True) as tmp:
         summary = _run(sc, tmp, progress)
         summary["timing"]["plan_s"] = round(t_plan, 3)
         (tmp / "scenario.json").write_text(json.dumps(summary, indent=2, sort_keys=False) + "\n")
