@@ -100,6 +100,7 @@ def layouts(draw):
     return bytes(lead * b"\x00" + data), lead, height, width, fields, point_step, row_step, big
 
 
+@pytest.mark.filterwarnings("ignore::chamelion_cli.errors.ChamelionWarning")  # float64 beyond float32
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(layouts())
 def test_decoder_matches_reference(layout):
@@ -297,3 +298,78 @@ def test_big_endian_cdr_message_and_big_endian_points():
     np.testing.assert_array_equal(points[:, 1], -np.arange(n))
     assert fields["ring"].dtype == np.uint16 and fields["ring"].tolist() == [0, 3, 6, 9, 12, 15, 18]
     assert valid.all()
+
+
+def _cloud(n: int, order: str, dtype=np.float32, seed: int = 4) -> tuple[bytes, list[PointField], int]:
+    """A lidar-like cloud (metres, a floor at z = -1.5, some NaN rows) packed in byte order ``order``."""
+    rng = np.random.default_rng(seed)
+    xyz = np.c_[rng.uniform(-30, 30, (n, 2)), np.full(n, -1.5)]
+    xyz[::7] = np.nan  # no-return rows of an organized cloud
+    rec = np.zeros(n, dtype=[(c, np.dtype(dtype).newbyteorder(order)) for c in "xyz"])
+    for k, c in enumerate("xyz"):
+        rec[c] = xyz[:, k]
+    code = 7 if np.dtype(dtype) == np.float32 else 8
+    size = np.dtype(dtype).itemsize
+    return rec.tobytes(), [PointField(c, k * size, code) for k, c in enumerate("xyz")], rec.itemsize
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_byte_order_flag_that_contradicts_the_values_is_refused(dtype):
+    n = 300
+    for order, big in (("<", True), (">", False)):
+        data, pf, step = _cloud(n, order, dtype)
+        with pytest.raises(InputError) as err:
+            decode_pointcloud2_parts(
+                data, height=1, width=n, fields=pf, point_step=step, row_step=step * n, is_bigendian=big
+            )
+        said, seen = ("big", "little") if big else ("little", "big")
+        assert f"flagged {said}-endian but its x, y, z values look {seen}-endian" in str(err.value)
+        # the same bytes with the right flag decode to the cloud
+        points, _, valid = decode_pointcloud2_parts(
+            data, height=1, width=n, fields=pf, point_step=step, row_step=step * n, is_bigendian=not big
+        )
+        assert valid.sum() == n - len(range(0, n, 7)) and np.all(points[valid, 2] == -1.5)
+
+
+def test_byte_order_check_leaves_uninformative_clouds_alone():
+    n = 64
+    pf = [PointField("x", 0, 7), PointField("y", 4, 7), PointField("z", 8, 7)]
+    for data in (
+        bytes(12 * n),  # all zeros: the same in both orders
+        np.random.default_rng(5).integers(0, 256, 12 * n, dtype=np.uint8).tobytes(),  # noise
+        np.full(3 * n, np.nan, "<f4").tobytes(),  # no returns at all
+    ):
+        for big in (False, True):
+            decode_pointcloud2_parts(
+                data, height=1, width=n, fields=pf, point_step=12, row_step=12 * n, is_bigendian=big
+            )
+    # too few telling points to judge: decoded as flagged
+    data, pf, step = _cloud(5, "<")
+    decode_pointcloud2_parts(
+        data, height=1, width=5, fields=pf, point_step=step, row_step=5 * step, is_bigendian=True
+    )
+
+
+def test_float64_beyond_float32_marks_points_invalid_and_counts_them(recwarn):
+    import warnings
+
+    from chamelion_cli.errors import ChamelionWarning
+    from chamelion_cli.io.pointcloud2 import DecodeCounts
+
+    n = 10
+    xyz = np.tile([1.0, 2.0, 3.0], (n, 1))
+    xyz[2, 0], xyz[5, 1], xyz[5, 2], xyz[7, 2] = 1e300, -1e300, 1e300, 1e-310  # 1e-310 only rounds to 0
+    pf = [PointField(c, 8 * k, 8) for k, c in enumerate("xyz")]
+    data = xyz.astype("<f8").tobytes()
+    counts = DecodeCounts()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RuntimeWarning, and no warning when counted
+        for _ in range(2):
+            points, _, valid = decode_pointcloud2_parts(
+                data, height=1, width=n, fields=pf, point_step=24, row_step=24 * n, counts=counts
+            )
+    assert (counts.overflow_points, counts.overflow_messages) == (4, 2)
+    assert valid.tolist() == [i not in (2, 5) for i in range(n)]
+    assert np.isinf(points[2, 0]) and points[7, 2] == 0.0
+    with pytest.warns(ChamelionWarning, match="2 PointCloud2 points have a float64"):
+        decode_pointcloud2_parts(data, height=1, width=n, fields=pf, point_step=24, row_step=24 * n)

@@ -171,12 +171,13 @@ class FrameProcessor:
         pts = np.asarray(scan.points, dtype=np.float32)
         valid = np.asarray(scan.valid, dtype=bool).copy()
         with np.errstate(invalid="ignore"):
-            rng = np.linalg.norm(np.nan_to_num(pts.astype(np.float64), nan=np.inf), axis=1)
+            far = np.nan_to_num(pts.astype(np.float64), nan=np.inf, posinf=np.inf, neginf=np.inf)
+            rng = np.linalg.norm(far, axis=1)  # inf for NaN and inf points: out of range, no overflow
             valid &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
         pose = np.asarray(scan.pose, dtype=np.float64)
         if not np.isfinite(pose).all():
             raise PoseError(f"scan {scan.index} (stamp {scan.stamp_ns}) has a pose that is not finite")
-        p64 = np.nan_to_num(pts.astype(np.float64))
+        p64 = np.nan_to_num(pts.astype(np.float64), posinf=0.0, neginf=0.0)  # not judged; no overflow below
         points_map = np.empty_like(p64)
         # Explicit columns, not geometry.transforms.transform_points: BLAS threads on tiny matmuls
         # thrash a loaded machine, and the matmul rounds differently in the last bit, which the

@@ -151,8 +151,8 @@ def _parse_header(path: Path, head: bytes) -> PcdHeader:
     if any(c < 1 for c in counts):
         raise InputError(f"{path}: broken PCD header: COUNT must be at least 1")
     (width,) = ints("WIDTH", need("WIDTH")[:1])
-    height = ints("HEIGHT", entries["HEIGHT"][:1])[0] if "HEIGHT" in entries else 1
-    points = ints("POINTS", entries["POINTS"][:1])[0] if "POINTS" in entries else width * height
+    height = ints("HEIGHT", need("HEIGHT")[:1])[0] if "HEIGHT" in entries else 1
+    points = ints("POINTS", need("POINTS")[:1])[0] if "POINTS" in entries else width * height
     if points != width * height:
         raise InputError(f"{path}: broken PCD header: POINTS {points} != WIDTH {width} x HEIGHT {height}")
     viewpoint = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
@@ -166,7 +166,14 @@ def _parse_header(path: Path, head: bytes) -> PcdHeader:
         raise InputError(f"{path}: broken PCD header: DATA {data!r} (ascii, binary or binary_compressed)")
     if len(set(fields) - {"_"}) != len([f for f in fields if f != "_"]):
         raise InputError(f"{path}: broken PCD header: duplicate field names in {' '.join(fields)}")
-    return PcdHeader(fields, sizes, types, counts, width, height, points, viewpoint, data, pos)
+    header = PcdHeader(fields, sizes, types, counts, width, height, points, viewpoint, data, pos)
+    try:
+        header.dtype()
+    except ValueError:  # numpy's limit on a record's size: far beyond any real point
+        raise InputError(
+            f"{path}: broken PCD header: COUNT {' '.join(map(str, counts))} is too large"
+        ) from None
+    return header
 
 
 def read_pcd(
@@ -211,8 +218,11 @@ def read_pcd(
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise InputError(f"{path}: PCD has no {', '.join(missing)} field (fields: {' '.join(header.fields)})")
+    multi = [c for c, count in zip(header.fields, header.counts, strict=True) if c in ("x", "y", "z") and count != 1]
+    if multi:
+        raise InputError(f"{path}: broken PCD header: {', '.join(multi)} must have COUNT 1")
     points = np.empty((n, 3), dtype=points_dtype)
-    with np.errstate(over="ignore", invalid="ignore"):
+    with np.errstate(all="ignore"):  # float64 beyond float32 range -> inf, below it -> 0
         for k, c in enumerate("xyz"):
             points[:, k] = columns[c]
     fields: dict[str, np.ndarray] = {}
@@ -231,7 +241,8 @@ def _read_compressed(path: Path, payload: bytes, header: PcdHeader, dtype: np.dt
     n = header.points
     if len(payload) < 8:
         raise InputError(f"{path}: PCD binary_compressed data is truncated (no size words)")
-    csize, usize = np.frombuffer(payload[:8], dtype="<u4")
+    # Python ints: numpy's uint32 would wrap (with a warning) in the size arithmetic below.
+    csize, usize = (int(v) for v in np.frombuffer(payload[:8], dtype="<u4"))
     need = n * dtype.itemsize
     if usize != need:
         raise InputError(

@@ -2,6 +2,10 @@
 
 Decoding keeps every point in input order (organized clouds are flattened row-major) and marks
 NaN/Inf rows invalid instead of dropping them, so that outputs can be written back in input order.
+float64 coordinates beyond the float32 range become Inf, so invalid too, and are counted
+(:class:`DecodeCounts`) or reported with a :class:`~chamelion_cli.errors.ChamelionWarning`.
+Float x, y, z that look byte-swapped against the ``is_bigendian`` flag are refused with
+:class:`InputError` rather than decoded into garbage or silently swapped.
 Per-point fields are zero-copy strided views into the message buffer where the buffer allows it
 (native byte order, aligned offsets, no ``row_step`` padding); otherwise they are copied. Views
 into an immutable buffer (``bytes``) are read-only: copy a field before changing it in place.
@@ -14,16 +18,19 @@ Written here rather than taken from a library because the ROS helpers (``sensor_
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from chamelion_cli.errors import InputError
+from chamelion_cli.errors import ChamelionWarning, InputError
 
 __all__ = [
     "DATATYPE_NAMES",
     "DATATYPE_TO_DTYPE",
+    "DecodeCounts",
     "PointField",
     "decode_pointcloud2",
     "decode_pointcloud2_parts",
@@ -67,6 +74,18 @@ _KIND_SIZE_TO_DATATYPE = {
     ("f", 4): FLOAT32,
     ("f", 8): FLOAT64,
 }
+
+
+@dataclass
+class DecodeCounts:
+    """What decoding set aside, summed over every message decoded with the same counter.
+
+    ``overflow_points``: points with a float64 x, y or z beyond the float32 range (read as Inf,
+    so invalid), in ``overflow_messages`` messages.
+    """
+
+    overflow_points: int = 0
+    overflow_messages: int = 0
 
 
 class PointField(NamedTuple):
@@ -113,6 +132,7 @@ def decode_pointcloud2_parts(
     point_step: int,
     row_step: int,
     is_bigendian: bool = False,
+    counts: DecodeCounts | None = None,
 ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
     """Decode the raw parts of a PointCloud2.
 
@@ -120,7 +140,10 @@ def decode_pointcloud2_parts(
     4-tuples. Returns ``(points, fields, valid)``: points (N, 3) float32 with N = height * width
     in row-major order, every other field by name with shape (N,) or (N, count) in its own dtype
     (native byte order), and ``valid`` (N,) True where x, y and z are all finite.
-    Raises :class:`InputError` for layouts that do not fit the buffer or unknown datatypes.
+    Raises :class:`InputError` for layouts that do not fit the buffer, unknown datatypes, or
+    float x, y, z whose values contradict ``is_bigendian``. Points whose float64 coordinates
+    overflow float32 are counted in ``counts`` when given (a reader of many messages says so
+    once), else each such message gives a :class:`ChamelionWarning`.
     """
     height, width, point_step, row_step = int(height), int(width), int(point_step), int(row_step)
     n = height * width
@@ -207,6 +230,18 @@ def decode_pointcloud2_parts(
 
     ox, oy, oz = (by_name[c][1] for c in "xyz")
     bx, by, bz = (by_name[c][2] for c in "xyz")
+    if n and all(b.kind == "f" for b in (bx, by, bz)):
+        xyz = ((ox, bx), (oy, by), (oz, bz))
+        _check_byte_order(
+            buf,
+            xyz,
+            n=n,
+            height=height,
+            width=width,
+            point_step=point_step,
+            row_step=row_step,
+            big=is_bigendian,
+        )
     if n and bx == by == bz == np.float32 and oy == ox + 4 and oz == ox + 8:
         # The usual layout: x, y, z as 12 consecutive bytes; one gather gives the (n, 3) block
         # (assigning misaligned columns into a strided (n, 3) target is numpy's slowest path).
@@ -215,10 +250,26 @@ def decode_pointcloud2_parts(
             points = points.astype(np.float32)
     else:
         points = np.empty((n, 3), dtype=np.float32)
-        with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 range -> inf
+        overflow: np.ndarray | None = None
+        with np.errstate(all="ignore"):  # float64 beyond float32 range -> inf, below it -> 0
             for k, (o, b) in enumerate(((ox, bx), (oy, by), (oz, bz)) if n else ()):
                 dt = b.newbyteorder(order) if b.itemsize > 1 else b
-                points[:, k] = gather(o, b.itemsize).view(dt)
+                column = gather(o, b.itemsize).view(dt)
+                points[:, k] = column
+                if b == np.float64:
+                    lost = np.isinf(points[:, k]) & np.isfinite(column)
+                    overflow = lost if overflow is None else overflow | lost
+        lost_points = 0 if overflow is None else int(np.count_nonzero(overflow))
+        if lost_points and counts is not None:
+            counts.overflow_points += lost_points
+            counts.overflow_messages += 1
+        elif lost_points:
+            warnings.warn(
+                f"{lost_points} PointCloud2 points have a float64 x, y or z beyond the float32 range: "
+                "read as invalid (not used)",
+                ChamelionWarning,
+                stacklevel=2,
+            )
     # Column by column: isfinite(...).all(axis=1) is ~15x slower on (N, 3).
     valid = np.isfinite(points[:, 0])
     valid &= np.isfinite(points[:, 1])
@@ -226,15 +277,73 @@ def decode_pointcloud2_parts(
     return points, out, valid
 
 
+# Coordinates a sensor or a map can hold, in metres: zero, or between these magnitudes. Floats
+# read in the wrong byte order take their exponent from a mantissa byte, so they land far outside
+# (denormals below, 1e20 and beyond above) for all but a small share of points.
+_PLAUSIBLE_MIN = 1e-20
+_PLAUSIBLE_MAX = 1e9
+_ORDER_SAMPLE = 512  # points looked at, spread over the cloud
+_ORDER_MIN_TELLING = 8  # fewer telling points than this: too few to judge, decode as flagged
+_ORDER_SHARE = 0.9
+
+
+def _plausible(values: np.ndarray) -> np.ndarray:
+    """(k, 3) float64 coordinates -> (k,) True where all three are zero or of a plausible magnitude."""
+    a = np.abs(values)
+    with np.errstate(invalid="ignore"):
+        ok = (a == 0) | ((a >= _PLAUSIBLE_MIN) & (a <= _PLAUSIBLE_MAX))
+    return ok.all(axis=1)
+
+
+def _check_byte_order(
+    buf: np.ndarray,
+    xyz: tuple[tuple[int, np.dtype], ...],
+    *,
+    n: int,
+    height: int,
+    width: int,
+    point_step: int,
+    row_step: int,
+    big: bool,
+) -> None:
+    """Raise :class:`InputError` when float x, y, z read in the flagged byte order look byte-swapped.
+
+    A sample of points is read in both orders. Points plausible in both (zeros) or in neither
+    (NaN, noise) tell nothing; when nearly all the others are plausible only in the order the
+    flag does not name, the flag is wrong. The data is refused rather than swapped: a wrong flag
+    means the writer is broken, and what else it got wrong is unknown.
+    """
+    rows = np.unique(np.linspace(0, n - 1, min(n, _ORDER_SAMPLE)).astype(np.int64))
+    # One row (or no padding): rows are point_step apart and row_step, which may hold anything, is unused.
+    starts = rows * point_step if height <= 1 else (rows // width) * row_step + (rows % width) * point_step
+    flagged = np.empty((rows.size, 3), dtype=np.float64)
+    other = np.empty((rows.size, 3), dtype=np.float64)
+    with np.errstate(invalid="ignore"):  # signalling NaNs (common in swapped bytes) warn when widened
+        for k, (offset, base) in enumerate(xyz):
+            raw = buf[(starts + offset)[:, None] + np.arange(base.itemsize)]
+            flagged[:, k] = raw.view(base.newbyteorder(">" if big else "<")).reshape(-1)
+            other[:, k] = raw.view(base.newbyteorder("<" if big else ">")).reshape(-1)
+    pf, po = _plausible(flagged), _plausible(other)
+    telling = int(np.count_nonzero(pf != po))
+    if telling >= _ORDER_MIN_TELLING and np.count_nonzero(po & ~pf) >= _ORDER_SHARE * telling:
+        said, seen = ("big", "little") if big else ("little", "big")
+        raise InputError(
+            f"PointCloud2 is flagged {said}-endian but its x, y, z values look {seen}-endian: its "
+            "is_bigendian flag is wrong (fix the writer or the recording; the byte order is not guessed)"
+        )
+
+
 def _names(fields: Sequence[Any]) -> str:
     return ", ".join(_field_attrs(f)[0] for f in fields) or "none"
 
 
-def decode_pointcloud2(msg: Any) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+def decode_pointcloud2(
+    msg: Any, counts: DecodeCounts | None = None
+) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
     """Decode any object with PointCloud2 attributes (a rosbags message, a ROS message, ...).
 
     Returns ``(points (N, 3) float32, fields, valid (N,) bool)``; see
-    :func:`decode_pointcloud2_parts`.
+    :func:`decode_pointcloud2_parts` (and for ``counts``).
     """
     return decode_pointcloud2_parts(
         msg.data,
@@ -244,6 +353,7 @@ def decode_pointcloud2(msg: Any) -> tuple[np.ndarray, dict[str, np.ndarray], np.
         point_step=msg.point_step,
         row_step=msg.row_step,
         is_bigendian=bool(msg.is_bigendian),
+        counts=counts,
     )
 
 
@@ -286,7 +396,7 @@ def encode_pointcloud2(
 def pack_pointcloud2(
     fields: Mapping[str, np.ndarray], *, points: np.ndarray | None = None
 ) -> tuple[list[PointField], int, np.ndarray]:
-    """Like :func:`encode_pointcloud2` but returns the packed data as a flat uint8 array (no copy to bytes)."""
+    """Like :func:`encode_pointcloud2`, but the packed data is a flat uint8 array (no copy to bytes)."""
     cols: dict[str, np.ndarray] = {}
     if points is not None:
         p = np.asarray(points)

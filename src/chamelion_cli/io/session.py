@@ -33,7 +33,7 @@ import numpy as np
 from chamelion_cli.errors import ChamelionWarning, InputError, PoseError, TopicError
 from chamelion_cli.io.bags import PC2_TYPE, BagSource, classify_path, open_bag
 from chamelion_cli.io.folders import ScanFolder
-from chamelion_cli.io.pointcloud2 import decode_pointcloud2
+from chamelion_cli.io.pointcloud2 import DecodeCounts, decode_pointcloud2
 from chamelion_cli.io.poses import (
     POSE_TYPES,
     IndexedPoses,
@@ -118,6 +118,8 @@ class Session:
         self.map_frame = map_frame
         self.strict_pose_range = strict_pose_range
         self.skipped_no_pose = 0
+        self.decode_counts = DecodeCounts()  # of the last pass over the scans
+        self._said: set[str] = set()
         # a source the caller named or needs: most scans without a pose is an error, not a skip
         self._poses_needed = require_poses or poses is not None or pose_topic is not None
         self._pose_parent: str | None = None  # the parent frame of a pose topic's poses
@@ -298,10 +300,19 @@ class Session:
     # -- streaming ---------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Scan]:
         self.skipped_no_pose = 0
+        self.decode_counts = DecodeCounts()
         if self._folder is not None:
             yield from self._iter_folder()
         else:
             yield from self._iter_bag()
+        lost = self.decode_counts
+        text = (
+            f"{lost.overflow_points} points in {lost.overflow_messages} of {self.num_messages} scans of "
+            f"{self.path} have a float64 x, y or z beyond the float32 range: read as invalid (not used)"
+        )
+        if lost.overflow_points and text not in self._said:  # a second full pass says it once
+            self._said.add(text)
+            warnings.warn(text, ChamelionWarning, stacklevel=2)
         if self.skipped_no_pose:
             warnings.warn(
                 f"{self.skipped_no_pose} of {self.num_messages} scans of {self.path} have no pose "
@@ -356,7 +367,7 @@ class Session:
             keep, pose = self._pose(index, stamp)
             if not keep:
                 continue
-            points, fields, valid = decode_pointcloud2(cloud)
+            points, fields, valid = decode_pointcloud2(cloud, self.decode_counts)
             yield Scan(index, stamp, cloud.frame_id, points, fields, valid, pose)
 
     def __len__(self) -> int:
