@@ -15,6 +15,7 @@ points respect the first.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = [
     "LOCAL_ENOUGH",
@@ -63,7 +64,7 @@ def choose_origin(points: np.ndarray) -> np.ndarray:
     return np.round(centre / ORIGIN_STEP) * ORIGIN_STEP + 0.0  # + 0.0: no negative zeros
 
 
-def is_zero(origin: np.ndarray | None) -> bool:
+def is_zero(origin: ArrayLike | None) -> bool:
     """Whether ``origin`` is None or (0, 0, 0): then nothing needs shifting."""
     return origin is None or not np.any(np.asarray(origin, dtype=np.float64))
 

@@ -193,6 +193,7 @@ def write_free_space(path: str | os.PathLike, free: FreeSpace, digest: str | Non
         # a file that names no map could be paired with any map without a word
         raise ValueError("write_free_space needs the map file's SHA-256 (digest)")
     path = Path(path)
+    origin = {} if is_zero(free.origin) else {"origin": np.asarray(free.origin, dtype=np.float64)}
     with atomic_path(path, suffix=".npz") as tmp:
         np.savez_compressed(
             tmp,
@@ -203,7 +204,7 @@ def write_free_space(path: str | os.PathLike, free: FreeSpace, digest: str | Non
             scans=np.array(free.scans, dtype=np.int64),
             keys=np.asarray(free.keys, dtype=np.int64),
             map_sha256=np.array(digest),
-            **({} if is_zero(free.origin) else {"origin": np.asarray(free.origin, dtype=np.float64)}),
+            **origin,  # type: ignore[arg-type]  # numpy's stub matches ** to allow_pickle
         )
     return path
 
