@@ -13,6 +13,8 @@ import datetime
 import hashlib
 import io
 import json
+import pickle
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -130,6 +132,20 @@ def update_training_metadata(path: str | Path, entries: dict[str, Any]) -> dict[
     return meta
 
 
+def _unpickler_reason(exc: Exception) -> str:
+    """The line of torch's weights-only refusal that names what was refused.
+
+    The rest of torch's message (several paragraphs) is advice about ``weights_only=False``,
+    which is exactly what must not be done with an untrusted file.
+    """
+    advice = ("Weights only load failed", "Please file an issue", "Check the documentation")
+    for line in str(exc).splitlines():
+        line = line.strip()
+        if line and not line.startswith(advice):
+            return line.rstrip(".")
+    return "not a plain state_dict"
+
+
 def load_checkpoint(
     path: str | Path, map_location: str | torch.device = "cpu"
 ) -> tuple[ChangeNet, dict[str, Any]]:
@@ -151,9 +167,18 @@ def load_checkpoint(
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: bad architecture config: {exc}") from None
     try:
-        state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():
+            # torch warns about pickle protocols it may not support; the outcome is all that counts
+            warnings.simplefilter("ignore")
+            state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(
+            f"checkpoint {path} refused: it is not a plain weights file, and loading it as a pickle "
+            f"could run code ({_unpickler_reason(exc)})"
+        ) from None
     except Exception as exc:  # torch raises several types for malformed files
-        raise CheckpointError(f"checkpoint {path} is not a readable weights file: {exc}") from None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"checkpoint {path} is not a readable weights file: {first}") from None
     if not isinstance(state, dict):
         raise CheckpointError(f"checkpoint {path} does not hold a state_dict")
     model = ChangeNet(config)
