@@ -26,7 +26,7 @@ the one place to look for a test input.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -39,6 +39,7 @@ if TYPE_CHECKING:
     import torch
 
     from chamelion_cli.augment.templates import ObjectTemplate
+    from chamelion_cli.mapping.tracking import TrackingConfig
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -57,6 +58,148 @@ def ground_distance(dirs: np.ndarray, origin_z: float, ground_z: float = 0.0) ->
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (ground_z - origin_z) / dirs[:, 2]
     return np.where(t > 0, t, np.inf)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Moving boxes (mapping tests)
+# ---------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Box:
+    """An axis-aligned box: centre of its base at ``start + velocity * t``; size (sx, sy, sz).
+
+    ``label`` is what the scans call its points (0 static, 251 moving).
+    """
+
+    start: tuple[float, float, float]
+    size: tuple[float, float, float]
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    label: int = 0
+
+    def bounds(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The box's corners (lo, hi) at time ``t`` (s)."""
+        base = np.asarray(self.start) + np.asarray(self.velocity) * t
+        half = np.array([self.size[0] / 2, self.size[1] / 2, 0.0])
+        lo = base - half
+        hi = base + half + np.array([0.0, 0.0, self.size[2]])
+        return lo, hi
+
+
+@dataclass
+class Scene:
+    """Boxes (static or moving) on a ground plane z = ``ground_z``."""
+
+    boxes: list[Box] = field(default_factory=list)
+    ground_z: float = 0.0
+
+
+def _ray_box(origin: np.ndarray, dirs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Entry distance of each ray into the box (inf where it misses), slab method.
+
+    A ray that starts inside the box hits it on the way out (a box may move over the sensor).
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dirs
+        t1 = (lo - origin) * inv
+        t2 = (hi - origin) * inv
+    tmin = np.nanmax(np.minimum(t1, t2), axis=1)
+    tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+    hit = (tmax >= tmin) & (tmax > 0)
+    t = np.where(tmin > 0, tmin, tmax)
+    return np.where(hit, t, np.inf)
+
+
+def cast(
+    scene: Scene,
+    sensor_xyz: tuple[float, float, float],
+    t: float,
+    beams: int = 16,
+    fov: tuple[float, float] = (-15.0, 15.0),
+    azimuths: int = 900,
+    max_range: float = 60.0,
+    noise: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) in the sensor frame (axes = map axes) of a spinning LiDAR at time ``t``, and labels.
+
+    ``noise`` (m, with ``rng``) is added to each range.
+    """
+    elev = np.deg2rad(np.linspace(fov[0], fov[1], beams))
+    az = np.linspace(0, 2 * np.pi, azimuths, endpoint=False)
+    dirs = ring_directions(elev, az)
+    origin = np.asarray(sensor_xyz, dtype=np.float64)
+    best = ground_distance(dirs, origin[2], scene.ground_z)
+    label = np.zeros(len(dirs), np.int64)
+    for box in scene.boxes:
+        lo, hi = box.bounds(t)
+        tb = _ray_box(origin, dirs, lo, hi)
+        closer = tb < best
+        best = np.where(closer, tb, best)
+        label = np.where(closer, box.label, label)
+    keep = best < max_range
+    r = best[keep]
+    if noise and rng is not None:
+        r = r + rng.normal(0, noise, len(r))
+    pts = dirs[keep] * r[:, None]
+    return pts.astype(np.float32), label[keep]
+
+
+def session(
+    scene: Scene,
+    path_xy: np.ndarray,
+    height: float = 1.8,
+    dt: float = 0.1,
+    **kw: Any,
+) -> list[Scan]:
+    """Scans along a path of sensor positions (identity rotation), one each ``dt`` seconds, with
+    ``label`` and ``intensity`` fields; ``kw`` goes to :func:`cast`."""
+    scans = []
+    for i, (x, y) in enumerate(path_xy):
+        t = i * dt
+        pts, lab = cast(scene, (x, y, height), t, **kw)
+        pose = np.eye(4)
+        pose[:3, 3] = (x, y, height)
+        scans.append(
+            Scan(
+                index=i,
+                stamp_ns=round(t * 1e9),
+                frame_id="lidar",
+                points=pts,
+                fields={"label": lab.astype(np.uint32), "intensity": np.full(len(pts), 10.0, np.float32)},
+                pose=pose,
+            )
+        )
+    return scans
+
+
+def count_in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
+    """How many of ``points`` lie inside the axis-aligned box [lo, hi] (bounds included)."""
+    return int(((points >= lo) & (points <= hi)).all(axis=1).sum())
+
+
+NO_REMOVAL = None
+"""A :func:`built_maps` variant: the map with ``hd_removal="none"``."""
+
+
+def built_maps(scans: list[Scan], out_dir: Path, **variants: TrackingConfig | None) -> dict[str, np.ndarray]:
+    """The map points ``build_map`` makes of ``scans`` per named variant.
+
+    A variant's value is the tracking removal's settings (``TrackingConfig()`` for its defaults), or
+    :data:`NO_REMOVAL` for a map that keeps everything. The PCDs are written under ``out_dir``.
+    """
+    from chamelion_cli.io.pcd import read_pcd
+    from chamelion_cli.mapping.build import build_map
+
+    maps = {}
+    for name, opts in variants.items():
+        path = out_dir / f"{name}.pcd"
+        if opts is NO_REMOVAL:
+            build_map(scans, path, hd_removal="none")
+        else:
+            build_map(scans, path, removal_config=opts)
+        maps[name] = read_pcd(path).points
+    return maps
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -12,8 +12,7 @@ from chamelion_cli.io.pcd import read_pcd, write_pcd
 from chamelion_cli.mapping.build import CropOptions, build_map
 from chamelion_cli.mapping.object_db import load_object_db
 from chamelion_cli.score.map_cleaning import score_map_cleaning
-
-from .scene import Box, Scene, session
+from worlds import Box, Scene, session
 
 PARKED = Box((4.0, 5.0, 0.0), (1.0, 0.8, 1.0))  # a crate that never moves
 WALKING = Box((14.0, 6.0, 0.0), (1.0, 0.8, 1.0), (-0.9, 0.0, 0.0), 251)  # the same crate, pushed along
@@ -64,6 +63,7 @@ def _inside(points, box: Box, t0: float, t1: float, margin: float = 0.05, above:
     return ((points >= lo) & (points <= hi)).all(axis=1)
 
 
+@pytest.mark.slow
 def test_tracking_keeps_static_and_drops_pedestrians(tracked, raw):
     summary, prior, _ = tracked
     score = score_map_cleaning(prior.points, *raw)
@@ -83,6 +83,7 @@ def test_tracking_keeps_static_and_drops_pedestrians(tracked, raw):
     assert summary.points_mapped == summary.points_in  # no crop asked for
 
 
+@pytest.mark.slow
 def test_map_fields_observations_and_carried_labels(tracked, raw):
     _, prior, _ = tracked
     assert set(prior.fields) == {"observations", "label"}
@@ -98,6 +99,7 @@ def test_map_fields_observations_and_carried_labels(tracked, raw):
     assert np.isin(pack_keys(voxel_coords(prior.points, 0.1)), raw_keys).all()
 
 
+@pytest.mark.slow
 def test_parked_object_stays_walking_object_leaves(tracked, scans):
     _, prior, out = tracked
     t_end = scans[-1].stamp_ns * 1e-9
@@ -140,6 +142,7 @@ def test_parked_object_stays_walking_object_leaves(tracked, scans):
     assert np.all([np.all(o.size <= 2.0) for o in objects])
 
 
+@pytest.mark.slow
 def test_none_and_dufomap_beside_tracking(scans, raw, tmp_path):
     s_none = build_map(scans, tmp_path / "none.pcd", hd_removal="none")
     none = score_map_cleaning(read_pcd(tmp_path / "none.pcd").points, *raw)
@@ -221,6 +224,7 @@ def test_a_registered_method_is_found_by_name(scans, tmp_path):
         REMOVAL_METHODS.pop("test-drop-high", None)
 
 
+@pytest.mark.slow
 def test_a_tilted_sensor_gives_the_same_map(scans, tmp_path):
     """Points in a rotated sensor frame with the matching pose: same map, same removals."""
     import copy

@@ -24,6 +24,7 @@ def built(small_scenario, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_build_map_writes_map_summary_and_objects(built, small_scenario, capsys):
     prior = read_pcd(built / "prior.pcd")
     assert {"observations", "label"} <= set(prior.fields)
@@ -41,6 +42,7 @@ def test_build_map_writes_map_summary_and_objects(built, small_scenario, capsys)
         assert abs(float(obj.accumulated[:, 2].min())) < 1e-5  # recentred at its base
 
 
+@pytest.mark.slow
 def test_score_map_cli_reads_raw_truth(built, small_scenario, tmp_path, capsys):
     capsys.readouterr()
     raw = small_scenario / "prior_map_raw.pcd"

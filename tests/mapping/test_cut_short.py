@@ -11,10 +11,10 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from chamelion_cli.mapping.tracking import ProbeConfig, TrackConfig, TrackingConfig
-
-from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
+from worlds import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 APPEARS = 4.45  # s; the session has 50 scans at 10 Hz, so the walker is in its last 5 scans
@@ -30,6 +30,7 @@ class _LateWalker(Box):
         return lo, lo + np.array([0.5, 0.5, 1.7])
 
 
+@pytest.mark.slow
 def test_walker_seen_only_in_the_last_scans_leaves(tmp_path):
     walker = _LateWalker((0.0, 0.0, 0.0), (0.5, 0.5, 1.7), label=251)
     crate = Box((-5.0, -4.0, 0.0), (1.0, 0.8, 1.0))

@@ -9,13 +9,13 @@ standing, walker-sized object also takes the floor-level points right under its 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.mapping.build import build_map
 from chamelion_cli.mapping.tracking import SegmentConfig, TrackingConfig
 from chamelion_cli.types import Scan
-
-from .scene import Box, Scene, session
+from worlds import Box, Scene, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 
@@ -34,7 +34,7 @@ def _with_feet(scans: list[Scan], walker: Box) -> list[Scan]:
                 rng.uniform(0.005, 0.02, 8),
             ]
         )
-        local = (feet - s.pose[:3, 3]).astype(np.float32)  # identity rotation (see scene.session)
+        local = (feet - s.pose[:3, 3]).astype(np.float32)  # identity rotation (see worlds.session)
         fields = {
             "label": np.concatenate([s.fields["label"], np.full(8, 251, np.uint32)]),
             "intensity": np.concatenate([s.fields["intensity"], np.full(8, 10.0, np.float32)]),
@@ -45,6 +45,7 @@ def _with_feet(scans: list[Scan], walker: Box) -> list[Scan]:
     return out
 
 
+@pytest.mark.slow
 def test_feet_flush_with_the_floor_leave_with_the_walker(tmp_path):
     walker = Box((-2.0, 18.0, 0.0), (0.5, 0.5, 1.7), (1.3, 0.0, 0.0), 251)  # rings 5 m apart there
     crate = Box((-5.0, -4.0, 0.0), (1.0, 0.8, 1.0))

@@ -8,8 +8,7 @@ import pytest
 from chamelion_cli.geometry.cluster import cluster_points, describe_clusters
 from chamelion_cli.geometry.ground import GroundGrid, estimate_sensor_height, make_ground_segmenter
 from chamelion_cli.mapping.tracking.mot import MultiObjectTracker
-
-from .scene import Box, Scene, cast
+from worlds import Box, Scene, cast
 
 
 def _blob(centre, n, spread, rng):

@@ -8,10 +8,10 @@ static object is what the scans after its track ended saw: its place, seen throu
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from chamelion_cli.mapping.tracking import TrackingConfig, TransientConfig
-
-from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
+from worlds import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 LEAVES = 2.5  # s: stands until then, then it is gone (out of range)
@@ -26,6 +26,7 @@ class _Stander(Box):
         return lo, lo + np.array([0.5, 0.5, 1.7])
 
 
+@pytest.mark.slow
 def test_walker_who_stood_then_left_leaves_and_the_crate_stays(tmp_path):
     walker = _Stander((0.0, 0.0, 0.0), (0.5, 0.5, 1.7), label=251)
     crate = Box((4.0, 4.0, 0.0), (0.6, 0.6, 1.0))  # stands as still, and stays

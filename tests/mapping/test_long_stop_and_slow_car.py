@@ -4,13 +4,13 @@ desk, and a car longer than the way it goes in half a second."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from chamelion_cli.io.pcd import read_pcd
 from chamelion_cli.mapping.build import build_map
 from chamelion_cli.mapping.tracking import ProbeConfig, TrackingConfig
 from chamelion_cli.score.map_cleaning import score_map_cleaning
-
-from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
+from worlds import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 DESK = Box((10.0, 0.9, 0.0), (1.6, 1.0, 0.75))
@@ -33,6 +33,7 @@ class _StoppingWalker(Box):
         return lo, lo + np.array([0.5, 0.5, 1.7])
 
 
+@pytest.mark.slow
 def test_walker_standing_at_a_desk_for_seconds_leaves_and_the_desk_stays(tmp_path):
     walker = _StoppingWalker((0.0, 0.0, 0.0), (0.5, 0.5, 1.7), label=251)
     path = np.stack([np.linspace(0.0, 3.0, 100), np.zeros(100)], axis=1)
@@ -59,6 +60,7 @@ def test_walker_standing_at_a_desk_for_seconds_leaves_and_the_desk_stays(tmp_pat
     assert count_in_box(on, *WALL.bounds(0.0)) >= 0.99 * count_in_box(none, *WALL.bounds(0.0))
 
 
+@pytest.mark.slow
 def test_slow_car_longer_than_its_half_second_way_leaves(tmp_path):
     # 4.5 m long at 2 m/s: half a second after any scan most of it still covers where it was,
     # which must not count as "its old place is still occupied" (a surface seen sliding).

@@ -9,10 +9,10 @@ the larger free share asked of the far votes do.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from chamelion_cli.mapping.tracking import EvidenceConfig, SegmentConfig, TrackingConfig
-
-from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
+from worlds import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 FENCE_LO = np.array([-6.1, 5.9, 0.3])
@@ -28,6 +28,7 @@ def _fence(x0: float, y: float, length: float) -> list[Box]:
     return [*wires, Box((x0 + length / 2, y, 2.1), (length, 0.04, 0.04))]
 
 
+@pytest.mark.slow
 def test_mesh_fence_stays_and_walker_leaves(tmp_path):
     walker = Box((-2.0, -4.0, 0.0), (0.5, 0.5, 1.7), (1.3, 0.0, 0.0), 251)
     wall = Box((0.0, 12.0, 0.0), (40.0, 1.0, 3.0))

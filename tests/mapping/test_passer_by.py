@@ -12,14 +12,15 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from chamelion_cli.mapping.tracking import ProbeConfig, TrackingConfig, TransientConfig
-
-from .scene import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
+from worlds import NO_REMOVAL, Box, Scene, built_maps, count_in_box, session
 
 KW = {"beams": 32, "fov": (-25.0, 15.0), "azimuths": 900}
 
 
+@pytest.mark.slow
 def test_walker_along_a_shelf_leaves_and_the_shelf_stays(tmp_path):
     shelf = Box((3.5, 6.3, 0.0), (7.0, 0.5, 1.6))  # x 0-7, y 6.05-6.55
     # 15 cm off the shelf (y 5.6-5.9), x 0.5 -> 6.3 at 1.6 m/s

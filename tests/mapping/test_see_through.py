@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from chamelion_cli.mapping.tracking import ProbeConfig, TrackingConfig
-
-from .scene import Box, Scene, built_maps, session
+from worlds import Box, Scene, built_maps, session
 
 # A walker who stops in the open for three scans (too short a track to be judged dynamic) and a
 # crate that stays the whole time, both in front of a wall.
@@ -31,6 +31,7 @@ def _inside(points: np.ndarray, box: Box) -> int:
     return int(((points >= lo) & (points <= hi)).all(axis=1).sum())
 
 
+@pytest.mark.slow
 def test_short_stop_is_seen_through_and_crate_stays(tmp_path):
     scans = _scans()
     m = built_maps(scans, tmp_path, on=TrackingConfig(), off=TrackingConfig(probe=ProbeConfig(enabled=False)))

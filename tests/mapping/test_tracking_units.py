@@ -24,8 +24,7 @@ from chamelion_cli.mapping.tracking import (
 )
 from chamelion_cli.mapping.tracking import verdicts as v
 from chamelion_cli.mapping.tracking.parts import Part, Pending, Votes
-
-from .scene import Box, Scene, cast
+from worlds import Box, Scene, cast
 
 EV = EvidenceConfig()
 TRACKER = TrackerConfig()
