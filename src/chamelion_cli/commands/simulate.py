@@ -32,7 +32,7 @@ def _parse_mix(text: str) -> tuple[float, float, float]:
         raise InputError(f"--mix takes three numbers ADDED,REMOVED,MOVED, got {text!r}") from None
     if len(vals) != 3 or any(v < 0 for v in vals) or sum(vals) <= 0:
         raise InputError(f"--mix takes three non-negative weights ADDED,REMOVED,MOVED, got {text!r}")
-    return vals  # type: ignore[return-value]
+    return vals
 
 
 def register(app: typer.Typer) -> None:
@@ -80,21 +80,31 @@ def register(app: typer.Typer) -> None:
         ),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary table."),
     ) -> None:
+        import functools
+
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TaskID,
+            TextColumn,
+            TimeRemainingColumn,
+        )
         from rich.table import Table
 
         from chamelion_cli.sim.writer import simulate_scenario
 
         mix_w = _parse_mix(mix)
         console = Console(stderr=True)
-        kwargs = dict(
+        simulate = functools.partial(
+            simulate_scenario, out_dir,
             scene=scene, sensor=sensor, seed=seed, frames=frames, frames_b=frames_b, pose_noise=pose_noise,
             single_session=single_session, changes=changes, mix=mix_w, pedestrians=pedestrians,
             vehicles=vehicles, platform=platform, size=size, voxel=voxel, force=force,
         )  # fmt: skip
         if quiet:
-            summary = simulate_scenario(out_dir, **kwargs)
+            summary = simulate()
         else:
             bar = Progress(
                 TextColumn("[bold]{task.description}"),
@@ -105,7 +115,7 @@ def register(app: typer.Typer) -> None:
                 console=console,
                 transient=False,
             )
-            tasks: dict[str, int] = {}
+            tasks: dict[str, TaskID] = {}
 
             def on_progress(stage: str, done: int, total: int) -> None:
                 # started on the first frame, so option errors print without a stray bar
@@ -116,7 +126,7 @@ def register(app: typer.Typer) -> None:
                 bar.update(tasks[stage], completed=done)
 
             try:
-                summary = simulate_scenario(out_dir, progress=on_progress, **kwargs)
+                summary = simulate(progress=on_progress)
             finally:
                 if tasks:
                     bar.stop()
