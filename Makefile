@@ -1,6 +1,6 @@
 # Two commands do all the setup on a fresh machine:
 #   make example   # simulate a scenario and run the pipeline on it (installs first)
-#   make test      # run the test suite (installs first)
+#   make test      # type-check src (mypy), then run the test suite (installs first)
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -25,6 +25,7 @@ example: $(STAMP)
 	bash examples/quickstart.sh
 
 test: $(STAMP)
+	$(BIN)/mypy src
 	@# exit code 5 = "no tests collected": not a failure of the code under test.
 	$(BIN)/python -m pytest -n 2 -q; rc=$$?; if [ $$rc -eq 5 ]; then exit 0; else exit $$rc; fi
 
@@ -36,8 +37,9 @@ typecheck: $(STAMP)
 	$(BIN)/mypy src
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests bench
-	$(BIN)/ruff format --check src tests bench
+	$(BIN)/ruff check src tests bench scripts
+	$(BIN)/ruff format --check src tests bench scripts
+	$(BIN)/mypy src
 
 clean:
 	rm -rf $(VENV) build *.egg-info
