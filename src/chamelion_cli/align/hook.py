@@ -152,8 +152,9 @@ def plan_alignment(
 
     ``align``: True always aligns, False never, None (auto) aligns when the session has no poses
     or fewer than ``min_overlap`` of the first scans' points land on the map (and only suggests
-    ``--align`` below ``hint_overlap``). ``session`` must be re-iterable (a :class:`~chamelion_cli.io.session.Session` is): the check
-    reads its first scans, and detect then iterates it from the start.
+    ``--align`` below ``hint_overlap``). ``session`` must be re-iterable (a
+    :class:`~chamelion_cli.io.session.Session` is): the check reads its first scans, and detect
+    then iterates it from the start.
     """
     from chamelion_cli.align.pipeline import parse_initial_pose
 

@@ -1,4 +1,4 @@
-"""`chamelion augment`: compose pseudo-change training samples from one session, its map and object database."""
+"""`chamelion augment`: compose pseudo-change training samples from a session, its map and object database."""
 
 from __future__ import annotations
 

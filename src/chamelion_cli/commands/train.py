@@ -264,7 +264,8 @@ def run_train(
     Console().print(table)
     b = result.best
     Console().print(
-        f"best: epoch {b.get('epoch', 0) + 1}, IoU_PC {b.get('iou_pc', 0):.3f}, F1 {b.get('f1', 0):.3f} → {output}; "
+        f"best: epoch {b.get('epoch', 0) + 1}, IoU_PC {b.get('iou_pc', 0):.3f}, F1 {b.get('f1', 0):.3f} "
+        f"→ {output}; "
         f"resumable state: {last_path(output)} ({result.steps} steps, {result.seconds / 60:.1f} min)"
     )
     return result

@@ -118,7 +118,7 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
 
 
 def update_training_metadata(path: str | Path, entries: dict[str, Any]) -> dict[str, Any]:
-    """Set ``entries`` in the ``training`` summary of checkpoint ``path``'s metadata; returns the new metadata.
+    """Set ``entries`` in the ``training`` summary of checkpoint ``path``'s metadata; return the metadata.
 
     The weights file is not touched (its sha256 stays valid): this is how values chosen after
     training, such as the recommended thresholds of ``bench/chamelion.py sweep --apply``, are

@@ -91,7 +91,8 @@ def _write_tum(path: Path, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
         q = quat_from_matrix(p[:3, :3])
         sec, ns = divmod(int(s), 1_000_000_000)
         lines.append(
-            f"{sec}.{ns:09d} {p[0, 3]:.6f} {p[1, 3]:.6f} {p[2, 3]:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}"
+            f"{sec}.{ns:09d} {p[0, 3]:.6f} {p[1, 3]:.6f} {p[2, 3]:.6f} "
+            f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}"
         )
     path.write_text("# timestamp tx ty tz qx qy qz qw (sensor 'lidar' in 'map')\n" + "\n".join(lines) + "\n")
 
