@@ -9,6 +9,7 @@ __all__ = [
     "CheckpointError",
     "InputError",
     "NoOverlapError",
+    "OutputError",
     "OutputExistsError",
     "PoseError",
     "ReplaceRefusedError",
@@ -46,6 +47,19 @@ class ReplaceRefusedError(OutputExistsError):
     """The output names something that even ``--force`` may not replace: an input of the call, a
     folder holding one, the current directory or one above it, or anything that is not a previous
     output of the same command."""
+
+
+class OutputError(ChamelionError):
+    """An output cannot be created or written: no space left, a read-only or refusing folder, no
+    permission, a file where a folder should be. The old output, if any, is left as it was.
+
+    ``path`` is the output (or the file inside it) that failed, ``reason`` the cause in words.
+    """
+
+    def __init__(self, path: object, reason: str) -> None:
+        super().__init__(f"cannot write {path}: {reason}")
+        self.path = str(path)
+        self.reason = reason
 
 
 class CheckpointError(ChamelionError):

@@ -186,14 +186,24 @@ class RunDirWriter:
             self._rows = csv.writer(self._csv)
             self._rows.writerow([*FRAME_COLUMNS, *(f"t_{s}" for s in STAGES), *self.extra_columns])
         except BaseException as exc:
-            self._close((type(exc), exc, exc.__traceback__))
+            self.__exit__(type(exc), exc, exc.__traceback__)
             raise
         return self
 
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        self._close((exc_type, exc, tb))
+        assert self._dir is not None
+        try:
+            self._close((exc_type, exc, tb))
+        except BaseException as err:
+            typed = self._dir.output_error(err)  # closing failed, e.g. the disk filled up: one line
+            if typed is not None:
+                raise typed from err
+            raise
+        typed = self._dir.output_error(exc)  # an error of the block, e.g. writing a scan
+        if typed is not None:
+            raise typed from exc
 
     def _close(self, exc_info: tuple[Any, Any, Any]) -> None:
         """Close the bag and frames.csv, then put the directory in place (or, after an error, remove it)."""

@@ -42,7 +42,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from chamelion_cli.errors import OutputExistsError, ReplaceRefusedError
+from chamelion_cli.errors import OutputError, OutputExistsError, ReplaceRefusedError
+from chamelion_cli.io.write_errors import output_error
 
 __all__ = [
     "AtomicDir",
@@ -327,7 +328,13 @@ def atomic_path(path: PathArg, suffix: str = ".tmp") -> Iterator[Path]:
     target = Path(path)
     if not _inside_live_temp(target.parent):
         clean_stale(target)
-    fd, name = tempfile.mkstemp(prefix=f".{target.name}.{os.getpid()}.", suffix=suffix, dir=target.parent)
+    try:
+        fd, name = tempfile.mkstemp(prefix=f".{target.name}.{os.getpid()}.", suffix=suffix, dir=target.parent)
+    except OSError as exc:
+        typed = output_error(exc, target, parents=True)
+        if typed is None:
+            raise
+        raise typed from exc
     os.close(fd)
     tmp = Path(name)
     _LIVE.add(_key(tmp))
@@ -335,9 +342,12 @@ def atomic_path(path: PathArg, suffix: str = ".tmp") -> Iterator[Path]:
         yield tmp
         os.chmod(tmp, FILE_MODE)
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         with _signals_held():
             tmp.unlink(missing_ok=True)
+        typed = output_error(exc, target, tmp)  # no space, read-only, ...: one line naming the output
+        if typed is not None:
+            raise typed from exc
         raise
     finally:
         _LIVE.discard(_key(tmp))
@@ -431,6 +441,7 @@ class AtomicDir:
         self.empty_ok = empty_ok
         self.inputs = list(inputs)
         self.tmp: Path | None = None
+        self._made: Path | None = None  # the temporary, remembered after discard() for output_error()
         self._check()
 
     def _check(self) -> None:
@@ -443,10 +454,16 @@ class AtomicDir:
 
         Stale temporaries of ``path`` left by killed writers are removed first (:func:`clean_stale`).
         """
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if not _inside_live_temp(self.path.parent):
-            clean_stale(self.path)
-        self.tmp = _make_sibling(self.path, ".partial")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            if not _inside_live_temp(self.path.parent):
+                clean_stale(self.path)
+            self.tmp = self._made = _make_sibling(self.path, ".partial")
+        except OSError as exc:
+            typed = output_error(exc, self.path, parents=True)
+            if typed is None:
+                raise
+            raise typed from exc
         return self.tmp
 
     def commit(self) -> Path:
@@ -469,8 +486,11 @@ class AtomicDir:
                     self._replace_in_two_steps(tmp, target)
                 _LIVE.discard(_key(tmp))
                 self.tmp = None
-        except BaseException:
+        except BaseException as exc:
             self.discard()
+            typed = self.output_error(exc)
+            if typed is not None:
+                raise typed from exc
             raise
         return target
 
@@ -499,6 +519,15 @@ class AtomicDir:
                 _LIVE.discard(_key(self.tmp))
                 self.tmp = None
 
+    def output_error(self, exc: BaseException | None) -> OutputError | None:
+        """The :class:`OutputError` for ``exc`` if it came from writing this directory, else None.
+
+        For writers with their own life cycle (:meth:`open`, :meth:`commit`) that must report an
+        ``OSError`` of their block (no space left, ...) the way ``with atomic_dir(...)`` does;
+        see :func:`chamelion_cli.io.write_errors.output_error`.
+        """
+        return None if exc is None else output_error(exc, self.path, self._made)
+
     def __enter__(self) -> Path:
         return self.open()
 
@@ -512,6 +541,9 @@ class AtomicDir:
             self.commit()
         else:
             self.discard()
+            typed = self.output_error(exc)
+            if typed is not None:
+                raise typed from exc
 
 
 def atomic_dir(

@@ -131,11 +131,17 @@ class BagWriter:
     ) -> None:
         if exc_type is not None:
             self.abort()
+            typed = self._out.output_error(exc)  # a write that failed (no space, ...): one line
+            if typed is not None:
+                raise typed from exc
             return
         try:
             self.close()
-        except BaseException:
+        except BaseException as err:
             self.abort()
+            typed = self._out.output_error(err)
+            if typed is not None:
+                raise typed from err
             raise
 
     # -- connections -------------------------------------------------------------------------

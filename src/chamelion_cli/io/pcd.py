@@ -22,6 +22,7 @@ import numpy as np
 
 from chamelion_cli.errors import InputError
 from chamelion_cli.io.atomic import atomic_write_bytes
+from chamelion_cli.io.write_errors import make_parent
 from chamelion_cli.types import PriorMap
 
 __all__ = ["PcdHeader", "read_pcd", "read_pcd_header", "write_pcd"]
@@ -384,5 +385,5 @@ def write_pcd(
             rec[name] = cols[name]
         body = rec.tobytes()
 
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_parent(path)
     return atomic_write_bytes(path, header, body)

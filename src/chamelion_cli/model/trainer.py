@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from chamelion_cli.errors import InputError
+from chamelion_cli.io.write_errors import make_parent
 from chamelion_cli.model.device import pick_device
 from chamelion_cli.model.examples import Example, ExampleConfig, TrainData
 from chamelion_cli.model.train_state import last_path, load_state, save_state, training_state
@@ -213,7 +214,7 @@ def train(
     output = Path(output)
     if output.suffix != ".pt":
         raise InputError(f"the model path must end in .pt: {output}")
-    output.parent.mkdir(parents=True, exist_ok=True)
+    make_parent(output)  # a file or a refusing folder in the way: one line, exit 2
     state_path = last_path(output)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)

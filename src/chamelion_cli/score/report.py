@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from chamelion_cli.io.atomic import atomic_path
+from chamelion_cli.io.write_errors import make_parent
 from chamelion_cli.score.compare import MAP_OUTCOMES, SCAN_OUTCOMES, RunScore
 
 __all__ = [
@@ -33,7 +34,7 @@ _SCAN_COLORS = {0: "#c8c8c8", 1: "#1a9850", 2: "#d73027", 3: "#4575b4"}
 
 
 def _atomic(path: Path, write: Callable[[Path], object]) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_parent(path)  # a file or a refusing folder in the way: one line, exit 2
     # The temporary name keeps the target's suffix: matplotlib picks its format from it.
     with atomic_path(path, suffix=path.suffix) as tmp:
         write(tmp)
