@@ -20,6 +20,7 @@ import math
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,6 +29,9 @@ from chamelion_cli.align.icp import COARSE_SCHEDULE, FINE_SCHEDULE, icp
 from chamelion_cli.errors import AlignmentError
 from chamelion_cli.geometry.transforms import invert, matrix_from_xyz_rpy, rotation_angle_deg
 from chamelion_cli.types import PriorMap, Scan
+
+if TYPE_CHECKING:
+    from chamelion_cli.align.odometry import Odometry
 
 __all__ = [
     "AlignConfig",
@@ -197,7 +201,7 @@ class SessionAligner:
         self.initial_pose = None if initial_pose is None else np.asarray(initial_pose, dtype=np.float64)
         self.initial: InitialAlignment | None = None
         self.odometry_name = ""
-        self._odometry = None
+        self._odometry: Odometry | None = None
         self._prev_odom: np.ndarray | None = None
         self._prev_pose: np.ndarray | None = None
         self._read_odom: list[np.ndarray] = []  # odometry of the last two scans read
@@ -243,7 +247,8 @@ class SessionAligner:
         submap = cap_points(subsample(np.concatenate(parts), cfg.submap_voxel), cfg.max_submap_points)
         if len(submap) < 50:
             raise AlignmentError(
-                f"the first {len(first)} scans hold only {len(submap)} usable points; cannot align the session"
+                f"the first {len(first)} scans hold only {len(submap)} usable points; "
+                "cannot align the session"
             )
         structure = np.abs(estimate_normals(submap, k=12)[:, 2]) < 0.7
 
@@ -294,6 +299,7 @@ class SessionAligner:
         cfg = self.config
         t0 = time.perf_counter()
         if seed is None:
+            assert self._prev_pose is not None and self._prev_odom is not None  # set by the scan before
             seed = self._prev_pose @ (invert(self._prev_odom) @ odom)
         src = cap_points(subsample(points, cfg.scan_voxel), cfg.max_source_points, seed=scan.index)
         res = icp(src, self.index, seed, FINE_SCHEDULE, cfg.fitness_distance)

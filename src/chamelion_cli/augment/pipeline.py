@@ -79,7 +79,7 @@ def templates_from_db(
         if max(size[0], size[1]) > max_side or size[2] > max_height:
             continue
         snaps = [np.asarray(s.points, np.float32).reshape(-1, 3) for s in rec.snapshots]
-        views = [np.asarray(s.sensor_position, np.float64) for s in rec.snapshots]
+        views: list[np.ndarray | None] = [np.asarray(s.sensor_position, np.float64) for s in rec.snapshots]
         tpl = ObjectTemplate(int(rec.object_id), acc, snaps, views, source=str(getattr(db, "path", "")))
         if map_points is not None:
             tpl.elevation = ground_elevation(map_points, np.asarray(rec.base, np.float64), tpl.radius)

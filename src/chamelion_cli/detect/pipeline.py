@@ -382,7 +382,7 @@ def _local_initial_pose(initial_pose: str | None, origin: np.ndarray) -> np.ndar
         return None
     from chamelion_cli.align.pipeline import parse_initial_pose
 
-    seed = np.asarray(parse_initial_pose(initial_pose), dtype=np.float64).copy()
+    seed: np.ndarray = np.asarray(parse_initial_pose(initial_pose), dtype=np.float64).copy()
     if not is_zero(origin):
         seed[:3, 3] -= origin
     return seed

@@ -64,8 +64,9 @@ class BagWriter:
 
         ``overwrite`` replaces an existing bag (a folder with ``metadata.yaml``, or an empty one);
         without it an existing path raises :class:`OutputExistsError` here, and anything else at
-        ``path`` is refused (:func:`chamelion_cli.io.atomic.check_output`). ``compression="zstd"`` compresses MCAP chunks (smaller,
-        slower); the default writes them uncompressed, the fastest to write and to read.
+        ``path`` is refused (:func:`chamelion_cli.io.atomic.check_output`). ``compression="zstd"``
+        compresses MCAP chunks (smaller, slower); the default writes them uncompressed, the fastest
+        to write and to read.
         """
         self.path = Path(path)
         self.overwrite = overwrite
@@ -159,7 +160,7 @@ class BagWriter:
         return conn
 
     def write_raw(self, topic: str, msgtype: str, stamp_ns: int, data: bytes | memoryview) -> None:
-        """Write an already CDR-serialized message of ROS 2 type ``msgtype`` (e.g. ``sensor_msgs/msg/Imu``)."""
+        """Write a CDR-serialized message of ROS 2 type ``msgtype`` (e.g. ``sensor_msgs/msg/Imu``)."""
         conn = self._connection(topic, msgtype)
         self._writer.write(conn, int(stamp_ns), data)
         self.message_counts[topic] += 1
@@ -188,7 +189,13 @@ class BagWriter:
         if is_dense is None:
             is_dense = bool(all(np.isfinite(np.asarray(fields[c])).all() for c in ("x", "y", "z")))
         raw = serialize_pointcloud2(
-            stamp_ns, frame_id, point_fields, point_step, data, width=n, is_dense=is_dense
+            stamp_ns,
+            frame_id,
+            point_fields,
+            point_step,
+            data,  # type: ignore[arg-type]  # a flat uint8 array is a buffer; numpy's stub does not say so
+            width=n,
+            is_dense=is_dense,
         )
         self.write_raw(topic, PC2, stamp_ns, raw)
 

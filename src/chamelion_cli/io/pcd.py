@@ -191,6 +191,7 @@ def read_pcd(
     path = Path(path)
     header = read_pcd_header(path)
     dtype = header.dtype()
+    assert dtype.names is not None  # a structured dtype, one field per PCD field
     n = header.points
     with path.open("rb") as fh:
         fh.seek(header.data_offset)
@@ -199,7 +200,8 @@ def read_pcd(
         need = n * dtype.itemsize
         if len(payload) < need:
             raise InputError(
-                f"{path}: PCD data is truncated: {len(payload)} bytes for {n} points of {dtype.itemsize} bytes"
+                f"{path}: PCD data is truncated: {len(payload)} bytes for {n} points "
+                f"of {dtype.itemsize} bytes"
             )
         if len(payload) > need:
             # more data than POINTS says: the header or the data is wrong, and reading short would
@@ -219,7 +221,11 @@ def read_pcd(
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise InputError(f"{path}: PCD has no {', '.join(missing)} field (fields: {' '.join(header.fields)})")
-    multi = [c for c, count in zip(header.fields, header.counts, strict=True) if c in ("x", "y", "z") and count != 1]
+    multi = [
+        c
+        for c, count in zip(header.fields, header.counts, strict=True)
+        if c in ("x", "y", "z") and count != 1
+    ]
     if multi:
         raise InputError(f"{path}: broken PCD header: {', '.join(multi)} must have COUNT 1")
     points = np.empty((n, 3), dtype=points_dtype)
@@ -270,6 +276,7 @@ def _read_compressed(path: Path, payload: bytes, header: PcdHeader, dtype: np.dt
             raise InputError(f"{path}: PCD binary_compressed data is corrupt (wrong decompressed size)")
     columns: dict[str, np.ndarray] = {}
     off = 0
+    assert dtype.names is not None and dtype.fields is not None  # structured: one field per PCD field
     for name in dtype.names:
         sub = dtype.fields[name][0]
         base, shape = (sub.base, sub.shape) if sub.shape else (sub, ())
@@ -286,7 +293,9 @@ def _read_ascii(path: Path, payload: bytes, header: PcdHeader, dtype: np.dtype) 
 
     n = header.points
     text = payload.decode("ascii", errors="replace")
+    assert dtype.names is not None and dtype.fields is not None  # structured: one field per PCD field
     native = np.dtype([(name, dtype.fields[name][0].newbyteorder("=")) for name in dtype.names])
+    assert native.names is not None
     try:
         arr = (
             np.loadtxt(io.StringIO(text), dtype=native, ndmin=1, comments="#")

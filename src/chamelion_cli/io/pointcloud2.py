@@ -21,7 +21,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -94,7 +94,7 @@ class PointField(NamedTuple):
     name: str
     offset: int
     datatype: int
-    count: int = 1
+    count: int = 1  # type: ignore[assignment]  # the ROS field's name, shadowing tuple.count
 
 
 def dtype_to_datatype(dtype: np.dtype) -> int:
@@ -160,7 +160,7 @@ def decode_pointcloud2_parts(
             f"{(height - 1) * row_step + width * point_step} ({height} x {width} points, "
             f"point_step {point_step}, row_step {row_step})"
         )
-    order = ">" if is_bigendian else "<"
+    order: Literal["<", ">"] = ">" if is_bigendian else "<"
     # Without row padding the cloud is one run of n points, each point_step apart.
     flat = height <= 1 or row_step == width * point_step
 

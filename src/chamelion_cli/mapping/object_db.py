@@ -89,7 +89,7 @@ def _npz_arrays(rec: ObjectRecord) -> dict[str, np.ndarray]:
     counts = np.array([len(s.points) for s in snaps], np.int64)
     offsets = np.zeros(len(snaps) + 1, np.int64)
     offsets[1:] = np.cumsum(counts)
-    out = {
+    out: dict[str, np.ndarray] = {
         "base": np.asarray(rec.base, np.float64),
         "size": rec.size.astype(np.float32),
         "accumulated": np.asarray(rec.accumulated, np.float32).reshape(-1, 3),
@@ -140,7 +140,7 @@ def write_object_db(
         for rec in objects:
             name = f"object_{rec.object_id:05d}.npz"
             arrays = _npz_arrays(rec)
-            np.savez_compressed(tmp / name, **arrays)
+            np.savez_compressed(tmp / name, **arrays)  # type: ignore[arg-type]  # ** read as allow_pickle
             entries.append(
                 {
                     "id": rec.object_id,
