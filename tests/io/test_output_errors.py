@@ -218,3 +218,14 @@ def test_cli_full_disk_keeps_the_old_output(inputs, small_disk):
     line = one_line(chamelion("build-map", inputs / "session", "-o", old_map, "--force"))
     assert line == f"chamelion: error: cannot write {old_map}: no space left on device"
     assert old_map.read_bytes() == before and _leftovers(small_disk) == []
+
+
+def test_training_state_on_a_full_disk(small_disk):
+    import torch
+
+    from chamelion_cli.model.train_state import save_state
+
+    path = small_disk / "model.last.pt"
+    with pytest.raises(OutputError, match=f"^cannot write {path}: no space left on device$"):
+        save_state(path, {"weights": torch.zeros(100_000)})  # 400 kB on a 256 KiB disk
+    assert list(small_disk.iterdir()) == []

@@ -19,7 +19,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from chamelion_cli.io.atomic import Marker, atomic_path, check_output, file_marker, read_head
+from chamelion_cli.io.atomic import Marker, atomic_write_bytes, check_output, file_marker, read_head
 
 __all__ = ["check_outputs", "last_path", "load_state", "save_state", "training_state"]
 
@@ -97,10 +97,15 @@ def training_state(
 
 def save_state(path: Path, state: dict[str, Any]) -> None:
     """Write ``state`` (from :func:`training_state`) to ``path`` atomically."""
+    import io
+
     import torch
 
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    # Serialized in memory first: torch reports a failed file write (a full disk) as a bare
+    # RuntimeError, the atomic write as an OutputError.
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_state(path: Path) -> dict[str, Any]:
