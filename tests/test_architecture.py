@@ -22,7 +22,7 @@ DOC = ROOT / "docs" / "architecture.md"
 # The layer order, lowest first: a module may import its own layer and those before it. Keys are the
 # package's top-level modules and sub-packages ("__init__" is the package root).
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("errors", "types"),
+    ("errors", "types", "testhooks"),
     ("geometry",),
     ("io",),
     ("mapping", "sim", "augment", "align"),

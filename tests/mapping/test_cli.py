@@ -84,7 +84,7 @@ def test_bad_inputs_exit_2_with_one_line(small_scenario, tmp_path, capsys):
     far = tmp_path / "far.tum"
     far.write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 1\n")
     assert run(["build-map", session, "-o", str(tmp_path / "a.pcd"), "--poses", str(far)]) == 2
-    assert "no scans" in _one_error_line(capsys)
+    assert "have no pose" in _one_error_line(capsys)
     (tmp_path / "afile").write_text("not a folder")
     assert (
         run(["build-map", session, "-o", str(tmp_path / "a.pcd"), "--objects", str(tmp_path / "afile")]) == 2
