@@ -9,7 +9,9 @@ bytes flipped, or their end cut off. The runs are derandomized: the same example
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import struct
 import tempfile
 import warnings
@@ -36,7 +38,9 @@ FUZZ = settings(
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
 
+# Strategies write files too (write_pcd), so the folder is the module's, not a fixture's.
 _DIR = Path(tempfile.mkdtemp(prefix="chamelion-fuzz-"))
+atexit.register(shutil.rmtree, _DIR, ignore_errors=True)
 
 
 @contextmanager
