@@ -131,3 +131,33 @@ def test_free_space_origin_round_trip(tmp_path):
     with np.load(tmp_path / "g.npz") as z:
         assert "origin" not in z.files
     assert read_free_space(tmp_path / "g.npz").contains(local).tolist() == [True, True]
+
+
+def test_free_space_of_a_fine_voxel_is_walked_in_small_chunks(monkeypatch):
+    import chamelion_cli.geometry.raymarch as raymarch
+    import chamelion_cli.mapping.free_space as free_space
+    from chamelion_cli.mapping.free_space import FreeSpaceBuilder
+
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(3000, 3))
+    ends = 40.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    walk, rays = raymarch.crossed_voxels, []
+
+    def counted(origin, e, *args):
+        rays.append(len(e))
+        return walk(origin, e, *args)
+
+    monkeypatch.setattr(raymarch, "crossed_voxels", counted)
+    fine = FreeSpaceBuilder(voxel=0.05)
+    fine.add(np.zeros(3), ends)
+    per_ray = 2 * 40.0 / 0.05 + 1
+    assert max(rays) * per_ray <= free_space._VOXELS_PER_CHUNK < len(ends) * per_ray
+    monkeypatch.setattr(free_space, "_VOXELS_PER_CHUNK", 1 << 40)  # one chunk, as before
+    whole = FreeSpaceBuilder(voxel=0.05)
+    whole.add(np.zeros(3), ends)
+    np.testing.assert_array_equal(fine.result().keys, whole.result().keys)
+
+
+def test_learned_view_grid_of_gigabytes_is_refused():
+    with pytest.raises(InputError, match="pixels"):
+        get_detector("chamelion", fov_res="0.001")

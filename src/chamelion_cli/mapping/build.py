@@ -26,6 +26,7 @@ import numpy as np
 
 from chamelion_cli.errors import InputError, PoseError
 from chamelion_cli.geometry.local_frame import MAX_SENSOR_RANGE, choose_origin, is_zero, within_extent
+from chamelion_cli.geometry.voxels import KeyRangeError, packable_extent
 from chamelion_cli.io.atomic import check_output, file_marker, read_head
 from chamelion_cli.mapping.accumulator import UNLABELLED, VoxelAccumulator
 from chamelion_cli.mapping.free_space import FreeSpaceBuilder, free_space_path, map_sha256, write_free_space
@@ -335,9 +336,17 @@ def build_map(
         summary.scans += 1
         summary.points_in += int(np.count_nonzero(scan.valid)) if scan.valid is not None else scan.num_points
         summary.points_mapped += len(frame.points_map)
-        method.add(frame)
-        if free is not None:
-            free.add(frame.origin, frame.points_map)
+        try:
+            method.add(frame)
+            if free is not None:
+                free.add(frame.origin, frame.points_map)
+        except KeyRangeError:
+            reach = float(np.max(np.abs(frame.points_map))) if len(frame.points_map) else 0.0
+            raise InputError(
+                f"scan {scan.index}: its points lie {reach:,.0f} m from the map's local origin, beyond "
+                f"what voxel keys of --voxel {voxel:g} m reach (±{packable_extent(voxel):,.0f} m): use a "
+                "coarser --voxel or map a shorter stretch of the session"
+            ) from None
         if progress is not None:
             progress(summary.scans)
     if summary.scans == 0 and summary.scans_skipped:

@@ -60,6 +60,9 @@ __all__ = [
 ]
 
 _RAYS_PER_CHUNK = 4096
+# Voxels one chunk of rays may cross (24 bytes each): fewer rays per chunk where each ray is long
+# in voxels (a fine voxel), so a chunk never asks for more than about 100 MB.
+_VOXELS_PER_CHUNK = 1 << 22
 FORMAT = "chamelion-free-space"
 VERSION = 1
 
@@ -128,10 +131,10 @@ class FreeSpaceBuilder:
         _, first = np.unique(fine, return_index=True)
         ends = pts[first]
         # in chunks of rays: a ray's voxel list is up to 2 * max_reach / voxel long
-        for lo in range(0, len(ends), _RAYS_PER_CHUNK):
-            crossed = crossed_voxels(
-                origin, ends[lo : lo + _RAYS_PER_CHUNK], self.voxel, self.margin, self.max_reach
-            )
+        reach = min(self.max_reach, float(np.max(np.linalg.norm(ends - np.asarray(origin), axis=1))))
+        chunk = int(max(1, min(_RAYS_PER_CHUNK, _VOXELS_PER_CHUNK // (2 * reach / self.voxel + 1))))
+        for lo in range(0, len(ends), chunk):
+            crossed = crossed_voxels(origin, ends[lo : lo + chunk], self.voxel, self.margin, self.max_reach)
             self._parts.append(np.unique(pack_keys(crossed)))
         if len(self._parts) >= 64:
             self._merge()

@@ -103,6 +103,10 @@ class LearnedOptions:
             raise ValueError("cache_margin, known_cell, pc_max_range and map_max_range must be >= 0")
         if not 0.0 <= self.fov_res <= 10.0:
             raise ValueError("fov_res must be in [0, 10] degrees")
+        if self.fov_res > 0:
+            from chamelion_cli.geometry.range_image import RangeImageSpec
+
+            RangeImageSpec(self.fov_res, self.fov_res, -90.0, 90.0)  # refuses a grid of gigabytes
 
 
 @register_detector
