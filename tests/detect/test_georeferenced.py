@@ -278,3 +278,31 @@ def test_a_georeferenced_session_builds_and_detects_as_the_local_one(small_scena
     la = read_pcd(runs["local"] / "map_labels.pcd").fields["change"]
     lb = read_pcd(runs["geo"] / "map_labels.pcd").fields["change"]
     assert np.count_nonzero(la != lb) <= 5
+
+
+def test_align_places_a_session_in_a_georeferenced_map(small_scenario, tmp_path):
+    sim = small_scenario
+    prior = read_pcd(sim / "prior_map.pcd", points_dtype=np.float64)
+    write_pcd64(tmp_path / "local.pcd", prior.points)
+    write_pcd64(tmp_path / "geo.pcd", prior.points + OFFSET)
+    poses = {}
+    for frame in ("local", "geo"):
+        out = tmp_path / f"{frame}.tum"
+        _cli("align", str(sim / "session_b"), "--map", str(tmp_path / f"{frame}.pcd"), "-o", str(out),
+             "--max-scans", "4", "--quiet")  # fmt: skip
+        rows = [line.split() for line in out.read_text().splitlines() if not line.startswith("#")]
+        poses[frame] = np.array([[float(v) for v in r[1:4]] for r in rows])
+    assert len(poses["local"]) == 4
+    # written in the map's frame, and where the local run puts them (to the TUM file's 6 decimals)
+    np.testing.assert_allclose(poses["geo"] - OFFSET, poses["local"], rtol=0, atol=2e-6)
+
+
+def test_build_map_voxel_keys_that_cannot_reach_the_points_fail_in_one_line(small_scenario, tmp_path):
+    proc = _cli(
+        "build-map", str(small_scenario / "session_a"), "-o", str(tmp_path / "m.pcd"),
+        "--voxel", "0.00001", "--max-scans", "1", "--quiet", check=False,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("chamelion: error:") and "--voxel" in lines[0], proc.stderr
+    assert not (tmp_path / "m.pcd").exists()

@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from chamelion_cli.commands._common import PANEL_DETECT
 from chamelion_cli.commands._options import Poses, PoseTopic, Topic
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from chamelion_cli.types import Scan
 
 HELP = """Localize a session in the prior map and write its poses (TUM).
 
@@ -106,10 +112,19 @@ def run_align(
     seed = parse_initial_pose(initial_pose) if initial_pose is not None else None
     if not map_path.exists():
         raise InputError(f"prior map not found: {map_path}")
-    prior = read_pcd(map_path)
+    from chamelion_cli.geometry.local_frame import choose_origin, within_extent
+
+    # Georeferenced maps: align in a local frame (the origin subtracted in float64), write map-frame
+    # poses; an already-local map has origin 0 and the float32 points it always had.
+    prior = read_pcd(map_path, points_dtype=np.float64)
+    origin = choose_origin(prior.points)
+    keep = within_extent(prior.points, origin)
     config = AlignConfig(odometry=odometry)
     with console.status("indexing the prior map"):
-        index = MapIndex(prior.points, voxel=config.map_voxel)
+        index = MapIndex((prior.points[keep] - origin).astype(np.float32), voxel=config.map_voxel)
+    if seed is not None:
+        seed = seed.copy()
+        seed[:3, 3] -= origin
     sess = open_session(session, topic=topic, poses=poses, pose_topic=pose_topic)
     if ignore_poses:
         scans = (_without_pose(s) for s in sess)
@@ -117,6 +132,7 @@ def run_align(
         scans = iter(sess)
     if max_scans is not None:
         scans = itertools.islice(scans, max_scans)
+    scans = (_to_local(s, origin) for s in scans)
     total = getattr(sess, "num_messages", None)
     if max_scans is not None and total:
         total = min(total, max_scans)
@@ -146,7 +162,10 @@ def run_align(
 
         result = align_session(scans, index, initial_pose=seed, config=config, on_scan=on_scan)
 
-    write_tum(output, result.stamps_ns, result.poses)
+    aligned = result.poses.copy()
+    if np.any(origin):
+        aligned[:, :3, 3] += origin
+    write_tum(output, result.stamps_ns, aligned)
     write_report(report, result)
 
     table = Table(title="chamelion align", show_header=False)
@@ -206,6 +225,21 @@ def _check_outputs(output: Path, report: Path, *, force: bool, inputs: list[Path
         marker=file_marker("an align report", "no report header", _align_report),
         inputs=inputs,
     )
+
+
+def _to_local(scan: Scan, origin: np.ndarray) -> Scan:
+    """``scan`` with its pose minus ``origin`` (a pose that is not finite dropped: odometry predicts it)."""
+    import numpy as np
+
+    if scan.pose is None:
+        return scan
+    if not np.isfinite(scan.pose).all():
+        scan.pose = None
+    elif np.any(origin):
+        pose = np.array(scan.pose, dtype=np.float64)
+        pose[:3, 3] -= origin
+        scan.pose = pose
+    return scan
 
 
 def _without_pose(scan):
