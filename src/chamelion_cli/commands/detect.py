@@ -249,10 +249,15 @@ def print_summary(console: Console, summary: RunSummary) -> None:
     table.add_row(
         "scans", f"{s.num_scans}" + (f" ({s.skipped_no_pose} skipped: no pose)" if s.skipped_no_pose else "")
     )
-    table.add_row("scan points (judged)", f"{s.num_points:,} ({s.num_valid:,})")
-    table.add_row("positive-change points", f"{s.num_pc:,}")
     if s.skipped_bad_pose:
         table.add_row("scans skipped: pose not finite or far from the map", f"{s.skipped_bad_pose:,}")
+    table.add_row("scan points (judged)", f"{s.num_points:,} ({s.num_valid:,})")
+    if any(s.local_origin):
+        table.add_row("local origin (map frame)", ", ".join(f"{v:.0f}" for v in s.local_origin))
+    for why, n in s.skipped_map_points.items():
+        if n:
+            table.add_row(f"map points skipped ({why.replace('_', ' ')})", f"{n:,}")
+    table.add_row("positive-change points", f"{s.num_pc:,}")
     if s.free_space is not None:
         table.add_row("kept static: unseen when mapped", f"{s.num_pc_unseen:,}")
     table.add_row("map points observed", f"{s.num_map_observed:,} of {s.num_map_points:,}")
