@@ -11,13 +11,20 @@ from chamelion_cli.commands._common import PANEL_DETECT
 from chamelion_cli.commands._options import Poses, PoseTopic, Topic
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     import numpy as np
 
     from chamelion_cli.types import Scan
 
 HELP = """Localize a session in the prior map and write its poses (TUM).
 
-Odometry comes from the session's own poses (their increments: their frame may differ from the map's) or, when it has none or with [bold]--ignore-poses[/bold], from KISS-ICP. The first scans are placed in the map from [bold]--initial-pose[/bold], else from the session's first pose, else by global registration (FPFH + RANSAC); then every scan is refined against the map by robust point-to-plane ICP, falling back to odometry (and counting it) when the fit is poor or the correction jumps. A per-scan CSV report (fitness, RMSE, correction, fallback) is written beside the poses.
+Odometry comes from the session's own poses (their increments: their frame may differ from the map's) \
+or, when it has none or with [bold]--ignore-poses[/bold], from KISS-ICP. The first scans are placed in \
+the map from [bold]--initial-pose[/bold], else from the session's first pose, else by global \
+registration (FPFH + RANSAC); then every scan is refined against the map by robust point-to-plane ICP, \
+falling back to odometry (and counting it) when the fit is poor or the correction jumps. A per-scan CSV \
+report (fitness, RMSE, correction, fallback) is written beside the poses.
 
 [bold]Examples[/bold]
 
@@ -126,6 +133,7 @@ def run_align(
         seed = seed.copy()
         seed[:3, 3] -= origin
     sess = open_session(session, topic=topic, poses=poses, pose_topic=pose_topic)
+    scans: Iterator[Scan]
     if ignore_poses:
         scans = (_without_pose(s) for s in sess)
     else:
@@ -242,6 +250,6 @@ def _to_local(scan: Scan, origin: np.ndarray) -> Scan:
     return scan
 
 
-def _without_pose(scan):
+def _without_pose(scan: Scan) -> Scan:
     scan.pose = None
     return scan

@@ -19,7 +19,10 @@ if TYPE_CHECKING:
 
 HELP = """Detect positive/negative changes in a later session and update the prior map.
 
-Streams the scans of SESSION, compares each with the prior map around the sensor, labels every scan point (0 static, 1 positive change, 255 not judged), folds the map-side evidence into a confidence-gated log-odds filter and writes RUN_DIR: an MCAP bag (annotated scans, updated map, /tf), map_updated.pcd, map_labels.pcd, frames.csv and run.json.
+Streams the scans of SESSION, compares each with the prior map around the sensor, labels every scan \
+point (0 static, 1 positive change, 255 not judged), folds the map-side evidence into a \
+confidence-gated log-odds filter and writes RUN_DIR: an MCAP bag (annotated scans, updated map, /tf), \
+map_updated.pcd, map_labels.pcd, frames.csv and run.json.
 
 [bold]Example[/bold]
 
