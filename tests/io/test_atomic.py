@@ -14,18 +14,18 @@ from pathlib import Path
 import pytest
 
 from chamelion_cli.errors import OutputExistsError, ReplaceRefusedError
-from chamelion_cli.io import atomic
+from chamelion_cli.io import atomic, stale
 from chamelion_cli.io.atomic import (
     atomic_dir,
     atomic_path,
     atomic_write_bytes,
     atomic_write_text,
     check_output,
-    clean_stale,
     dir_marker,
     file_marker,
     read_head,
 )
+from chamelion_cli.io.stale import clean_stale
 
 # A test command's output folder: recognised by its done.txt.
 RUN = dir_marker("a test run", "done.txt")
@@ -254,7 +254,7 @@ def test_the_old_output_is_put_back_when_the_final_rename_fails(tmp_path, monkey
 
 def test_an_interrupt_while_swapping_waits_until_the_swap_is_done(tmp_path):
     ran_on = []
-    with pytest.raises(KeyboardInterrupt), atomic._signals_held():
+    with pytest.raises(KeyboardInterrupt), stale.signals_held():
         signal.raise_signal(signal.SIGINT)
         ran_on.append("after the signal")
     assert ran_on == ["after the signal"]
