@@ -30,6 +30,7 @@ import numpy as np
 
 from chamelion_cli.geometry.transforms import quat_from_matrix
 from chamelion_cli.io.atomic import atomic_dir, dir_marker
+from chamelion_cli.io.bags import PC2_TYPE, typestore
 from chamelion_cli.io.cdr import serialize_pointcloud2
 from chamelion_cli.io.pointcloud2 import pack_pointcloud2
 
@@ -38,16 +39,9 @@ __all__ = ["BAG_MARKER", "BagWriter"]
 # What ``overwrite`` may replace: a rosbag2 directory.
 BAG_MARKER = dir_marker("a rosbag2 directory", "metadata.yaml")
 
-PC2 = "sensor_msgs/msg/PointCloud2"
 ODOM = "nav_msgs/msg/Odometry"
 POSE = "geometry_msgs/msg/PoseStamped"
 TF = "tf2_msgs/msg/TFMessage"
-
-
-def _typestore() -> Any:
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.LATEST)
 
 
 class BagWriter:
@@ -94,7 +88,7 @@ class BagWriter:
 
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._writer.open()
-        self._ts = _typestore()
+        self._ts = typestore()
         return self
 
     def close(self) -> None:
@@ -197,7 +191,7 @@ class BagWriter:
             width=n,
             is_dense=is_dense,
         )
-        self.write_raw(topic, PC2, stamp_ns, raw)
+        self.write_raw(topic, PC2_TYPE, stamp_ns, raw)
 
     def _header(self, stamp_ns: int, frame_id: str) -> Any:
         t = self._ts.types
