@@ -42,7 +42,7 @@ def test_map_counts_by_hand():
     pred = np.array([0, 2, 0, 255, 2, 2, 0, 2, 2], dtype=np.uint8)
     m = map_counts(gt, pred)
     assert (m.kept_static, m.removed_static, m.removed_nc, m.kept_nc, m.ignored) == (3, 1, 2, 1, 2)
-    total = m + m  # pooling over runs (bench/chamelion.py sweep) adds the counts, not the rates
+    total = m + m  # pooling over runs (chamelion tune) adds the counts, not the rates
     assert total.as_tuple() == (6, 2, 4, 2, 4)
     assert total.pr == pytest.approx(m.pr) and total.f1 == pytest.approx(m.f1)
     assert m.pr == pytest.approx(3 / 4)

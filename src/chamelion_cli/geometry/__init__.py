@@ -1,1 +1,2 @@
-"""Geometry on point arrays: rigid transforms, voxels, neighbours, ground, clusters, tracks."""
+"""Geometry on point arrays: rigid transforms, voxels, neighbours, range images, the local frame,
+ray marching, ground, clusters."""

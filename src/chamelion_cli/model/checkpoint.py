@@ -121,8 +121,8 @@ def update_training_metadata(path: str | Path, entries: dict[str, Any]) -> dict[
     """Set ``entries`` in the ``training`` summary of checkpoint ``path``'s metadata; return the metadata.
 
     The weights file is not touched (its sha256 stays valid): this is how values chosen after
-    training, such as the recommended thresholds of ``bench/chamelion.py sweep --apply``, are
-    recorded. The JSON is replaced atomically.
+    training, such as the recommended thresholds of ``chamelion tune --apply``, are recorded.
+    The JSON is replaced atomically.
     """
     meta = read_metadata(path)
     training = dict(meta.get("training") or {})
