@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import TypedDict
 
 import numpy as np
 
@@ -38,6 +39,7 @@ from chamelion_cli.types import Label
 __all__ = [
     "Frame",
     "Scenario",
+    "ScenarioOptions",
     "SessionPlan",
     "build_scenario",
     "simulate_session",
@@ -277,6 +279,26 @@ def _make_changes(
         if inst is not None:
             added.append(inst.id)
     return {"added": added, "removed": removed, "moved": moved}
+
+
+class ScenarioOptions(TypedDict, total=False):
+    """The options of :func:`build_scenario` by name, for a caller that passes them on
+    (:func:`~chamelion_cli.sim.writer.simulate_scenario`): their defaults stay in build_scenario."""
+
+    scene: str
+    sensor: str
+    seed: int
+    frames: int
+    frames_b: int | None
+    pose_noise: float
+    changes: int
+    mix: tuple[float, float, float]
+    pedestrians: int | None
+    vehicles: int | None
+    platform: str | None
+    size: str
+    voxel: float
+    single_session: bool
 
 
 def build_scenario(

@@ -13,14 +13,25 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from chamelion_cli.geometry.transforms import quat_from_matrix
 from chamelion_cli.io.atomic import atomic_dir, check_output, dir_marker
 from chamelion_cli.sim import object_library as lib
-from chamelion_cli.sim.scenario import Frame, Scenario, SessionPlan, build_scenario, simulate_session
+from chamelion_cli.sim.scenario import (
+    Frame,
+    Scenario,
+    ScenarioOptions,
+    SessionPlan,
+    build_scenario,
+    simulate_session,
+)
 from chamelion_cli.types import Label
+
+if TYPE_CHECKING:  # Python 3.10's typing has no Unpack; annotations are not evaluated
+    from typing_extensions import Unpack
 
 __all__ = ["MAP_FRAME", "SCENARIO_MARKER", "SENSOR_FRAME", "TOPIC_ODOM", "TOPIC_POINTS", "simulate_scenario"]
 
@@ -133,39 +144,25 @@ def _label_counts(labels: np.ndarray) -> dict[str, int]:
 
 def simulate_scenario(
     out_dir: str | os.PathLike[str],
-    scene: str = "site",
-    sensor: str = "os1-32",
-    seed: int = 0,
-    frames: int = 60,
-    pose_noise: float = 0.0,
-    single_session: bool = False,
-    changes: int = 8,
-    mix: tuple[float, float, float] = (0.4, 0.4, 0.2),
-    pedestrians: int | None = None,
-    vehicles: int | None = None,
-    platform: str | None = None,
-    size: str = "small",
-    voxel: float = 0.1,
-    frames_b: int | None = None,
+    *,
     force: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
+    **options: Unpack[ScenarioOptions],
 ) -> dict:
     """Generate a scenario into ``out_dir`` and return its summary (the ``scenario.json`` content).
 
-    ``progress(stage, done, total)`` is called after each frame. The directory is assembled under a
-    temporary name beside ``out_dir`` and renamed at the end, so a failed run leaves nothing behind.
-    Raises :class:`OutputExistsError` when ``out_dir`` exists and is not empty, unless ``force``;
-    even with ``force`` only a previous scenario is replaced (:data:`SCENARIO_MARKER`), never
-    the current directory or a folder above it (:func:`~chamelion_cli.io.atomic.check_output`).
+    ``options`` are :func:`~chamelion_cli.sim.scenario.build_scenario`'s (scene, sensor, seed,
+    frames, ...), with its defaults. ``progress(stage, done, total)`` is called after each frame.
+    The directory is assembled under a temporary name beside ``out_dir`` and renamed at the end,
+    so a failed run leaves nothing behind. Raises :class:`OutputExistsError` when ``out_dir``
+    exists and is not empty, unless ``force``; even with ``force`` only a previous scenario is
+    replaced (:data:`SCENARIO_MARKER`), never the current directory or a folder above it
+    (:func:`~chamelion_cli.io.atomic.check_output`).
     """
     out = Path(out_dir)
     check_output(out, force=force, marker=SCENARIO_MARKER, empty_ok=True)
     t_start = time.perf_counter()
-    sc = build_scenario(
-        scene=scene, sensor=sensor, seed=seed, frames=frames, frames_b=frames_b, pose_noise=pose_noise,
-        changes=changes, mix=mix, pedestrians=pedestrians, vehicles=vehicles, platform=platform, size=size,
-        voxel=voxel, single_session=single_session,
-    )  # fmt: skip
+    sc = build_scenario(**options)
     t_plan = time.perf_counter() - t_start
     with atomic_dir(out, marker=SCENARIO_MARKER, force=force, empty_ok=True) as tmp:
         summary = _run(sc, tmp, progress)
