@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import typer
@@ -21,7 +22,31 @@ points bit for bit.
   chamelion simulate demo --scene site --frames 40
   chamelion simulate lab --scene office --sensor livox --pose-noise 1
   chamelion simulate train_a --single-session --frames 200 --seed 7
+  chamelion simulate chain --sessions 5 --own-frames --frames 100
+
+With --sessions N (3 or more) one scene evolves over N sessions: OUT_DIR/session_1 .. session_N
+(labels relative to the session before), world_K.pcd (session K's true static world), poses_K.tum;
+see docs/simulate.md.
 """
+
+
+def _check_sessions(
+    sessions: int, own_frames: bool, pose_noise: float, single: bool, frames_b: int | None
+) -> None:
+    """One-line errors for options the chosen layout does not take."""
+    from chamelion_cli.sim.sessions import MAX_SESSIONS
+
+    if not (2 <= sessions <= MAX_SESSIONS):
+        raise InputError(f"--sessions must be between 2 and {MAX_SESSIONS}, got {sessions}")
+    if sessions == 2 and own_frames:
+        raise InputError("--own-frames needs --sessions 3 or more (two sessions: use --pose-noise)")
+    if sessions > 2:
+        if pose_noise > 0:
+            raise InputError("--pose-noise is for two sessions; with --sessions N use --own-frames")
+        if single:
+            raise InputError("--single-session and --sessions N exclude each other")
+        if frames_b is not None:
+            raise InputError("--frames-b is for two sessions; with --sessions N every session has --frames")
 
 
 def _parse_mix(text: str) -> tuple[float, float, float]:
@@ -75,6 +100,14 @@ def register(app: typer.Typer) -> None:
         ),
         size: str = typer.Option("small", "--size", help="small or large layout."),
         voxel: float = typer.Option(0.1, "--voxel", help="Prior-map voxel size in metres."),
+        sessions: int = typer.Option(
+            2, "--sessions", help="Sessions of one evolving scene (2: session_a/session_b; 3+: session_1..N)."
+        ),
+        own_frames: bool = typer.Option(
+            False,
+            "--own-frames",
+            help="Sessions 2..N publish poses in their own odometry frame (--sessions 3+).",
+        ),
         force: bool = typer.Option(
             False, "--force", help="Replace an earlier scenario at OUT_DIR (only that)."
         ),
@@ -93,16 +126,28 @@ def register(app: typer.Typer) -> None:
         )
         from rich.table import Table
 
+        from chamelion_cli.sim.chain_writer import simulate_chain
         from chamelion_cli.sim.writer import simulate_scenario
 
         mix_w = _parse_mix(mix)
+        _check_sessions(sessions, own_frames, pose_noise, single_session, frames_b)
         console = Console(stderr=True)
-        simulate = functools.partial(
-            simulate_scenario, out_dir,
-            scene=scene, sensor=sensor, seed=seed, frames=frames, frames_b=frames_b, pose_noise=pose_noise,
-            single_session=single_session, changes=changes, mix=mix_w, pedestrians=pedestrians,
-            vehicles=vehicles, platform=platform, size=size, voxel=voxel, force=force,
-        )  # fmt: skip
+        simulate: Callable[..., dict]
+        if sessions > 2:
+            simulate = functools.partial(
+                simulate_chain, out_dir, sessions,
+                scene=scene, sensor=sensor, seed=seed, frames=frames, changes=changes, mix=mix_w,
+                pedestrians=pedestrians, vehicles=vehicles, platform=platform, size=size, voxel=voxel,
+                own_frames=own_frames, force=force,
+            )  # fmt: skip
+        else:
+            simulate = functools.partial(
+                simulate_scenario, out_dir,
+                scene=scene, sensor=sensor, seed=seed, frames=frames, frames_b=frames_b,
+                pose_noise=pose_noise, single_session=single_session, changes=changes, mix=mix_w,
+                pedestrians=pedestrians, vehicles=vehicles, platform=platform, size=size, voxel=voxel,
+                force=force,
+            )  # fmt: skip
         if quiet:
             summary = simulate()
         else:
@@ -132,6 +177,9 @@ def register(app: typer.Typer) -> None:
                     bar.stop()
         if quiet:
             return
+        if sessions > 2:
+            _print_chain(out_dir, summary)
+            return
         table = Table(title=f"chamelion simulate -> {out_dir}", show_header=True, header_style="bold")
         table.add_column("item")
         table.add_column("value", justify="right")
@@ -152,3 +200,21 @@ def register(app: typer.Typer) -> None:
         if summary.get("scans_per_s"):
             table.add_row("speed", f"{summary['scans_per_s']:.1f} scans/s")
         Console().print(table)
+
+
+def _print_chain(out_dir: Path, summary: dict) -> None:
+    """The summary table of a multi-session scenario: per session its changes and labelled points."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"chamelion simulate -> {out_dir}", show_header=True, header_style="bold")
+    for col in ("session", "scans", "added / removed / moved", "new (1)", "static (0)", "high-dyn. (251)"):
+        table.add_column(col, justify="right")
+    changes = {c["to_session"]: c for c in summary["changes"]}
+    for rec in summary["sessions"]:
+        ch = changes.get(rec["index"])
+        text = f"{len(ch['added'])} / {len(ch['removed'])} / {len(ch['moved'])}" if ch else "-"
+        lab = rec["labels"]
+        counts = (f"{lab.get(c, 0):,}" for c in ("1", "0", "251"))
+        table.add_row(str(rec["index"]), str(rec["frames"]), text, *counts)
+    Console().print(table)

@@ -67,6 +67,10 @@ class SessionPlan:
     stamps_ns: np.ndarray  # (F,) int64
     agents: list[Agent]
     route: Route
+    # a session of a multi-session scenario: which instances its label 1 marks (those new since the
+    # session before) and its random stream of range noise; None in the two-session layout
+    positive: np.ndarray | None = None
+    stream: int | None = None
 
 
 @dataclass
@@ -200,12 +204,14 @@ def _make_changes(
     counts: tuple[int, int, int],
     radius: float,
     views: tuple[_View, _View] | None = None,
+    eligible: Callable[[Instance], bool] | None = None,
 ) -> dict[str, list]:
     """Remove, move and add objects close to both routes; returns the change lists (ids).
 
     With ``views`` (session A's and B's, for a sensor that does not see all round), a change must
     also lie in the sensor's view: a removed or moved object in both sessions' views, an added
-    object or a move's new place in session B's.
+    object or a move's new place in session B's. ``eligible`` limits which objects may be removed
+    or moved (a multi-session scenario: those that exist in the earlier session).
     """
     world = scene.world
     n_add, n_rem, n_move = counts
@@ -219,6 +225,7 @@ def _make_changes(
         inst
         for inst in world.instances
         if inst.category == "object"
+        and (eligible is None or eligible(inst))
         and _near(xy_a, inst.x, inst.y, radius)
         and _near(xy_b, inst.x, inst.y, radius)
         and (views is None or all(v.sees(centre(inst.x, inst.y, inst.z, inst.half_size[2])) for v in views))
@@ -448,7 +455,7 @@ def simulate_session(scenario: Scenario, session: str, caster: RayCaster | None 
     inst_status = np.array([i.status in ("added", "moved_to") for i in world.instances], bool)
     inst_agent = np.array([i.category == "agent" for i in world.instances], bool)
     rate = sensor.rate_hz
-    sidx = 0 if session == "a" else 1
+    sidx = plan.stream if plan.stream is not None else (0 if session == "a" else 1)
     for k in range(len(plan.poses)):
         pose = plan.poses[k]
         dirs_s = sensor.directions(k)
@@ -469,7 +476,9 @@ def simulate_session(scenario: Scenario, session: str, caster: RayCaster | None 
         pts = (dirs_s[keep] * rng_m[keep, None]).astype(np.float32)
         inst = inst[keep]
         label = np.zeros(len(inst), np.uint8)
-        if session == "b":
+        if plan.positive is not None:
+            label[plan.positive[inst]] = Label.POSITIVE
+        elif session == "b":
             label[inst_status[inst]] = Label.POSITIVE
         label[inst_agent[inst]] = Label.HIGH_DYNAMIC
         yield Frame(k, int(plan.stamps_ns[k]), pose, pts, intensity[keep], label, inst)

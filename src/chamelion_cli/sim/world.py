@@ -123,6 +123,8 @@ class Instance:
     ``category`` is ``structure`` (never changes), ``object`` (may be added / removed / moved) or
     ``agent`` (high-dynamic). ``status`` is ``static``, ``removed``, ``added``, ``moved_from`` or
     ``moved_to``. ``half_size`` is the half extent of the footprint box (x, y) and the height.
+    In a scenario of more than two sessions ``life`` is (first, last) session it exists in (1-based,
+    inclusive) and ``in_a`` / ``in_b`` are not used.
     """
 
     id: int
@@ -139,6 +141,11 @@ class Instance:
     pair: int | None = None
     prim_slice: tuple[int, int] = (0, 0)
     parts: list[Part] = field(default_factory=list, repr=False)
+    life: tuple[int, int] | None = None
+
+    def present_in(self, k: int) -> bool:
+        """Whether the instance exists in session ``k`` of a multi-session scenario (``life`` set)."""
+        return self.life is not None and self.life[0] <= k <= self.life[1]
 
     def to_json(self) -> dict:
         """A JSON-ready description."""
@@ -159,6 +166,9 @@ class Instance:
         }
         if self.pair is not None:
             out["pair"] = self.pair
+        if self.life is not None:
+            del out["in_a"], out["in_b"]
+            out["sessions"] = list(self.life)
         return out
 
 
@@ -221,6 +231,11 @@ class World:
         present = np.array(
             [(i.in_a if session == "a" else i.in_b) and i.category != "agent" for i in self.instances], bool
         )
+        return present[self.prim_instance] if len(self.prim_instance) else np.zeros(0, bool)
+
+    def present_mask(self, k: int) -> np.ndarray:
+        """Primitives present in session ``k`` of a multi-session scenario (agents excluded)."""
+        present = np.array([i.present_in(k) and i.category != "agent" for i in self.instances], bool)
         return present[self.prim_instance] if len(self.prim_instance) else np.zeros(0, bool)
 
     def caster(
