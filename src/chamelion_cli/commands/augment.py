@@ -116,8 +116,8 @@ def run_augment(
     max_range: float,
     ground: str,
     force: bool,
-    map_ground_share: float = 0.5,
-    min_range: float = 3.0,
+    map_ground_share: float,
+    min_range: float,
 ) -> dict[str, Any]:
     """Check the options, run :func:`~chamelion_cli.augment.pipeline.augment_files` with a progress
     bar, and print the summary table; returns the manifest."""
