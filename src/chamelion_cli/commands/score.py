@@ -9,6 +9,7 @@ import typer
 
 from chamelion_cli.commands._common import PANEL_SCORE
 from chamelion_cli.commands._options import MAP_FRAME, MapFrame, topic_option
+from chamelion_cli.errors import InputError
 
 HELP = """Score one or more detect runs against ground-truth labels; write score.json and report.md.
 
@@ -21,9 +22,15 @@ Each run gets score.json, report.md and pictures (in the run directory, or OUT/<
 --output). Several runs also give one comparison table (comparison.md/.json in --output, default the \
 first run's parent directory).
 
-[bold]Example[/bold]
+A site of `chamelion track` is scored with --truth, against a scenario of `chamelion simulate --sessions N`: \
+per session scan IoU_PC and map PR/RR/F1 against the session before's true world, high-dynamic recall \
+and precision, and map_K's precision and recall against session K's true world (SITE/score.json, \
+SITE/score.md).
+
+[bold]Examples[/bold]
 
   chamelion score demo/run_occ demo/run_vis --session demo/session_b --map demo/prior_map.pcd
+  chamelion score site/ --truth chain/
 """
 
 
@@ -33,13 +40,14 @@ def register(app: typer.Typer) -> None:
     @app.command("score", rich_help_panel=PANEL_SCORE, help=HELP)
     def _cmd(
         runs: list[Path] = typer.Argument(
-            ..., help="Run directories written by `chamelion detect` (or any tool)."
-        ),
-        session: Path = typer.Option(
-            ..., "--session", "-s", help="The session the runs were made on (with labels)."
-        ),
-        map_path: Path = typer.Option(
             ...,
+            help="Run directories written by `chamelion detect` (or any tool); with --truth, one track site.",
+        ),
+        session: Path | None = typer.Option(
+            None, "--session", "-s", help="The session the runs were made on (with labels)."
+        ),
+        map_path: Path | None = typer.Option(
+            None,
             "--map",
             "-m",
             help="The ground-truth prior map (`label` field). If the run used another map (e.g. from "
@@ -54,8 +62,19 @@ def register(app: typer.Typer) -> None:
         ),
         map_frame: MapFrame = MAP_FRAME,
         no_plots: bool = typer.Option(False, "--no-plots", help="Skip the pictures."),
+        truth: Path | None = typer.Option(
+            None,
+            "--truth",
+            help="Score a track site (one SITE argument) against this multi-session scenario.",
+        ),
     ) -> None:
         from rich.console import Console
+
+        if truth is not None:
+            _score_site(runs, truth, session, map_path, output, map_frame)
+            return
+        if session is None or map_path is None:
+            raise InputError("--session and --map are needed to score runs (or --truth SCENARIO for a site)")
 
         from chamelion_cli.score.compare import score_run
         from chamelion_cli.score.report import print_comparison, print_score, write_comparison, write_report
@@ -82,3 +101,29 @@ def register(app: typer.Typer) -> None:
             files = write_comparison(scores, dest)
             print_comparison(console, scores)
             console.print(f"wrote {files['comparison.md']}")
+
+
+def _score_site(
+    runs: list[Path],
+    truth: Path,
+    session: Path | None,
+    map_path: Path | None,
+    output: Path | None,
+    map_frame: str,
+) -> None:
+    """``chamelion score SITE --truth SCENARIO``: the chain's scores into SITE (or --output)."""
+    from rich.console import Console
+
+    from chamelion_cli.score.chain import chain_markdown, score_chain, write_chain_report
+
+    if len(runs) != 1:
+        raise InputError(f"--truth scores one site, got {len(runs)} paths")
+    if session is not None or map_path is not None:
+        raise InputError(
+            "--truth takes the sessions and maps from the site and the scenario: drop --session/--map"
+        )
+    score = score_chain(runs[0], truth, map_frame=map_frame)
+    files = write_chain_report(score, output if output is not None else runs[0])
+    console = Console()
+    console.print(chain_markdown(score), markup=False)
+    console.print(f"wrote {files['score.json']} and {files['score.md']}")
