@@ -186,15 +186,22 @@ def _run(chain: Chain, tmp: Path, progress: Callable[[str, int, int], None] | No
         sc = Scenario(chain.scene, chain.sensor, chain.seed, {plan.name: plan}, {}, 0.0, np.eye(4), voxel)
         acc = _SessionVoxels(voxel)
         tally = np.zeros(256, np.int64)
+        unseen = np.zeros(2, np.int64)  # static points sampled, of those farther than 3 voxels
 
-        def labelled(plan=plan, sc=sc, acc=acc, tally=tally, tree=tree, k=k) -> Iterator[Frame]:
+        def labelled(
+            plan=plan, sc=sc, acc=acc, tally=tally, tree=tree, k=k, unseen=unseen
+        ) -> Iterator[Frame]:
             for fr in simulate_session(sc, plan.name, casters[k]):
                 pm = fr.points_in_map()
                 cand = np.flatnonzero(fr.label == Label.POSITIVE)
-                if len(cand) and tree is not None:
+                if tree is not None:
                     # new since the session before only where farther than a voxel from its world
                     dist, _ = tree.query(pm[cand], k=1, distance_upper_bound=3 * voxel)
                     fr.label[cand[dist <= voxel]] = Label.STATIC
+                    # static points the sessions before never saw, estimated on every 8th one
+                    stat = np.flatnonzero(fr.label == Label.STATIC)[::8]
+                    ds, _ = tree.query(pm[stat], k=1, distance_upper_bound=3 * voxel)
+                    unseen += (len(stat), int((ds > 3 * voxel).sum()))
                 st = ~agent[fr.instance]
                 acc.add(pm[st], fr.instance[st], fr.intensity[st])
                 tally[:] += np.bincount(fr.label, minlength=256)
@@ -225,6 +232,7 @@ def _run(chain: Chain, tmp: Path, progress: Callable[[str, int, int], None] | No
                 "points": int(tally.sum()),
                 "world_points": len(prev[0]),
                 "world_seen_points": int(prev[3].sum()),
+                "static_unseen_before_fraction": round(unseen[1] / unseen[0], 5) if unseen[0] else None,
             }
         )
         timing[f"session_{k}_s"] = time.perf_counter() - t0
