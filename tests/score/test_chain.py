@@ -130,3 +130,47 @@ def test_refusals_are_one_line(
         assert code == 2 and len(lines) == 1, err
         assert lines[0].startswith("chamelion: error:") and text in lines[0], err
     assert not (nosite / "score.json").exists()
+
+
+@pytest.mark.slow
+def test_chain_of_a_simulated_site(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A site laid out by hand as track does it (build-map, then detect per session), 3 simulated sessions."""
+    import shutil
+
+    from chamelion_cli.detect.config import DetectConfig
+    from chamelion_cli.detect.pipeline import detect
+    from chamelion_cli.mapping.build import build_map
+    from chamelion_cli.score.compare import score_run
+    from chamelion_cli.sim.chain_writer import simulate_chain
+
+    truth, site = tmp_path / "truth", tmp_path / "site"
+    summary = simulate_chain(truth, 3, frames=6, seed=201)
+    site.mkdir()
+    build_map(truth / "session_1", site / "map_1.pcd")
+    for k in (2, 3):
+        detect(
+            truth / f"session_{k}",
+            site / f"map_{k - 1}.pcd",
+            site / f"session_{k}",
+            DetectConfig(method="visibility"),
+        )
+        shutil.copy(site / f"session_{k}" / "map_updated.pcd", site / f"map_{k}.pcd")
+    entries = [{"index": k, "status": "done"} for k in (1, 2, 3)]
+    (site / "site.json").write_text(
+        json.dumps({"format": "chamelion-site", "version": 1, "sessions": entries})
+    )
+    assert run(["score", str(site), "--truth", str(truth)]) == 0, capsys.readouterr().err
+    data = json.loads((site / "score.json").read_text())
+    s1, s2, s3 = data["sessions"]
+    # build-map's map of session 1 is session 1's true world, within the tolerance
+    assert s1["map_accuracy"]["precision"] > 0.95 and s1["map_accuracy"]["recall"] > 0.95
+    for k, s in ((2, s2), (3, s3)):
+        labels = summary["sessions"][k - 1]["labels"]
+        hd = s["high_dynamic"]
+        # the truth side counts exactly what the simulator labelled
+        assert hd["tp"] + hd["fn"] == labels["251"] and hd["static"] == labels["0"]
+        direct = score_run(
+            site / f"session_{k}", truth / f"session_{k}", truth / f"world_{k - 1}.pcd", keep_bev=False
+        )
+        assert s["scan"]["tc"] == direct.scan.tc and s["map"]["removed_nc"] == direct.map.removed_nc
+        assert s["scan"]["iou"] > 0.3 and s["map_accuracy"]["precision"] > 0.9
