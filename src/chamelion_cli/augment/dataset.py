@@ -2,8 +2,10 @@
 
 A training directory holds::
 
-    manifest.json        format, seed, configuration, source session, counts, one entry per sample
-    map.npz              points (M, 3) float32: the session's prior map (map frame), label 0;
+    manifest.json        format, seed, configuration, source session, counts, one entry per sample,
+                         local_origin: the set's frame is the map frame minus this (0 unless the
+                         map is georeferenced: float32 could not hold its coordinates)
+    map.npz              points (M, 3) float32: the session's prior map (set's frame), label 0;
                          optional first_scan, last_scan (M,) int32: the first and last scan (by
                          position in the session) that observed each map point, -1 for none
                          (``chamelion train --map-holdout`` needs them; older sets lack them)
@@ -11,8 +13,8 @@ A training directory holds::
                            scan_points  (sum N, 3) float32  sensor frame
                            scan_labels  (sum N,)   uint8    0 static, 1 PC, 255 ignored
                            scan_offsets (S + 1,)   int64
-                           poses        (S, 4, 4)  float64  sensor -> map
-                           nc_points    (sum K, 3) float32  map frame, label 2
+                           poses        (S, 4, 4)  float64  sensor -> set's frame
+                           nc_points    (sum K, 3) float32  set's frame, label 2
                            nc_offsets   (S + 1,)   int64
 
 The map of sample ``s`` is ``map.npz`` plus its ``nc_points`` (label 2); the map is stored once per

@@ -62,6 +62,7 @@ def templates_from_db(
     max_height: float = 3.5,
     min_points: int = 50,
     map_points: np.ndarray | None = None,
+    origin: np.ndarray | None = None,
 ) -> list[ObjectTemplate]:
     """Object templates from an :class:`~chamelion_cli.mapping.object_db.ObjectDatabase`.
 
@@ -69,7 +70,10 @@ def templates_from_db(
     ``min_points`` accumulated points, are left out: a wall fragment or a few stray returns make
     implausible pasted objects. With ``map_points`` (the session's prior map) each template gets
     its :func:`~chamelion_cli.augment.templates.ground_elevation`; without, all stand on the ground.
+    ``origin``: where ``map_points`` are in a local frame, its origin in the map frame (the
+    database's object bases are in the map frame).
     """
+    shift = np.zeros(3) if origin is None else np.asarray(origin, np.float64)
     out = []
     for rec in db:
         acc = np.asarray(rec.accumulated, np.float32).reshape(-1, 3)
@@ -82,7 +86,8 @@ def templates_from_db(
         views: list[np.ndarray | None] = [np.asarray(s.sensor_position, np.float64) for s in rec.snapshots]
         tpl = ObjectTemplate(int(rec.object_id), acc, snaps, views, source=str(getattr(db, "path", "")))
         if map_points is not None:
-            tpl.elevation = ground_elevation(map_points, np.asarray(rec.base, np.float64), tpl.radius)
+            base = np.asarray(rec.base, np.float64) - shift
+            tpl.elevation = ground_elevation(map_points, base, tpl.radius)
         out.append(tpl)
     return out
 
@@ -148,8 +153,12 @@ def augment_session(
     max_range: float = 50.0,
     source: dict[str, Any] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    origin: np.ndarray | None = None,
 ) -> AugmentResult:
     """Compose ``samples`` training samples from ``scans`` and write them to ``out_dir``.
+
+    ``scans``' poses and ``map_points`` are in one frame, the map frame minus ``origin`` (default 0;
+    the manifest records it as ``local_origin``).
 
     ``ground`` maps a sensor-frame scan to a ground mask (default: TRAVEL from
     :mod:`chamelion_cli.geometry.ground`). Scan points beyond ``max_range`` or not finite are
@@ -197,6 +206,7 @@ def augment_session(
         "seed": int(seed),
         "source": source or {},
         "config": {**asdict(cfg), "max_range": max_range},
+        "local_origin": [0.0, 0.0, 0.0] if origin is None else [float(v) for v in origin],
         "objects_available": len(objects),
         "created_with": {"python": platform.python_version()},
     }
@@ -244,15 +254,15 @@ def augment_files(
     output = Path(output)
     read = [session, map_path, objects, poses]
     check_training_output(output, force, read)
-    prior = read_pcd(map_path)
+    map_points, origin = _local_map(read_pcd(map_path, points_dtype=np.float64).points)
     db = load_object_db(objects)
-    templates = templates_from_db(db, map_points=prior.points)
+    templates = templates_from_db(db, map_points=map_points, origin=origin)
     kwargs: dict[str, Any] = {}
     if topic is not None:
         kwargs["topic"] = topic
     if poses is not None:
         kwargs["poses"] = poses
-    scans = [s for s in open_session(session, **kwargs) if s.pose is not None]
+    scans = [_local_pose(s, origin) for s in open_session(session, **kwargs) if s.pose is not None]
     if not scans:
         raise InputError(f"{session}: no scan has a pose")
     segmenter = make_ground_segmenter(ground)
@@ -266,7 +276,7 @@ def augment_files(
     with atomic_dir(output, marker=TRAINING_SET_MARKER, force=force, empty_ok=True, inputs=read) as tmp:
         result = augment_session(
             scans,
-            prior.points,
+            map_points,
             templates,
             tmp,
             samples=samples,
@@ -275,8 +285,35 @@ def augment_files(
             ground=segmenter,
             source=source,
             progress=progress,
+            origin=origin,
         )
     result.scans = len(scans)
     result.objects_usable = len(templates)
     result.objects_in_db = len(db)
     return result
+
+
+def _local_map(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A prior map (float64, map frame) in augmentation's local frame: its finite points within
+    :data:`~chamelion_cli.geometry.local_frame.MAX_EXTENT` of the origin, minus the origin, as
+    float32 (the nearest-neighbour search, the placement and the set written are float32, which
+    spaces georeferenced coordinates half a metre apart), and the origin (0 for a local map, whose
+    points stay the float32 numbers they were)."""
+    from chamelion_cli.geometry.local_frame import choose_origin, within_extent
+
+    origin = choose_origin(points)
+    keep = points[within_extent(points, origin)]
+    return (keep - origin).astype(np.float32), origin
+
+
+def _local_pose(scan: Scan, origin: np.ndarray) -> Scan:
+    """``scan`` with its pose moved into the local frame of ``origin`` (the subtraction in float64)."""
+    from dataclasses import replace
+
+    from chamelion_cli.geometry.local_frame import is_zero
+
+    if is_zero(origin):
+        return scan
+    pose = np.array(scan.pose, dtype=np.float64)
+    pose[:3, 3] -= origin
+    return replace(scan, pose=pose)

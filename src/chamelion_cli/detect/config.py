@@ -102,7 +102,8 @@ class DetectConfig:
 
     The :data:`RECOMMENDABLE` fields may be None: the detector's recommended value, else
     :data:`FALLBACK` (:meth:`resolved` fills them in; the loop always runs on a resolved config).
-    Raises InputError for values out of range.
+    Raises InputError for values out of range (``max_range`` above
+    :data:`~chamelion_cli.geometry.local_frame.MAX_SENSOR_RANGE` included).
     """
 
     method: str = DEFAULT_METHOD
@@ -127,6 +128,13 @@ class DetectConfig:
     def __post_init__(self) -> None:
         if not (0.0 <= self.min_range < self.max_range) or not math.isfinite(self.max_range):
             raise InputError(f"need 0 <= min_range < max_range < inf, got {self.min_range}, {self.max_range}")
+        # imported here: this module stays free of numpy for `chamelion --help`
+        from chamelion_cli.geometry.local_frame import MAX_SENSOR_RANGE
+
+        if self.max_range > MAX_SENSOR_RANGE:  # no return comes from farther (its reason is stated there)
+            raise InputError(
+                f"max_range {self.max_range:g} m is beyond any LiDAR's reach (at most {MAX_SENSOR_RANGE:g} m)"
+            )
         if self.crop_z_min >= self.crop_z_max:
             raise InputError("crop_z_min must be below crop_z_max")
         for name in ("tau_scan", "tau_change", "tau_map"):

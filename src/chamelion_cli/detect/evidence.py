@@ -130,13 +130,16 @@ class FreeSpaceLookup:
 
 
 def resolve_free_space(
-    map_path: str | os.PathLike[str], free_space: str | os.PathLike[str] | Literal[False] | None
+    map_path: str | os.PathLike[str],
+    free_space: str | os.PathLike[str] | Literal[False] | None,
+    map_digest: str | None = None,
 ) -> tuple[FreeSpace | None, Path | None]:
     """The free space a run gates with, and its file: ``None`` takes the file beside the map
     (``prior.free.npz`` for ``prior.pcd``, see :func:`~chamelion_cli.mapping.free_space.free_space_path`)
     when there is one, ``False`` none, a path that file (it must exist). Either file must name the
     bytes of ``map_path`` (:func:`~chamelion_cli.mapping.free_space.read_free_space`): a map beside
-    another map's free space, or one from before the hash, is refused, never used."""
+    another map's free space, or one from before the hash, is refused, never used. ``map_digest``:
+    the SHA-256 of the map's bytes as the run read them (default: the file hashed now)."""
     if free_space is False:
         return None, None
     if free_space is None:
@@ -145,4 +148,4 @@ def resolve_free_space(
             return None, None
     else:
         path = Path(free_space)
-    return read_free_space(path, map_path), path
+    return read_free_space(path, map_path, map_digest=map_digest), path

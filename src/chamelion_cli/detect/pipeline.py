@@ -7,7 +7,7 @@ output into the log-odds filter) and writes the run directory of the data contra
 :class:`~chamelion_cli.detect.rundir.RunDirWriter` (built beside ``out_dir``, renamed into place
 at the end).
 
-Georeferenced maps: the run works in a local frame. :func:`_load_map` reads the map in float64,
+Georeferenced maps: the run works in a local frame. :func:`load_local_map` reads the map in float64,
 picks an origin (:func:`chamelion_cli.geometry.local_frame.choose_origin`: 0 for a map that is
 already local) and subtracts it before anything becomes float32; the session's poses and the
 free space are moved by the same origin, and every output is written back in the input's frame.
@@ -42,9 +42,10 @@ from chamelion_cli.detect.rundir import RUN_MARKER, STAGES, RunDirWriter, RunInp
 from chamelion_cli.errors import InputError, NoOverlapError, PoseError
 from chamelion_cli.geometry.local_frame import MAX_EXTENT, choose_origin, is_zero, within_extent
 from chamelion_cli.io.atomic import check_output
+from chamelion_cli.mapping.free_space import FreeSpace
 from chamelion_cli.types import Label, PriorMap, Scan
 
-__all__ = ["RunSummary", "detect"]
+__all__ = ["LocalPoses", "RunSummary", "detect", "load_local_map"]
 
 # Frames at the start of a session that may miss the map before we call it "no overlap".
 _OVERLAP_PATIENCE = 10
@@ -87,14 +88,10 @@ def detect(
     config = dataclasses.replace(config, options=detector_options(detector, config.options))
     read = [session_path, map_path, poses, free_space or None, config.options.get("model") or None]
     check_output(out, force=force, marker=RUN_MARKER, inputs=read)  # before any work
-    map_in = _load_map(map_path, map_frame)
-    free, free_path = resolve_free_space(map_path, free_space)
-    if free is not None and not is_zero(map_in.origin):
-        # the free space's keys count from its own origin: express it in the run's local frame
-        free = dataclasses.replace(free, origin=tuple((np.asarray(free.origin) - map_in.origin).tolist()))
+    map_in, free, free_path = load_local_map(map_path, map_frame, free_space)
     seed = _local_initial_pose(initial_pose, map_in.origin)
     opened = open_session(session_path, topic=topic, poses=poses, pose_topic=pose_topic, map_frame=map_frame)
-    session = _LocalPoses(opened, map_in.origin)
+    session = LocalPoses(opened, map_in.origin)
     pose_source = str(getattr(session, "pose_source", "none") or "none")
     # Multi-session alignment (see chamelion_cli.align.hook): poses aligned to the prior map when
     # asked for (align=True / initial_pose) or, with align=None, when the session's poses are
@@ -146,7 +143,7 @@ class _MapInput:
     skipped: dict[str, int]
 
 
-class _LocalPoses:
+class LocalPoses:
     """A session whose scans' poses are moved into the run's local frame (minus ``origin``).
 
     Scans whose pose is not finite or puts the sensor farther than
@@ -355,13 +352,29 @@ def _stream(
     return summary
 
 
-def _load_map(map_path: str | os.PathLike[str], map_frame: str) -> _MapInput:
-    """The map as read (float64 where the file's coordinates are) and in the run's local frame."""
-    from chamelion_cli.io.pcd import read_pcd, read_pcd_header
+def load_local_map(
+    map_path: str | os.PathLike[str],
+    map_frame: str,
+    free_space: str | os.PathLike[str] | Literal[False] | None,
+) -> tuple[_MapInput, FreeSpace | None, Path | None]:
+    """The prior map as read and in the run's local frame, the free space the run gates with
+    (:func:`~chamelion_cli.detect.evidence.resolve_free_space`, checked against the very bytes
+    read) moved into that frame, and its file. What ``detect`` and ``tune`` run on."""
+    map_in, digest = _load_map(map_path, map_frame)
+    free, free_path = resolve_free_space(map_path, free_space, digest)
+    if free is not None and not is_zero(map_in.origin):
+        # the free space's keys count from its own origin: express it in the run's local frame
+        free = dataclasses.replace(free, origin=tuple((np.asarray(free.origin) - map_in.origin).tolist()))
+    return map_in, free, free_path
 
-    header = read_pcd_header(map_path)
+
+def _load_map(map_path: str | os.PathLike[str], map_frame: str) -> tuple[_MapInput, str]:
+    """The map as read (float64 where the file's coordinates are) and in the run's local frame,
+    and the SHA-256 of the bytes it was read from."""
+    from chamelion_cli.io.pcd import read_pcd_hashed
+
+    prior, header, digest = read_pcd_hashed(map_path, frame_id=map_frame, points_dtype=np.float64)
     wide = any(s > 4 for f, s in zip(header.fields, header.sizes, strict=True) if f in ("x", "y", "z"))
-    prior = read_pcd(map_path, frame_id=map_frame, points_dtype=np.float64)
     p64 = prior.points
     finite = np.isfinite(p64).all(axis=1)
     if not finite.any():
@@ -373,7 +386,7 @@ def _load_map(map_path: str | os.PathLike[str], map_frame: str) -> _MapInput:
     skipped = {"non_finite": int(np.count_nonzero(~finite)), "far": int(np.count_nonzero(finite & ~keep))}
     if not wide:  # float32 coordinates: the outputs keep them as they were
         prior = dataclasses.replace(prior, points=p64.astype(np.float32))
-    return _MapInput(prior, PriorMap(local, prior.fields, map_frame), origin, skipped)
+    return _MapInput(prior, PriorMap(local, prior.fields, map_frame), origin, skipped), digest
 
 
 def _local_initial_pose(initial_pose: str | None, origin: np.ndarray) -> np.ndarray | None:

@@ -36,8 +36,8 @@ import numpy as np
 from chamelion_cli.detect.config import FALLBACK, DetectConfig
 from chamelion_cli.detect.decision import FrameOutputs, decide
 from chamelion_cli.detect.detectors.base import get_detector
-from chamelion_cli.detect.evidence import resolve_free_space
 from chamelion_cli.detect.map_update import LogOddsMap
+from chamelion_cli.detect.pipeline import LocalPoses, load_local_map
 from chamelion_cli.detect.processor import FrameProcessor, map_change
 from chamelion_cli.errors import InputError
 from chamelion_cli.score.metrics import MapCounts, ScanCounts, map_counts, scan_counts
@@ -140,7 +140,6 @@ def record(scenario: Path, config: DetectConfig, *, fusion: bool, name: str = ""
     """Run ``config``'s detector over the scenario's session B once (with ``fusion``, the fused
     visibility detector too) and keep what :func:`replay` needs. Raises InputError for a folder
     that is not a labelled scenario."""
-    from chamelion_cli.io.pcd import read_pcd
     from chamelion_cli.io.session import open_session
 
     sc = Path(scenario)
@@ -149,22 +148,28 @@ def record(scenario: Path, config: DetectConfig, *, fusion: bool, name: str = ""
         raise InputError(
             f"{sc}: not a scenario (needs session_b/ and prior_map.pcd, as `chamelion simulate` writes)"
         )
-    prior = read_pcd(map_path)
+    # detect's own loading: a georeferenced map and its poses in the same local frame, the free
+    # space moved into it and checked against the map bytes read
+    map_in, free, _ = load_local_map(map_path, "map", None)
+    prior = map_in.prior
     if "label" not in prior.fields:
         raise InputError(f"{map_path}: no ground-truth 'label' field to tune against")
-    free, _ = resolve_free_space(map_path, None)
     detector = get_detector(config.method, **config.options)
-    proc = FrameProcessor(prior, detector, config, free_space=free, fused=fusion)
+    proc = FrameProcessor(map_in.local, detector, config, free_space=free, fused=fusion)
     frames = []
-    for scan in open_session(session_path):
-        if scan.pose is None:
-            continue
-        if "label" not in scan.fields:
-            raise InputError(f"{session_path}: scan {scan.index} has no ground-truth 'label' field")
-        outputs = proc.infer(proc.make_frame(scan))
-        if outputs.free_space is not None:
-            outputs.free_space.resolve_all()  # asked again by every replay
-        frames.append((np.asarray(scan.fields["label"]).astype(np.int64), outputs))
+    session = LocalPoses(open_session(session_path), map_in.origin)
+    try:
+        for scan in session:
+            if scan.pose is None:
+                continue
+            if "label" not in scan.fields:
+                raise InputError(f"{session_path}: scan {scan.index} has no ground-truth 'label' field")
+            outputs = proc.infer(proc.make_frame(scan))
+            if outputs.free_space is not None:
+                outputs.free_space.resolve_all()  # asked again by every replay
+            frames.append((np.asarray(scan.fields["label"]).astype(np.int64), outputs))
+    finally:
+        session.close()
     if not frames:
         raise InputError(f"{session_path}: no scans with poses")
     return Recording(

@@ -25,7 +25,7 @@ from chamelion_cli.io.atomic import atomic_write_bytes
 from chamelion_cli.io.write_errors import make_parent
 from chamelion_cli.types import PriorMap
 
-__all__ = ["PcdHeader", "read_pcd", "read_pcd_header", "write_pcd"]
+__all__ = ["PcdHeader", "read_pcd", "read_pcd_hashed", "read_pcd_header", "write_pcd"]
 
 _TYPES = {
     ("I", 1): np.int8,
@@ -189,13 +189,48 @@ def read_pcd(
     not match the header's point count.
     """
     path = Path(path)
-    header = read_pcd_header(path)
+    data = _read_file(path)
+    header = _parse_header(path, data[:_MAX_HEADER_BYTES])
+    return _parse_pcd(path, memoryview(data)[header.data_offset :], header, frame_id, points_dtype)
+
+
+def read_pcd_hashed(
+    path: str | os.PathLike[str], frame_id: str = "map", *, points_dtype: type[np.floating] = np.float32
+) -> tuple[PriorMap, PcdHeader, str]:
+    """:func:`read_pcd`, with the header and the SHA-256 (hex) of the very bytes parsed.
+
+    The file is read once: header, points and digest all come from the same bytes, so a file
+    replaced while it is read cannot give one file's points and another's digest (what a free-space
+    file names its map by, :func:`chamelion_cli.mapping.free_space.map_sha256`).
+    """
+    import hashlib
+
+    path = Path(path)
+    data = _read_file(path)
+    header = _parse_header(path, data[:_MAX_HEADER_BYTES])
+    prior = _parse_pcd(path, memoryview(data)[header.data_offset :], header, frame_id, points_dtype)
+    return prior, header, hashlib.sha256(data).hexdigest()
+
+
+def _read_file(path: Path) -> bytes:
+    """The bytes of ``path``; :class:`InputError` where it cannot be read."""
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, expected a .pcd file") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+
+
+def _parse_pcd(
+    path: Path, payload: memoryview, header: PcdHeader, frame_id: str, points_dtype: type[np.floating]
+) -> PriorMap:
+    """The cloud of ``payload`` (the data after the header) as ``header`` describes it."""
     dtype = header.dtype()
     assert dtype.names is not None  # a structured dtype, one field per PCD field
     n = header.points
-    with path.open("rb") as fh:
-        fh.seek(header.data_offset)
-        payload = fh.read()
     if header.data == "binary":
         need = n * dtype.itemsize
         if len(payload) < need:
@@ -215,7 +250,7 @@ def read_pcd(
     elif header.data == "binary_compressed":
         columns = _read_compressed(path, payload, header, dtype)
     else:
-        columns = _read_ascii(path, payload, header, dtype)
+        columns = _read_ascii(path, bytes(payload), header, dtype)
 
     names = list(dtype.names)
     missing = [c for c in "xyz" if c not in names]
@@ -242,7 +277,9 @@ def read_pcd(
     return PriorMap(points=points, fields=fields, frame_id=frame_id)
 
 
-def _read_compressed(path: Path, payload: bytes, header: PcdHeader, dtype: np.dtype) -> dict[str, np.ndarray]:
+def _read_compressed(
+    path: Path, payload: memoryview, header: PcdHeader, dtype: np.dtype
+) -> dict[str, np.ndarray]:
     import lzf
 
     n = header.points
@@ -269,7 +306,7 @@ def _read_compressed(path: Path, payload: bytes, header: PcdHeader, dtype: np.dt
         raw = b""
     else:
         try:
-            raw = lzf.decompress(payload[8 : 8 + int(csize)], int(usize))
+            raw = lzf.decompress(bytes(payload[8 : 8 + int(csize)]), int(usize))
         except Exception as exc:  # python-lzf raises ValueError or a bare error on corrupt data
             raise InputError(f"{path}: PCD binary_compressed data is corrupt ({exc})") from None
         if raw is None or len(raw) != need:

@@ -56,6 +56,7 @@ __all__ = [
     "free_space_path",
     "map_sha256",
     "read_free_space",
+    "update_free_space",
     "write_free_space",
 ]
 
@@ -167,6 +168,31 @@ def free_space_from_scans(
     return builder.result()
 
 
+def update_free_space(prior: FreeSpace | None, seen: FreeSpace, surfaces: np.ndarray) -> FreeSpace:
+    """The free space of an updated map: ``prior``'s voxels plus those a later session's rays
+    crossed (``seen``, built with ``prior``'s voxel and margin, keys from ``prior``'s origin), minus
+    the voxels of ``surfaces`` (points (N, 3) the map gained, relative to that origin): where the
+    later session saw something new, the space is no longer free. ``prior`` None: ``seen`` alone.
+    The result names no map yet (its ``map_sha256`` is None) and keeps ``prior``'s origin."""
+    if prior is not None and (prior.voxel != seen.voxel or prior.margin != seen.margin):
+        raise ValueError(
+            f"free spaces of voxel {prior.voxel:g} m, margin {prior.margin:g} m and voxel "
+            f"{seen.voxel:g} m, margin {seen.margin:g} m cannot be merged"
+        )
+    keys = seen.keys if prior is None else np.union1d(prior.keys, seen.keys)
+    pts = np.asarray(surfaces, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) and len(keys):
+        coords = voxel_coords(pts, seen.voxel)
+        occupied = np.unique(pack_keys(coords[packable(coords)]))
+        keys = keys[~np.isin(keys, occupied, assume_unique=True)]
+    scans = seen.scans + (0 if prior is None else prior.scans)
+    origin = (0.0, 0.0, 0.0) if prior is None else prior.origin
+    return FreeSpace(
+        float(seen.voxel), np.asarray(keys, dtype=np.int64), float(seen.margin), scans, None, origin
+    )
+
+
 def free_space_path(prior_path: str | os.PathLike) -> Path:
     """Where the free space of a prior map lives: ``prior.pcd`` -> ``prior.free.npz``."""
     p = Path(prior_path)
@@ -223,9 +249,12 @@ def _rebuild_hint(map_path: str | os.PathLike) -> str:
 _CORRUPT = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error, struct.error)
 
 
-def read_free_space(path: str | os.PathLike, map_path: str | os.PathLike | None = None) -> FreeSpace:
+def read_free_space(
+    path: str | os.PathLike, map_path: str | os.PathLike | None = None, *, map_digest: str | None = None
+) -> FreeSpace:
     """Read a free-space file; :class:`InputError` if it is not one, is damaged, or (with
-    ``map_path``) does not name that map file's bytes."""
+    ``map_path``) does not name that map file's bytes (``map_digest``: their SHA-256 as the caller
+    read them, see :func:`check_map`)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"free-space file {path} does not exist")
@@ -259,18 +288,26 @@ def read_free_space(path: str | os.PathLike, map_path: str | os.PathLike | None 
         voxel, keys, margin, scans, digest, (float(origin[0]), float(origin[1]), float(origin[2]))
     )
     if map_path is not None:
-        check_map(free, path, map_path)
+        check_map(free, path, map_path, map_digest)
     return free
 
 
-def check_map(free: FreeSpace, path: str | os.PathLike, map_path: str | os.PathLike) -> None:
-    """:class:`InputError` unless ``free`` (read from ``path``) names the bytes of ``map_path``."""
+def check_map(
+    free: FreeSpace, path: str | os.PathLike, map_path: str | os.PathLike, digest: str | None = None
+) -> None:
+    """:class:`InputError` unless ``free`` (read from ``path``) names the bytes of ``map_path``.
+
+    ``digest``: the SHA-256 of the map's bytes as the caller parsed them
+    (:func:`chamelion_cli.io.pcd.read_pcd_hashed`); give it wherever the map was read already, since
+    hashing the file again would check whatever lies at ``map_path`` now, not the map in use (a map
+    replaced between the two reads would pass). None: hash the file now.
+    """
     if free.map_sha256 is None:
         raise InputError(
             f"{path} does not name its map (written by an older chamelion), so it cannot be checked "
             f"against {map_path}; {_rebuild_hint(map_path)}"
         )
-    if free.map_sha256 != map_sha256(map_path):
+    if free.map_sha256 != (digest or map_sha256(map_path)):
         raise InputError(
             f"{path} belongs to another map than {map_path} (the two were not written together, e.g. "
             f"by a build-map cut short); {_rebuild_hint(map_path)}"

@@ -154,17 +154,34 @@ def _check_probability(values: np.ndarray, where: str) -> None:
 def transfer_labels(
     src_points: np.ndarray, src_labels: np.ndarray, dst_points: np.ndarray, radius: float
 ) -> np.ndarray:
-    """Label of the nearest source point within ``radius`` for each destination point (65535: none)."""
+    """Label of the nearest source point within ``radius`` for each destination point (65535: none).
+
+    Both clouds are moved into one local frame first, the source's
+    (:func:`~chamelion_cli.geometry.local_frame.choose_origin`, subtracted in float64): the search
+    runs in float32, which spaces georeferenced coordinates (10^6 m) half a metre apart, more than
+    any ``radius``; a local cloud keeps the origin 0 and its float32 numbers. Points that are not
+    finite or lie farther than :data:`~chamelion_cli.geometry.local_frame.MAX_EXTENT` from the
+    origin take no part: such a destination point stays unlabelled.
+    """
+    from chamelion_cli.geometry.local_frame import choose_origin, within_extent
     from chamelion_cli.geometry.neighbors import NearestNeighbors
 
-    finite = np.isfinite(src_points).all(axis=1)
-    nn = NearestNeighbors(src_points[finite])
-    dist, idx = nn.query(np.nan_to_num(dst_points, nan=1e9), k=1, max_distance=radius)
-    lab = np.asarray(src_labels).reshape(-1)[finite]
-    out = np.full(len(dst_points), _UNLABELLED, dtype=np.int64)
+    src = np.asarray(src_points).reshape(-1, 3)
+    dst = np.asarray(dst_points).reshape(-1, 3)
+    origin = choose_origin(src)
+    keep_src, keep_dst = within_extent(src, origin), within_extent(dst, origin)
+    nn = NearestNeighbors(_local(src[keep_src], origin))
+    dist, idx = nn.query(_local(dst[keep_dst], origin), k=1, max_distance=radius)
+    lab = np.asarray(src_labels).reshape(-1)[keep_src]
     hit = np.isfinite(dist) & (idx < len(lab))
-    out[hit] = lab[idx[hit]]
+    out = np.full(len(dst), _UNLABELLED, dtype=np.int64)
+    out[np.flatnonzero(keep_dst)[hit]] = lab[idx[hit]]
     return out
+
+
+def _local(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """``points - origin`` as float32, the subtraction in float64 (unchanged where ``origin`` is 0)."""
+    return (np.asarray(points, dtype=np.float64) - origin).astype(np.float32)
 
 
 def _sample(rng: np.random.Generator, idx: np.ndarray, n: int) -> np.ndarray:
@@ -197,10 +214,11 @@ def score_run(
     labels_path = run / "map_labels.pcd"
     if not labels_path.is_file():
         raise InputError(f"{run}: no map_labels.pcd (the data contract's per-prior-point prediction)")
-    prior = read_pcd(prior_map, frame_id=map_frame)
+    # float64: a georeferenced map's coordinates exact, for the comparison and the label transfer
+    prior = read_pcd(prior_map, frame_id=map_frame, points_dtype=np.float64)
     if "label" not in prior.fields:
         raise InputError(f"{prior_map}: the prior map has no `label` field (ground truth) to score against")
-    pred_map = read_pcd(labels_path, frame_id=map_frame)
+    pred_map = read_pcd(labels_path, frame_id=map_frame, points_dtype=np.float64)
     if "change" not in pred_map.fields:
         raise InputError(f"{labels_path}: no `change` field")
     gt_map = np.asarray(prior.fields["label"]).reshape(-1)
