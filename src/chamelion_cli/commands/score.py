@@ -125,5 +125,6 @@ def _score_site(
     score = score_chain(runs[0], truth, map_frame=map_frame)
     files = write_chain_report(score, output if output is not None else runs[0])
     console = Console()
-    console.print(chain_markdown(score), markup=False)
+    # soft_wrap: the Markdown table's rows stay one line each, whatever the terminal's width
+    console.print(chain_markdown(score), markup=False, soft_wrap=True)
     console.print(f"wrote {files['score.json']} and {files['score.md']}")
