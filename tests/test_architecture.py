@@ -28,6 +28,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("mapping", "sim", "augment", "align"),
     ("model",),
     ("detect",),
+    ("track",),
     ("score",),
     ("commands",),
     ("cli", "__init__"),

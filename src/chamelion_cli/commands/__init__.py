@@ -9,9 +9,10 @@ from chamelion_cli.commands import (
     score,
     score_map,
     simulate,
+    track,
     train,
     tune,
 )
 
 # Order here is the order in `chamelion --help` within each panel.
-ALL = [info, simulate, build_map, score_map, augment, train, tune, detect, score, align]
+ALL = [info, simulate, build_map, score_map, augment, train, tune, detect, track, score, align]
