@@ -89,6 +89,35 @@ def test_chain_counts_by_hand(chain: tuple[Path, Path]) -> None:
     assert math.isclose(hd.recall, 2 / 3) and math.isclose(hd.precision, 2 / 3)
 
 
+def test_objects_added_before_flagged_new_again(chain: tuple[Path, Path]) -> None:
+    """Session 3 sees object 7, which session 2 added: its static points called new again are counted."""
+    site, truth = chain
+    data = json.loads((truth / "scenario.json").read_text())
+    data["sessions"].append({"index": 3, "bag": "session_3", "world": "world_3.pcd", "poses": "poses_3.tum"})
+    data["objects"] = [{"id": 7, "category": "object", "sessions": [2, 3]}, {"id": 8, "category": "object"}]
+    (truth / "scenario.json").write_text(json.dumps(data))
+    labels, change = np.array([0, 0, 0, 251], np.uint8), np.array([1, 0, 1, 251], np.uint8)
+    _bag(truth / "session_3", "/lidar/points", [{**_xyz(4), "label": labels}])
+    (truth / "poses_3.tum").write_text(f"{T0 // 10**9}.000000000 0 0 0 0 0 0 1\n")
+    # the scan's points are (1, 2, 0) .. (4, 2, 0): the first two on object 7, the others on the ground
+    world_3 = [(1.0, 2, 0), (2.0, 2, 0), (3.0, 2, 0), (4.0, 2, 0)]
+    _pcd(truth / "world_3.pcd", world_3, label=np.zeros(4, np.uint8), seen=np.ones(4, np.uint8),
+         instance=np.array([7, 7, 0, 0], np.int32))  # fmt: skip
+    run3 = site / "session_3"
+    run3.mkdir()
+    (run3 / "run.json").write_text(json.dumps({"method": "hand"}))
+    _bag(run3 / "bag", "/chamelion/scans", [{**_xyz(4), "change": change}])
+    _pcd(run3 / "map_labels.pcd", WORLD_2, change=np.zeros(3, np.uint8))
+    _pcd(site / "map_3.pcd", world_3)
+    manifest = json.loads((site / "site.json").read_text())
+    manifest["sessions"].append({"index": 3, "status": "done"})
+    (site / "site.json").write_text(json.dumps(manifest))
+    _, s2, s3 = score_chain(site, truth).sessions
+    assert s2.reflagged is None  # session 1 added nothing
+    assert s3.reflagged is not None and (s3.reflagged.points, s3.reflagged.flagged) == (2, 1)
+    assert s3.high_dynamic is not None and (s3.high_dynamic.tp, s3.high_dynamic.static) == (1, 3)
+
+
 def test_chain_cli_writes_reports(chain: tuple[Path, Path], capsys: pytest.CaptureFixture[str]) -> None:
     site, truth = chain
     assert run(["score", str(site), "--truth", str(truth)]) == 0, capsys.readouterr().err

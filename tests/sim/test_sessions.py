@@ -78,7 +78,7 @@ def test_layout(chain: tuple[Path, dict]) -> None:
     assert "1" not in sj["sessions"][0]["labels"] and sj["sessions"][1]["labels"]["1"] > 0
     for k in (1, 2, 3):
         w = read_pcd(out / f"world_{k}.pcd")
-        assert {"intensity", "label", "seen"} <= set(w.fields)
+        assert {"intensity", "label", "seen", "instance"} <= set(w.fields)
         labels = set(np.unique(w.fields["label"]).tolist())
         # what goes in session k + 1 is 2; the last world has no next session
         assert labels == ({0} if k == 3 else {0, 2})
@@ -90,6 +90,7 @@ def test_layout(chain: tuple[Path, dict]) -> None:
     in1 = np.any([_in_box(w1.points, o) for o in gone], axis=0)
     in2 = np.any([_in_box(w2.points, o) for o in gone], axis=0)
     assert in1.sum() > 0 and (w1.fields["label"][in1] == 2).mean() > 0.9 and in2.sum() == 0
+    assert set(np.unique(w1.fields["instance"][in1]).tolist()) <= {0, *sj["changes"][0]["removed"]}
 
 
 def test_session_3_is_labelled_against_world_2(additions: tuple[Path, dict]) -> None:

@@ -84,6 +84,23 @@ class HighDynamicCounts:
 
 
 @dataclass
+class ReflagCounts:
+    """Session K's static points on objects added in session K - 1: already in the world, so not new."""
+
+    points: int = 0  # truth 0 points of session K on an object that session K - 1 added
+    flagged: int = 0  # of those, called new (1) by the run
+
+    @property
+    def rate(self) -> float:
+        """The share of those points the run called new again."""
+        return _ratio(self.flagged, self.points)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Counts and rate, JSON-ready."""
+        return {**asdict(self), "rate": self.rate}
+
+
+@dataclass
 class MapAccuracy:
     """``map_K`` against ``world_K``: precision over the map's points, recall over what session K saw."""
 
@@ -116,6 +133,7 @@ class SessionScore:
     map_accuracy: MapAccuracy
     run: RunScore | None = None
     high_dynamic: HighDynamicCounts | None = None
+    reflagged: ReflagCounts | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (the run's per-frame rows left out: they are in the run's own score)."""
@@ -127,6 +145,8 @@ class SessionScore:
             out["missing_frames"] = self.run.missing_frames
         if self.high_dynamic is not None:
             out["high_dynamic"] = self.high_dynamic.to_dict()
+        if self.reflagged is not None:
+            out["reflagged"] = self.reflagged.to_dict()
         return out
 
 
@@ -184,29 +204,72 @@ def _truth_sessions(truth: Path) -> dict[int, dict[str, Any]]:
             f"{truth} is a two-session scenario (no sessions list in scenario.json): "
             "a chain is scored against `chamelion simulate --sessions N` with N >= 3"
         )
-    return {int(e["index"]): {**e, "voxel_m": float(data["voxel_m"])} for e in entries}
+    added: dict[int, list[int]] = {}
+    for obj in data.get("objects", []):
+        life = obj.get("sessions")
+        if obj.get("category") == "object" and life and life[0] > 1:
+            added.setdefault(int(life[0]), []).append(int(obj["id"]))
+    return {
+        int(e["index"]): {**e, "voxel_m": float(data["voxel_m"]), "added": added.get(int(e["index"]), [])}
+        for e in entries
+    }
+
+
+@dataclass
+class _Reflag:
+    """What the re-flag count needs: session K's true poses, world K and the objects K - 1 added."""
+
+    poses: Path
+    world: Path
+    added: list[int]
+    tolerance: float
 
 
 def high_dynamic_counts(
-    run: str | os.PathLike[str], session: str | os.PathLike[str], map_frame: str = "map"
-) -> HighDynamicCounts:
+    run: str | os.PathLike[str],
+    session: str | os.PathLike[str],
+    map_frame: str = "map",
+    reflag: _Reflag | None = None,
+) -> tuple[HighDynamicCounts, ReflagCounts | None]:
     """Count 251 in a run's annotated scans against 251 in the session's labels (scans matched by stamp).
 
-    A session scan the run has no prediction for counts as flagged nowhere.
+    A session scan the run has no prediction for counts as flagged nowhere. With ``reflag``, also
+    count the session's static points on objects the session before added (a point is on the
+    object of its nearest true-world point within the tolerance) and how many the run called new.
     """
     from chamelion_cli.io.runbag import read_run_scans
     from chamelion_cli.io.session import open_session
 
     preds = {stamp: change for _, stamp, change in read_run_scans(run, map_frame=map_frame)}
     counts = HighDynamicCounts()
-    gt_session = open_session(session, require_poses=False)
+    again = None
+    nn = inst = None
+    if reflag is not None and reflag.added:
+        from chamelion_cli.geometry.neighbors import NearestNeighbors
+        from chamelion_cli.io.pcd import read_pcd
+
+        world = read_pcd(reflag.world, frame_id=map_frame)
+        if "instance" not in world.fields:
+            raise InputError(f"{reflag.world}: no `instance` field (a true world of `simulate --sessions N`)")
+        nn = NearestNeighbors(np.asarray(world.points, np.float64))
+        inst = np.r_[np.asarray(world.fields["instance"]).reshape(-1), -1]  # -1: no world point near
+        again = ReflagCounts()
+    poses = reflag.poses if again is not None and reflag is not None else None
+    gt_session = open_session(session, poses=poses, map_frame=map_frame, require_poses=poses is not None)
     try:
         for scan in gt_session:
             label = np.asarray(scan.fields["label"]).reshape(-1)
             pred = preds.get(scan.stamp_ns)
-            flagged = np.zeros(label.size, bool) if pred is None else np.asarray(pred).reshape(-1) == 251
+            change = np.zeros(label.size, np.uint8) if pred is None else np.asarray(pred).reshape(-1)
+            flagged = change == Label.HIGH_DYNAMIC
             if flagged.size != label.size:
                 raise InputError(f"{run}: the prediction for scan {scan.index} has another number of points")
+            if again is not None and nn is not None and inst is not None and reflag is not None:
+                static = np.flatnonzero(label == Label.STATIC)
+                _, idx = nn.query(scan.points_in_map()[static], k=1, max_distance=reflag.tolerance)
+                on = static[np.isin(inst[np.minimum(idx, len(inst) - 1)], reflag.added)]
+                again.points += len(on)
+                again.flagged += int(np.count_nonzero(change[on] == Label.POSITIVE))
             moving = label == Label.HIGH_DYNAMIC
             counts.tp += int(np.count_nonzero(moving & flagged))
             counts.fp += int(np.count_nonzero(~moving & flagged))
@@ -216,7 +279,7 @@ def high_dynamic_counts(
             counts.static_flagged += int(np.count_nonzero(static & flagged))
     finally:
         gt_session.close()
-    return counts
+    return counts, again
 
 
 def map_accuracy(
@@ -272,13 +335,18 @@ def score_chain(
         if missing:
             out.not_scored.append({"session": k, "missing": missing})
             continue
-        acc = map_accuracy(map_k, truth_dir / rec["world"], map_tolerance(rec["voxel_m"]), map_frame)
+        tol = map_tolerance(rec["voxel_m"])
+        acc = map_accuracy(map_k, truth_dir / rec["world"], tol, map_frame)
         entry = SessionScore(k, acc)
         if k > 1:
             bag = truth_dir / rec["bag"]
             prev_world = truth_dir / truth_sessions[k - 1]["world"]
             entry.run = score_run(run_k, bag, prev_world, map_frame=map_frame, keep_bev=False)
-            entry.high_dynamic = high_dynamic_counts(run_k, bag, map_frame)
+            before = truth_sessions[k - 1]["added"]
+            reflag = (
+                _Reflag(truth_dir / rec["poses"], truth_dir / rec["world"], before, tol) if before else None
+            )
+            entry.high_dynamic, entry.reflagged = high_dynamic_counts(run_k, bag, map_frame, reflag)
         out.sessions.append(entry)
     return out
 
@@ -298,16 +366,16 @@ def chain_markdown(score: ChainScore) -> str:
         if score.sessions
         else "",
         "",
-        "| session | IoU_PC | PR | RR | F1 | 251 recall | 251 precision | static as 251 | map precision | "
-        "map recall |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| session | IoU_PC | PR | RR | F1 | 251 recall | 251 precision | static as 251 | new again | "
+        "map precision | map recall |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in score.sessions:
         r, h, a = s.run, s.high_dynamic, s.map_accuracy
         cells = [str(s.index)]
         cells += [_pct(v) for v in ((r.scan.iou, r.map.pr, r.map.rr, r.map.f1) if r else (math.nan,) * 4)]
         cells += [_pct(v) for v in ((h.recall, h.precision, h.static_rate) if h else (math.nan,) * 3)]
-        cells += [_pct(a.precision), _pct(a.recall)]
+        cells += [_pct(s.reflagged.rate if s.reflagged else math.nan), _pct(a.precision), _pct(a.recall)]
         lines.append("| " + " | ".join(cells) + " |")
     for n in score.not_scored:
         lines.append(f"\nSession {n['session']} not scored: {', '.join(n['missing'])} missing.")

@@ -171,9 +171,14 @@ def _run(chain: Chain, tmp: Path, progress: Callable[[str, int, int], None] | No
         pts, inten, inst, seen = w
         nxt = k + 1 <= n
         lab = _world_labels(pts, inst, presence[k] if nxt else None, casters.get(k + 1), voxel)
-        write_pcd(
-            tmp / f"world_{k}.pcd", pts, {"intensity": inten, "label": lab, "seen": seen.astype(np.uint8)}
-        )
+        # instance: the world object each point is on (0 the ground), as scenario.json's objects
+        fields = {
+            "intensity": inten,
+            "label": lab,
+            "seen": seen.astype(np.uint8),
+            "instance": inst.astype(np.int32),
+        }
+        write_pcd(tmp / f"world_{k}.pcd", pts, fields)
         return _label_counts(lab)
 
     for k, plan in enumerate(chain.sessions, start=1):
