@@ -85,7 +85,8 @@ def test_run_directory_follows_the_contract(runs, inputs, scene):
     assert info["summary"]["num_scans"] == len(scene.scans)
     rows = (rd / "frames.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + len(scene.scans)
-    assert rows[0].split(",")[-6:] == ["t_read", "t_crop", "t_detect", "t_decide", "t_update", "t_write"]
+    stages = ["t_read", "t_dynamic", "t_crop", "t_detect", "t_decide", "t_update", "t_write"]
+    assert rows[0].split(",")[-7:] == stages
 
     # annotated scans: exactly the input points in input order, with the contract's fields
     src = list(open_session(inputs / "session"))
@@ -112,7 +113,9 @@ def test_run_directory_follows_the_contract(runs, inputs, scene):
     np.testing.assert_array_equal(labels.points, scene.prior.points)
     np.testing.assert_array_equal(labels.fields["change"], maps[-1].fields["change"])
     updated = read_pcd(rd / "map_updated.pcd")
-    assert updated.num_points == int(np.count_nonzero(labels.fields["change"] == 0))
+    assert int(np.count_nonzero(updated.fields["source"] == 0)) == int(
+        np.count_nonzero(labels.fields["change"] == 0)
+    )
     assert set(np.unique(labels.fields["change"]).tolist()) <= {0, 2}
     meta = open_session(rd / "bag", topic="/chamelion/scans").metadata
     assert json.loads(meta["chamelion.config"])["method"] == "visibility"

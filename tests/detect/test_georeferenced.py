@@ -144,9 +144,8 @@ def test_outputs_are_written_in_the_inputs_frame(worlds, tmp_path):
     labels = read_pcd(run / "map_labels.pcd", points_dtype=np.float64)
     np.testing.assert_array_equal(labels.points, prior.points)  # bit for bit, not rounded
     kept = labels.fields["change"] != 2
-    np.testing.assert_array_equal(
-        read_pcd(run / "map_updated.pcd", points_dtype=np.float64).points, prior.points[kept]
-    )
+    updated = read_pcd(run / "map_updated.pcd", points_dtype=np.float64)
+    np.testing.assert_array_equal(updated.points[updated.fields["source"] == 0], prior.points[kept])
     # /tf carries the poses in the map frame, as the session gave them
     given = [s.pose for s in open_session(worlds / "geo_session")]
     used = [s.pose for s in open_session(find_run_bag(run), topic=SCANS_TOPIC)]

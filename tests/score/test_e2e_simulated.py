@@ -69,7 +69,9 @@ def test_outputs_and_input_order(scored):
         labels = read_pcd(rd / "map_labels.pcd")
         np.testing.assert_array_equal(labels.points, prior.points)
         kept = read_pcd(rd / "map_updated.pcd")
-        assert kept.num_points == int(np.count_nonzero(labels.fields["change"] == 0))
+        assert int(np.count_nonzero(kept.fields["source"] == 0)) == int(
+            np.count_nonzero(labels.fields["change"] == 0)
+        )
         assert "label" not in kept.fields
 
 

@@ -168,6 +168,11 @@ def register(app: typer.Typer) -> None:
             f"Default: {_d('publish_every')}.",
             show_default=False,
         ),
+        no_insert: bool = typer.Option(
+            False,
+            "--no-insert",
+            help="Do not grow the updated map: map_updated.pcd holds only the kept prior points.",
+        ),
         opt: list[str] = typer.Option([], "--opt", help="Detector option KEY=VALUE (repeatable)."),
         align: bool | None = typer.Option(
             None,
@@ -219,6 +224,8 @@ def register(app: typer.Typer) -> None:
         values = {k: v for k, v in given.items() if v is not None}
         if no_clamp:
             values["clamp_min"] = values["clamp_max"] = None
+        if no_insert:
+            values["insert"] = False
         config = DetectConfig(method=method, options=options, **values)
         summary = detect(
             session,

@@ -18,7 +18,7 @@ from typing import Any
 from chamelion_cli.detect.detectors import DEFAULT_METHOD
 from chamelion_cli.errors import InputError
 
-__all__ = ["FALLBACK", "RECOMMENDABLE", "DetectConfig", "MapUpdateConfig"]
+__all__ = ["FALLBACK", "RECOMMENDABLE", "DetectConfig", "InsertConfig", "MapUpdateConfig"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,20 @@ class MapUpdateConfig:
             raise ValueError(f"clamp_max {self.clamp_max} lies below the prior log-odds {l0:.3f}")
 
 
+@dataclass(frozen=True)
+class InsertConfig:
+    """Options of the insertion map (:mod:`chamelion_cli.detect.map_insert`), as
+    :meth:`DetectConfig.insert_config` takes them from the ``insert*`` fields (meaning there).
+    ``enabled`` False: the map only records what the session saw empty, nothing is inserted."""
+
+    enabled: bool
+    hit: float
+    miss: float
+    threshold: float
+    clamp: float
+    cell: float
+
+
 # The DetectConfig fields a detector may recommend values for (the learned model's checkpoint
 # records them): None in a DetectConfig means "the detector's recommended value, else FALLBACK".
 RECOMMENDABLE = ("tau_scan", "tau_change", "tau_map", "obs_min", "obs_max", "fuse_scan", "fuse_map")
@@ -99,6 +113,11 @@ class DetectConfig:
     observations are folded into the same log-odds filter with weight ``fuse_map`` (0, 0: off),
     only for map points within ``fuse_map_range`` of the sensor (0: no limit).
     ``publish_every``: also publish the updated map every K scans (0: only at the end).
+    ``insert``: grow the updated map with positive changes confirmed over several scans
+    (:mod:`chamelion_cli.detect.map_insert`): per free-space voxel a log-odds of existence rises by
+    ``insert_hit`` for each scan that sees a positive-change point in it, falls by ``insert_miss``
+    for each scan whose ray passes through it, stays within ``[0, insert_clamp]``, and the voxel's
+    points (one per ``insert_voxel`` cell) are inserted where it ends at ``insert_threshold`` or more.
 
     The :data:`RECOMMENDABLE` fields may be None: the detector's recommended value, else
     :data:`FALLBACK` (:meth:`resolved` fills them in; the loop always runs on a resolved config).
@@ -123,6 +142,15 @@ class DetectConfig:
     fuse_map: float | None = None
     fuse_map_range: float = 20.0
     publish_every: int = 0
+    insert: bool = True
+    # The evidence scale: one scan's sighting. The others are in its units (docs/benchmarks.md,
+    # "Growing the map": chosen on the tuning seeds).
+    insert_hit: float = 1.0
+    insert_miss: float = 0.5
+    insert_threshold: float = 4.0
+    insert_clamp: float = 8.0
+    # build-map's default voxel: inserted points are as dense as the prior map's own.
+    insert_voxel: float = 0.1
     options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -149,6 +177,15 @@ class DetectConfig:
             raise InputError(f"fuse_map_range must be >= 0 m (0: no limit), got {self.fuse_map_range}")
         if self.publish_every < 0:
             raise InputError("publish_every must be >= 0")
+        for name in ("insert_hit", "insert_miss", "insert_threshold", "insert_clamp", "insert_voxel"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise InputError(f"{name} must be positive, got {value}")
+        if self.insert_threshold > self.insert_clamp:
+            raise InputError(
+                f"insert_threshold {self.insert_threshold:g} lies above insert_clamp {self.insert_clamp:g}: "
+                "nothing could be inserted"
+            )
         # Fields left to the detector are checked with FALLBACK's values here, the widest (no
         # bounds), so this rejects only what no recommendation could make valid; resolved()
         # checks the final values again.
@@ -197,6 +234,17 @@ class DetectConfig:
             clamp_max=self.clamp_max,
             obs_min=self.value("obs_min"),
             obs_max=self.value("obs_max"),
+        )
+
+    def insert_config(self) -> InsertConfig:
+        """The insertion map's options (:mod:`chamelion_cli.detect.map_insert`)."""
+        return InsertConfig(
+            enabled=self.insert,
+            hit=self.insert_hit,
+            miss=self.insert_miss,
+            threshold=self.insert_threshold,
+            clamp=self.insert_clamp,
+            cell=self.insert_voxel,
         )
 
     def to_dict(self) -> dict[str, Any]:

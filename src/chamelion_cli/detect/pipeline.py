@@ -343,7 +343,9 @@ def _stream(
         if aligner is not None:
             run_info["alignment"] = aligner.summary()
         writer.set_config(run_info["config"] | {"inputs": run_info["inputs"], "pose_source": pose_source})
-        writer.write_map_files(prior, change, p_removed)
+        inserted, grown_free = processor.map_growth(map_in.origin)
+        run_info["map_insert"] = processor.insertion.record(inserted, grown_free)
+        writer.write_map_files(prior, change, p_removed, inserted, grown_free)
         stage_total["write"] += time.perf_counter() - t1
         summary.stage_seconds["write"] = stage_total["write"]
         summary.seconds = clock.elapsed()

@@ -22,6 +22,7 @@ from chamelion_cli.detect.decision import Decision, FrameOutputs, decide
 from chamelion_cli.detect.detectors.base import DetectionOutput, Detector, FrameInput, get_detector
 from chamelion_cli.detect.evidence import FUSE_METHOD, FreeSpaceLookup, fused_map_confidence
 from chamelion_cli.detect.local_map import LocalMapIndex
+from chamelion_cli.detect.map_insert import Inserted, InsertionMap
 from chamelion_cli.detect.map_update import LogOddsMap
 from chamelion_cli.errors import InputError, PoseError
 from chamelion_cli.geometry.voxels import KeyRangeError
@@ -136,6 +137,8 @@ class FrameProcessor:
         self._crop_center: np.ndarray | None = None
         self._crop: tuple[np.ndarray, np.ndarray] | None = None
         self.map_state = LogOddsMap(work.num_points, config.map_update())
+        # The map's growth: confirmed positive changes, and what this session saw empty.
+        self.insertion = InsertionMap(config.insert_config(), free_space)
         # The second detector of evidence fusion (none when off or when it is the main one).
         if fused is None:
             fused = bool(config.fuse_scan or config.fuse_map)
@@ -237,6 +240,10 @@ class FrameProcessor:
         outputs = self.infer(frame)
         t2 = time.perf_counter()
         decision = self.decide(outputs)
+        t3 = time.perf_counter()
+        # the final labels (251 included) go in: only the positive-change ones can grow the map
+        self.insertion.fold(frame.pose[:3, 3], frame.points_map, decision.change)
+        decision.seconds["update"] += time.perf_counter() - t3
         return FrameResult(
             change=decision.change,
             p_change=decision.p_change,
@@ -248,6 +255,19 @@ class FrameProcessor:
             num_unseen=decision.num_unseen,
             timings={"crop": t1 - t0, "detect": t2 - t1, **decision.seconds},
         )
+
+    def map_growth(self, origin: np.ndarray) -> tuple[Inserted, FreeSpace | None]:
+        """The inserted points and the updated map's free space (None where the run had no free
+        space), both moved back into the map frame by the run's local ``origin``."""
+        grown = self.insertion.inserted()
+        shift = np.asarray(origin, dtype=np.float64)
+        inserted = Inserted(grown.points + shift, grown.observations)
+        if self.free_space is None:
+            return inserted, None
+        free = self.insertion.free_space(self.free_space)
+        o = np.asarray(free.origin, dtype=np.float64) + shift
+        back = (float(o[0]), float(o[1]), float(o[2]))
+        return inserted, dataclasses.replace(free, origin=back)
 
     def map_change(self) -> tuple[np.ndarray, np.ndarray]:
         """Per prior point: change code (0 kept, 2 removed) and P(removed)."""

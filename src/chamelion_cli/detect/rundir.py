@@ -6,7 +6,8 @@ Layout (the data contract, ``docs/data-contract.md``; the bag's topics in
     RUN_DIR/
       bag/               annotated scans, the updated map, /tf, the effective configuration
       frames.csv         one row per scan: counts and seconds per stage (:data:`STAGES`)
-      map_updated.pcd    the prior map without the points found gone
+      map_updated.pcd    the prior map without the points found gone, plus the points inserted
+      map_updated.free.npz  its free space (only where the run had the prior's)
       map_labels.pcd     every prior point with change (0 kept, 2 removed) and p_removed
       run.json           method, effective config, inputs, pose source, versions, summary
       poses_aligned.tum  with alignment only: the poses the run used
@@ -29,10 +30,24 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from chamelion_cli.detect.map_insert import Inserted
 from chamelion_cli.io.atomic import AtomicDir, atomic_dir, dir_marker
+from chamelion_cli.mapping.free_space import FreeSpace
 from chamelion_cli.types import Label, PriorMap, Scan
 
-__all__ = ["FRAME_COLUMNS", "RUN_MARKER", "STAGES", "RunDirWriter", "RunInputs", "RunSummary", "versions"]
+__all__ = [
+    "FRAME_COLUMNS",
+    "RUN_MARKER",
+    "SOURCE_FIELD",
+    "STAGES",
+    "RunDirWriter",
+    "RunInputs",
+    "RunSummary",
+    "versions",
+]
+
+# map_updated.pcd's field that tells a kept prior point (0) from one this run inserted (1).
+SOURCE_FIELD = "source"
 
 # What ``detect --force`` may replace: a previous run directory.
 RUN_MARKER = dir_marker("a chamelion detect run", "run.json")
@@ -122,6 +137,15 @@ class RunSummary:
         d["run_dir"] = str(self.run_dir)
         d["scans_per_second"] = self.scans_per_second
         return d
+
+
+def _inserted_field(name: str, prior_values: np.ndarray, inserted: Inserted) -> np.ndarray:
+    """The values of the prior map's field ``name`` for the inserted points: the number of scans
+    that saw each one for ``observations`` (build-map's meaning), else zeros of the field's type."""
+    shape = (len(inserted), *prior_values.shape[1:])
+    if name == "observations" and prior_values.ndim == 1:
+        return inserted.observations.astype(prior_values.dtype)
+    return np.zeros(shape, prior_values.dtype)
 
 
 def versions() -> dict[str, str]:
@@ -249,16 +273,37 @@ class RunDirWriter:
         """The effective configuration, as the bag's metadata."""
         self._bag.set_config(config)
 
-    def write_map_files(self, prior: PriorMap, change: np.ndarray, p_removed: np.ndarray) -> None:
-        """map_updated.pcd (the points kept) and map_labels.pcd (every point, labelled), in the
-        prior's frame; float64 coordinates where ``prior``'s points are float64 (a georeferenced
-        map's), else float32."""
+    def write_map_files(
+        self,
+        prior: PriorMap,
+        change: np.ndarray,
+        p_removed: np.ndarray,
+        inserted: Inserted | None = None,
+        free: FreeSpace | None = None,
+    ) -> None:
+        """map_updated.pcd (the points kept, then the ``inserted`` ones, told apart by ``source``),
+        map_labels.pcd (every prior point, labelled) and, with ``free``, map_updated.free.npz (the
+        updated map's free space, naming map_updated.pcd's bytes), in the prior's frame; float64
+        coordinates where ``prior``'s points are float64 (a georeferenced map's), else float32."""
         from chamelion_cli.io.pcd import write_pcd
+        from chamelion_cli.mapping.free_space import free_space_path, map_sha256, write_free_space
 
         xyz = np.float64 if prior.points.dtype == np.float64 else np.float32
         keep = change != Label.NEGATIVE
-        kept_fields = {k: v[keep] for k, v in prior.fields.items() if k != "label"}
-        write_pcd(self.path / "map_updated.pcd", prior.points[keep], kept_fields, xyz_dtype=xyz)
+        # ``source`` says where a point comes from in this run: a prior map that is itself an
+        # updated map brings its own, which this run's replaces
+        kept_fields = {k: v[keep] for k, v in prior.fields.items() if k not in ("label", SOURCE_FIELD)}
+        points = prior.points[keep]
+        grown = inserted if inserted is not None else Inserted(np.zeros((0, 3)), np.zeros(0, np.uint32))
+        fields = {
+            name: np.concatenate([values, _inserted_field(name, values, grown)])
+            for name, values in kept_fields.items()
+        }
+        fields[SOURCE_FIELD] = np.r_[np.zeros(len(points), np.uint8), np.ones(len(grown), np.uint8)]
+        updated = self.path / "map_updated.pcd"
+        write_pcd(updated, np.concatenate([points, grown.points.astype(points.dtype)]), fields, xyz_dtype=xyz)
+        if free is not None:  # the map first, then the free space that names its bytes
+            write_free_space(free_space_path(updated), free, map_sha256(updated))
         labels = {"change": change, "p_removed": p_removed}
         write_pcd(self.path / "map_labels.pcd", prior.points, labels, xyz_dtype=xyz)
 
