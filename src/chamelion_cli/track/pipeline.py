@@ -253,7 +253,9 @@ def _run_session(
             entry.outputs.update(_install_map(site, entry, prev))
             _record(site, manifest, entry, "mapped")
     if not entry.reached("done"):
+        t0 = time.perf_counter()
         _fold(site, entry, opts.voxel)
+        entry.stats["seconds_history"] = round(time.perf_counter() - t0, 3)
         write_report(site, manifest)
         _record(site, manifest, entry, "done")
 
