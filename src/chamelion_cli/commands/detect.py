@@ -173,6 +173,18 @@ def register(app: typer.Typer) -> None:
             "--no-insert",
             help="Do not grow the updated map: map_updated.pcd holds only the kept prior points.",
         ),
+        no_dynamic: bool = typer.Option(
+            False,
+            "--no-dynamic",
+            help="Do not flag moving things (walkers, vehicles) as 251: judge their points like any other.",
+        ),
+        lookahead: int | None = typer.Option(
+            None,
+            "--lookahead",
+            help="Scans held back to tell moving things (251) from static ones: each scan's labels come "
+            f"out this many scans late. Default: {_d('lookahead')}.",
+            show_default=False,
+        ),
         opt: list[str] = typer.Option([], "--opt", help="Detector option KEY=VALUE (repeatable)."),
         align: bool | None = typer.Option(
             None,
@@ -220,10 +232,13 @@ def register(app: typer.Typer) -> None:
             "fuse_map": fuse_map,
             "fuse_map_range": fuse_map_range,
             "publish_every": publish_every,
+            "lookahead": lookahead,
         }
         values = {k: v for k, v in given.items() if v is not None}
         if no_clamp:
             values["clamp_min"] = values["clamp_max"] = None
+        if no_dynamic:
+            values["dynamic"] = False
         if no_insert:
             values["insert"] = False
         config = DetectConfig(method=method, options=options, **values)

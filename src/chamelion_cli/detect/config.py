@@ -18,7 +18,7 @@ from typing import Any
 from chamelion_cli.detect.detectors import DEFAULT_METHOD
 from chamelion_cli.errors import InputError
 
-__all__ = ["FALLBACK", "RECOMMENDABLE", "DetectConfig", "InsertConfig", "MapUpdateConfig"]
+__all__ = ["FALLBACK", "RECOMMENDABLE", "DetectConfig", "DynamicConfig", "InsertConfig", "MapUpdateConfig"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,36 @@ class MapUpdateConfig:
             raise ValueError(f"clamp_min {self.clamp_min} lies above the prior log-odds {l0:.3f}")
         if self.clamp_max is not None and self.clamp_max < l0:
             raise ValueError(f"clamp_max {self.clamp_max} lies below the prior log-odds {l0:.3f}")
+
+
+@dataclass(frozen=True)
+class DynamicConfig:
+    """The rules of the streaming high-dynamic flagger (:mod:`chamelion_cli.detect.dynamic`).
+
+    A track (``build-map``'s segmentation and tracker, run on each scan) is moving once it was
+    matched ``min_hits`` times, its box centre has gone ``min_motion`` from where it was first
+    seen, and the plan-view box around all its detections so far is wider than its widest
+    detection by more than ``size_share`` times that width; a track born touching a moving one's
+    box (within ``fragment_margin``) is a piece of it. Points of moving tracks within
+    ``map_explained`` of a prior-map point are not flagged.
+    """
+
+    # Three matches: a single wrong association (two objects passing close) can make one jump,
+    # but not three in a row, and by then the Kalman filter has a velocity.
+    min_hits: int = 3
+    # Pose error is centimetres; what moves a static object's box centre is which of its sides
+    # the rings happen to cut: about one ring spacing at 20 m (0.35 m for 1 degree beams).
+    min_motion: float = 0.5
+    # Every view of a static object lies within the object, so the ground its track covers stays
+    # its own width (the paper's "moved farther than its own size", robust to an object that
+    # grows from a sliver as it comes into view); a walker covers its width again within a second.
+    size_share: float = 1.0
+    # An arm or a head cut off a walker lies within a hand's width of its box.
+    fragment_margin: float = 0.3
+    # A point this close to a prior-map point lies on a surface the map holds: the static world
+    # (a desk a walker brushed past and was clustered with), never flagged. One and a half map
+    # voxels (0.1 m): a surface point is at most about a voxel from the map's point for it.
+    map_explained: float = 0.15
 
 
 @dataclass(frozen=True)
@@ -113,6 +143,10 @@ class DetectConfig:
     observations are folded into the same log-odds filter with weight ``fuse_map`` (0, 0: off),
     only for map points within ``fuse_map_range`` of the sensor (0: no limit).
     ``publish_every``: also publish the updated map every K scans (0: only at the end).
+    ``dynamic``: flag the points of moving things (walkers, vehicles) as 251, never judged as
+    changes (:mod:`chamelion_cli.detect.dynamic`, rules in
+    :class:`DynamicConfig`); map points within ``dynamic_reach`` of their points get no
+    evidence from that scan; a scan's labels come out ``lookahead`` scans after it was read.
     ``insert``: grow the updated map with positive changes confirmed over several scans
     (:mod:`chamelion_cli.detect.map_insert`): per free-space voxel a log-odds of existence rises by
     ``insert_hit`` for each scan that sees a positive-change point in it, falls by ``insert_miss``
@@ -142,6 +176,13 @@ class DetectConfig:
     fuse_map: float | None = None
     fuse_map_range: float = 20.0
     publish_every: int = 0
+    dynamic: bool = True
+    # Map points this close to a moving scan point get no evidence from the scan: the detectors
+    # call a map point present when scan points lie within their support voxel (0.2 m) of it.
+    dynamic_reach: float = 0.3
+    # Scans held back for the flagger: a walker (about 1 m/s, 0.6 m wide) is seen moving about
+    # 0.7 s after its track starts, so a second at 10 Hz gives its first scans their flag too.
+    lookahead: int = 10
     insert: bool = True
     # The evidence scale: one scan's sighting. The others are in its units (docs/benchmarks.md,
     # "Growing the map": chosen on the tuning seeds).
@@ -177,6 +218,8 @@ class DetectConfig:
             raise InputError(f"fuse_map_range must be >= 0 m (0: no limit), got {self.fuse_map_range}")
         if self.publish_every < 0:
             raise InputError("publish_every must be >= 0")
+        if self.lookahead < 0:
+            raise InputError(f"lookahead must be >= 0 scans, got {self.lookahead}")
         for name in ("insert_hit", "insert_miss", "insert_threshold", "insert_clamp", "insert_voxel"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

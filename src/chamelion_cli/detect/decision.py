@@ -47,7 +47,9 @@ class FrameOutputs:
     ``fused``: the fused (visibility) detector's on the same frame, or None; its
     ``map_confidence`` is already limited to ``fused_reach`` metres from the sensor
     (:func:`~chamelion_cli.detect.evidence.fused_map_confidence`). ``free_space``: where the scan
-    points lie in the mapping session's free space (None: no gate).
+    points lie in the mapping session's free space (None: no gate). ``dynamic``: the scan points
+    on moving things (:mod:`~chamelion_cli.detect.dynamic`), labelled 251 where judged (None:
+    none).
     """
 
     valid: np.ndarray
@@ -56,14 +58,16 @@ class FrameOutputs:
     fused: DetectionOutput | None = None
     fused_reach: float = 0.0
     free_space: FreeSpaceLookup | None = None
+    dynamic: np.ndarray | None = None
 
 
 @dataclass
 class Decision:
     """What :func:`decide` made of one frame: labels, the values written beside them, and counts.
 
-    ``change``: per scan point 0 static, 1 positive change, 255 not judged. ``p_change``: the
-    (fused) P(change), ``confidence``: the main detector's, both 0 where not judged.
+    ``change``: per scan point 0 static, 1 positive change, 251 on a moving thing, 255 not judged.
+    ``p_change``: the (fused) P(change), ``confidence``: the main detector's, both 0 where not
+    judged.
     ``num_observed``: map points the main detector's evidence moved; ``num_unseen``: points
     called new outside the mapping session's free space and so kept static. ``seconds``: time of
     the scan side ("decide") and the map folds ("update").
@@ -101,6 +105,8 @@ def decide(outputs: FrameOutputs, config: DetectConfig, map_state: LogOddsMap) -
         inside = np.ones(len(change), dtype=bool)
         inside[new] = outputs.free_space.contains(new)
         unseen = gate_unobserved(change, inside)
+    if outputs.dynamic is not None:
+        change[outputs.dynamic & outputs.valid] = Label.HIGH_DYNAMIC
     p_change = np.where(outputs.valid, p_fused, 0.0).astype(np.float32)
     confidence = np.where(outputs.valid, out.confidence, 0.0).astype(np.float32)
     t1 = time.perf_counter()

@@ -36,6 +36,7 @@ import numpy as np
 
 from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors.base import get_detector
+from chamelion_cli.detect.dynamic import flagged_scans
 from chamelion_cli.detect.evidence import resolve_free_space
 from chamelion_cli.detect.processor import FrameProcessor, detector_options
 from chamelion_cli.detect.rundir import RUN_MARKER, STAGES, RunDirWriter, RunInputs, RunSummary, versions
@@ -236,13 +237,9 @@ def _stream(
         task = bar.add_task("detect", total=num_messages, rate=0.0) if bar else None
         last_stamp = 0
         it = iter(session) if aligner is None else aligner.wrap(session)
-        while True:
-            t0 = time.perf_counter()
-            scan = next(it, None)
-            t_read = time.perf_counter() - t0
-            if scan is None:
-                break
-            res = processor.process(scan)
+        # with high-dynamic flagging, each scan comes out cfg.lookahead scans after it was read
+        for scan, moving, t_read, t_dynamic in flagged_scans(it, cfg, processor.work_map.points):
+            res = processor.process(scan, moving)
             n_done = totals["scans"]
             if res.map_indices.size:
                 totals["overlap"] += 1
@@ -256,7 +253,7 @@ def _stream(
             if cfg.publish_every and (n_done + 1) % cfg.publish_every == 0:
                 ch, pr = processor.map_change()
                 writer.write_map(scan.stamp_ns, prior.points, ch, pr)
-            timings = {"read": t_read, **res.timings, "write": time.perf_counter() - t1}
+            timings = {"read": t_read, "dynamic": t_dynamic, **res.timings, "write": time.perf_counter() - t1}
             for s in STAGES:
                 stage_total[s] += timings[s]
             writer.write_row(
@@ -278,7 +275,7 @@ def _stream(
             totals["valid"] += res.num_valid
             totals["pc"] += res.num_pc
             totals["unseen"] += res.num_unseen
-            finite = int(np.count_nonzero(scan.valid))
+            finite = int(np.count_nonzero(np.asarray(scan.valid, dtype=bool)))
             skipped_points["non_finite"] += scan.num_points - finite
             skipped_points["out_of_range"] += finite - res.num_valid
             if bar is not None:

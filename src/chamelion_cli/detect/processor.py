@@ -90,6 +90,11 @@ class FrameResult:
         """Number of scan points called positive change."""
         return int(np.count_nonzero(self.change == Label.POSITIVE))
 
+    @property
+    def num_dynamic(self) -> int:
+        """Number of scan points on moving things (251)."""
+        return int(np.count_nonzero(self.change == Label.HIGH_DYNAMIC))
+
 
 class FrameProcessor:
     """Crop, infer, decide and update for scans with poses (see the module docstring).
@@ -204,15 +209,25 @@ class FrameProcessor:
             fields=fields,
         )
 
-    def infer(self, frame: FrameInput) -> FrameOutputs:
+    def infer(self, frame: FrameInput, dynamic: np.ndarray | None = None) -> FrameOutputs:
         """The detector's outputs on ``frame``, with the fused detector's evidence (its map
-        confidence limited to ``fuse_map_range``) and the frame's free-space lookup."""
+        confidence limited to ``fuse_map_range``) and the frame's free-space lookup. ``dynamic``:
+        the scan points on moving things (:mod:`~chamelion_cli.detect.dynamic`), which the
+        decision labels 251; the map points near them get no evidence (a walker in front of a
+        map point, or at its place, says nothing about whether the map point is still there)."""
         try:
             out = self.detector.detect(frame).check(frame)
             fused = None if self.fusion is None else self.fusion.detect(frame).check(frame)
         except KeyRangeError:
             what = f"scan {frame.index}'s points"
             raise InputError(_too_wide(self.detector, what, frame.points_map[frame.valid])) from None
+        if dynamic is not None and dynamic.any():
+            near = self._near_dynamic(frame, dynamic)
+            for o in (out, fused):
+                if o is not None and near.any():
+                    o.map_confidence = np.where(near, np.float32(0.0), o.map_confidence).astype(np.float32)
+        else:
+            dynamic = None
         if fused is not None:
             fused.map_confidence = fused_map_confidence(
                 fused.map_confidence, frame.map_points, frame.pose[:3, 3], self.config.fuse_map_range
@@ -226,18 +241,31 @@ class FrameProcessor:
             free_space=None
             if self.free_space is None
             else FreeSpaceLookup(self.free_space, frame.points_map),
+            dynamic=dynamic,
         )
+
+    def _near_dynamic(self, frame: FrameInput, dynamic: np.ndarray) -> np.ndarray:
+        """Per map point of the crop: whether a moving scan point lies within ``dynamic_reach``."""
+        from chamelion_cli.geometry.neighbors import NearestNeighbors
+
+        reach = self.config.dynamic_reach
+        moving = frame.points_map[dynamic & frame.valid]
+        if len(moving) == 0 or frame.num_map_points == 0:
+            return np.zeros(frame.num_map_points, dtype=bool)
+        dist, _ = NearestNeighbors(moving).query(frame.map_points.astype(np.float64), k=1, max_distance=reach)
+        return np.asarray(dist).reshape(-1) <= reach
 
     def decide(self, outputs: FrameOutputs) -> Decision:
         """:func:`~chamelion_cli.detect.decision.decide` with this processor's config and filter."""
         return decide(outputs, self.config, self.map_state)
 
-    def process(self, scan: Scan) -> FrameResult:
-        """Crop, infer, decide and update for one scan."""
+    def process(self, scan: Scan, dynamic: np.ndarray | None = None) -> FrameResult:
+        """Crop, infer, decide and update for one scan; ``dynamic``: its points on moving things
+        (251, not judged, no map evidence)."""
         t0 = time.perf_counter()
         frame = self.make_frame(scan)
         t1 = time.perf_counter()
-        outputs = self.infer(frame)
+        outputs = self.infer(frame, dynamic)
         t2 = time.perf_counter()
         decision = self.decide(outputs)
         t3 = time.perf_counter()

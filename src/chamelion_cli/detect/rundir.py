@@ -52,7 +52,7 @@ SOURCE_FIELD = "source"
 # What ``detect --force`` may replace: a previous run directory.
 RUN_MARKER = dir_marker("a chamelion detect run", "run.json")
 
-STAGES = ("read", "crop", "detect", "decide", "update", "write")
+STAGES = ("read", "dynamic", "crop", "detect", "decide", "update", "write")
 # frames.csv's columns before the per-stage seconds (t_<stage>) and any alignment columns.
 FRAME_COLUMNS = (
     "index",

@@ -36,6 +36,7 @@ import numpy as np
 from chamelion_cli.detect.config import FALLBACK, DetectConfig
 from chamelion_cli.detect.decision import FrameOutputs, decide
 from chamelion_cli.detect.detectors.base import get_detector
+from chamelion_cli.detect.dynamic import flagged_scans
 from chamelion_cli.detect.map_update import LogOddsMap
 from chamelion_cli.detect.pipeline import LocalPoses, load_local_map
 from chamelion_cli.detect.processor import FrameProcessor, map_change
@@ -159,12 +160,13 @@ def record(scenario: Path, config: DetectConfig, *, fusion: bool, name: str = ""
     frames = []
     session = LocalPoses(open_session(session_path), map_in.origin)
     try:
-        for scan in session:
+        # detect's high-dynamic flagging too, so that the replay writes 251 where detect does
+        for scan, moving, _, _ in flagged_scans(iter(session), proc.config, proc.work_map.points):
             if scan.pose is None:
                 continue
             if "label" not in scan.fields:
                 raise InputError(f"{session_path}: scan {scan.index} has no ground-truth 'label' field")
-            outputs = proc.infer(proc.make_frame(scan))
+            outputs = proc.infer(proc.make_frame(scan), moving)
             if outputs.free_space is not None:
                 outputs.free_space.resolve_all()  # asked again by every replay
             frames.append((np.asarray(scan.fields["label"]).astype(np.int64), outputs))

@@ -122,9 +122,9 @@ def _timings(run: Path, info: dict[str, Any]) -> dict[str, Any]:
 
 
 _UNLABELLED = 65535
-# The change codes a run may write (docs/data-contract.md): scans 0 static, 1 new, 255 not judged;
-# maps 0 kept, 2 removed, 255 not judged.
-SCAN_CHANGE_CODES = (int(Label.STATIC), int(Label.POSITIVE), int(Label.UNKNOWN))
+# The change codes a run may write (docs/data-contract.md): scans 0 static, 1 new, 251 on a moving
+# thing, 255 not judged; maps 0 kept, 2 removed, 255 not judged.
+SCAN_CHANGE_CODES = (int(Label.STATIC), int(Label.POSITIVE), int(Label.HIGH_DYNAMIC), int(Label.UNKNOWN))
 MAP_CHANGE_CODES = (int(Label.STATIC), int(Label.NEGATIVE), int(Label.UNKNOWN))
 
 
