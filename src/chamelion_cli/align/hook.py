@@ -1,29 +1,34 @@
 """Alignment inside ``chamelion detect``: decide whether the session needs it, then feed aligned poses.
 
-``detect`` calls :func:`plan_alignment` once before its loop. It returns None when the session's
-poses can be used as they are, else a :class:`DetectAlignment` whose :meth:`~DetectAlignment.wrap`
-turns the session's scan stream into the same stream with poses aligned to the prior map
-(streaming: only the first few scans are held, for the initial alignment). Alignment is used
+``detect`` calls :func:`plan_alignment` once before its loop. It returns an :class:`AlignmentPlan`:
+what was decided and why, the fit of the first scans at the session's poses
+(:func:`chamelion_cli.align.fit.pose_fit`), and, when aligning, a :class:`DetectAlignment` whose
+:meth:`~DetectAlignment.wrap` turns the session's scan stream into the same stream with poses
+aligned to the prior map (streaming: only the first few scans are held, for the initial
+alignment). The modes:
 
-- when asked for (``--align``),
-- unless ``--no-align``: when the session has no poses, or when its poses are clearly not in the
-  map frame (few of the first scans' points land on the map at the given poses: another day's
-  odometry frame, a different origin).
+- ``forced`` (``--align``, or ``--initial-pose``): always aligned;
+- ``off`` (``--no-align``): the session's poses are used as they are, unchecked;
+- ``auto`` (the default): aligned when the session has no poses, or when its first scans do not
+  fit the map at its poses (:func:`chamelion_cli.align.fit.judge_fit`: another day's odometry
+  frame, a small offset of a few centimetres or tenths of a degree); else the poses are used.
 """
 
 from __future__ import annotations
 
 import itertools
 from collections.abc import Callable, Iterable, Iterator
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 
-from chamelion_cli.align.cloud import MapIndex, range_filter, subsample
+from chamelion_cli.align.cloud import MapIndex
+from chamelion_cli.align.fit import PoseFit, fit_points, judge_fit, pose_fit
 from chamelion_cli.align.pipeline import AlignConfig, ScanAlignment, SessionAligner
 from chamelion_cli.types import PriorMap, Scan
 
-__all__ = ["ALIGN_COLUMNS", "DetectAlignment", "plan_alignment", "quick_overlap"]
+__all__ = ["ALIGN_COLUMNS", "AlignmentPlan", "DetectAlignment", "plan_alignment"]
 
 ALIGN_COLUMNS = [
     "align_fitness",
@@ -32,31 +37,6 @@ ALIGN_COLUMNS = [
     "align_correction_deg",
     "align_fallback",
 ]
-
-
-def quick_overlap(
-    scans: Iterable[Scan], prior_points: np.ndarray, max_scans: int = 5, distance: float = 0.5
-) -> float | None:
-    """Fraction of the first scans' points within ``distance`` of the map at their own poses.
-
-    None when one of them has no pose. Cheap (one k-d tree over the map, a few thousand queries):
-    it is run on every ``detect`` to catch poses that are not in the map frame at all.
-    """
-    from chamelion_cli.geometry.neighbors import NearestNeighbors
-
-    parts = []
-    for scan in itertools.islice(scans, max_scans):
-        if scan.pose is None:
-            return None
-        pts = subsample(range_filter(scan.points, scan.valid, 0.5, 80.0), 0.5)
-        parts.append(pts @ scan.pose[:3, :3].T + scan.pose[:3, 3])
-    if not parts:
-        return None
-    pts = np.concatenate(parts)
-    if len(pts) == 0:
-        return 0.0
-    dist, _ = NearestNeighbors(prior_points).query(pts, k=1, max_distance=distance)
-    return float(np.mean(np.isfinite(dist)))
 
 
 class DetectAlignment:
@@ -71,6 +51,7 @@ class DetectAlignment:
     ) -> None:
         self.reason = reason
         self.aligner = SessionAligner(prior_map, initial_pose, config)
+        self._fit_clouds: list[tuple[np.ndarray, np.ndarray]] = []  # the first scans, for fit_after
         self._rows: dict[int, ScanAlignment] = {}
         self.stamps_ns: list[int] = []
         self.poses: list[np.ndarray] = []
@@ -83,6 +64,8 @@ class DetectAlignment:
         for scan, row in self.aligner.align_scans(scans):
             scan.pose = row.pose
             self._rows[scan.index] = row
+            if len(self._fit_clouds) < self.aligner.config.fit_scans:
+                self._fit_clouds.append((fit_points(scan, self.aligner.config), row.pose))
             self.stamps_ns.append(int(scan.stamp_ns))
             self.poses.append(row.pose)
             self.fallbacks += int(row.fallback)
@@ -127,6 +110,10 @@ class DetectAlignment:
             "max_correction_deg": round(float(corr[:, 1].max()), 4) if len(corr) else None,
         }
 
+    def fit_after(self) -> PoseFit | None:
+        """The fit of the first scans at their aligned poses (None before any scan was aligned)."""
+        return pose_fit(self._fit_clouds, self.aligner.index, self.aligner.config)
+
     def write_poses(self, path, origin: np.ndarray | None = None) -> None:
         """The aligned poses as a TUM file (atomic); ``origin``: where the frame the scans were
         aligned in lies in the map frame (the poses are written in the map frame)."""
@@ -138,46 +125,86 @@ class DetectAlignment:
         write_tum(path, np.array(self.stamps_ns, dtype=np.int64), poses)
 
 
+Mode = Literal["auto", "forced", "off"]
+
+
+@dataclass
+class AlignmentPlan:
+    """What ``detect`` does about alignment: ``mode``, why (``reason``), the fit of the first scans
+    at the session's poses (``fit_before``; None when not measured) and the aligner (None: the
+    session's poses are used)."""
+
+    mode: Mode
+    reason: str
+    fit_before: PoseFit | None
+    aligner: DetectAlignment | None
+
+    def record(self) -> dict[str, Any]:
+        """run.json's ``alignment`` block (docs/data-contract.md)."""
+        fit_after = self.aligner.fit_after() if self.aligner is not None else None
+        out: dict[str, Any] = {
+            "mode": self.mode,
+            "done": self.aligner is not None,
+            "reason": self.reason,
+            "fit_before": None if self.fit_before is None else self.fit_before.to_dict(),
+            "fit_after": None if fit_after is None else fit_after.to_dict(),
+        }
+        if self.aligner is not None:
+            out |= {k: v for k, v in self.aligner.summary().items() if k != "reason"}
+        return out
+
+
+def first_fit(scans: Iterable[Scan], index: MapIndex, config: AlignConfig) -> PoseFit | None:
+    """The fit of the first ``config.fit_scans`` scans of ``scans`` at their own poses (those without
+    a pose are left out; None when none has one)."""
+    clouds = [
+        (fit_points(scan, config), np.asarray(scan.pose, dtype=np.float64))
+        for scan in itertools.islice(scans, config.fit_scans)
+        if scan.pose is not None
+    ]
+    return pose_fit(clouds, index, config)
+
+
 def plan_alignment(
     session: Any,
     prior: PriorMap,
     align: bool | None = None,
     initial_pose: np.ndarray | str | None = None,
     notice: Callable[[str], None] | None = None,
-    min_overlap: float = 0.3,
     config: AlignConfig | None = None,
-    hint_overlap: float = 0.8,
-) -> DetectAlignment | None:
-    """A :class:`DetectAlignment` when the session must be aligned to the map, else None.
+) -> AlignmentPlan:
+    """Decide whether ``session`` is aligned to ``prior`` (see the module docstring for the modes).
 
-    ``align``: True always aligns, False never, None (auto) aligns when the session has no poses
-    or fewer than ``min_overlap`` of the first scans' points land on the map (and only suggests
-    ``--align`` below ``hint_overlap``). ``session`` must be re-iterable (a
+    ``align``: True forces it (as does ``initial_pose``), False turns it off, None is auto.
+    ``notice`` is told when and why it aligns. ``session`` must be re-iterable (a
     :class:`~chamelion_cli.io.session.Session` is): the check reads its first scans, and detect
     then iterates it from the start.
     """
     from chamelion_cli.align.pipeline import parse_initial_pose
 
+    cfg = config or AlignConfig()
     seed = parse_initial_pose(initial_pose) if isinstance(initial_pose, str) else initial_pose
     if align is False:
-        return None
-    if align or seed is not None:
-        reason = "asked for (--align)"
-    elif str(getattr(session, "pose_source", "none") or "none") == "none":
+        return AlignmentPlan("off", "--no-align: the session's poses are used as they are", None, None)
+    has_poses = str(getattr(session, "pose_source", "none") or "none") != "none"
+    index = MapIndex(prior.points, voxel=cfg.map_voxel)  # built once: the aligner reuses it
+    fit = first_fit(iter(session), index, cfg) if has_poses else None
+    mode: Mode = "forced" if align or seed is not None else "auto"
+    if mode == "forced":
+        reason = "asked for (--align)" if align else "asked for (--initial-pose)"
+    elif not has_poses:
         reason = "the session has no poses"
+    elif fit is None:
+        reason = f"none of the first {cfg.fit_scans} scans has a pose"
     else:
-        frac = quick_overlap(iter(session), prior.points)
-        if frac is not None and frac >= min_overlap:
-            # Measured: true poses put ~97 % of the first scans' points on the map (simulated
-            # site and office); a ~0.5 m / 5 degree offset 40-70 %. Say so, but do not second-guess.
-            if frac < hint_overlap and notice is not None:
-                notice(
-                    f"only {frac:.0%} of the first scans' points land on the map at the session's poses; "
-                    "if the poses are not exactly in the map frame, rerun with --align"
-                )
-            return None
-        share = "no" if frac is None else f"only {frac:.0%} of the"
-        reason = f"{share} first scans' points land on the map at the session's poses (not in the map frame?)"
+        why = judge_fit(fit, cfg)
+        if why is None:
+            reason = (
+                f"the session's poses fit the map ({fit.correction_m:.3f} m / {fit.correction_deg:.2f}° "
+                f"at the first {fit.scans} scans, tolerated: {cfg.fit_max_m:g} m / {cfg.fit_max_deg:g}°)"
+            )
+            return AlignmentPlan("auto", reason, fit, None)
+        reason = why
     if notice is not None:
         notice(f"aligning the session to the prior map: {reason}")
-    return DetectAlignment(prior, reason, initial_pose=seed, config=config)
+    return AlignmentPlan(mode, reason, fit, DetectAlignment(index, reason, initial_pose=seed, config=cfg))

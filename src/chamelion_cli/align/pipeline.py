@@ -68,6 +68,14 @@ class AlignConfig:
     min_initial_fitness: float = 0.4  # submap: structure points within fitness_distance
     accept_initial_fitness: float = 0.75  # a global candidate this good ends the search
     odometry: str = "auto"  # auto | session | kiss-icp | open3d-gicp
+    # detect's fit check (align/fit.py): the first scans at the session's poses. Five scans at
+    # 10 Hz cover half a second of travel, enough surfaces for ICP to pin all six degrees of
+    # freedom. The tolerance is half the accuracy change detection needs (5 cm / 0.5 degrees, a
+    # 9 cm shift of a point 10 m away): poses off by less keep to it with the per-scan jitter on
+    # top; ICP's own residual at true poses is far below it (docs/benchmarks.md).
+    fit_scans: int = 5
+    fit_max_m: float = 0.025
+    fit_max_deg: float = 0.25
 
 
 @dataclass

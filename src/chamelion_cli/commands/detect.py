@@ -40,6 +40,16 @@ def _rec(name: str) -> str:
     return f"Default: the model's recommended value for chamelion, {_d(name):g} otherwise."
 
 
+def _dflt(name: str) -> str:
+    """Help text of an option's default."""
+    return f"Default: {_d(name):g}."
+
+
+def _opt(flag: str, text: str) -> Any:
+    """An option that is None unless given (DetectConfig then keeps its default), with help ``text``."""
+    return typer.Option(None, flag, help=text, show_default=False)
+
+
 def parse_opts(items: list[str]) -> dict[str, str]:
     """``--opt KEY=VALUE`` items as a dict (dashes in keys become underscores); raises InputError."""
     from chamelion_cli.errors import InputError
@@ -66,107 +76,64 @@ def register(app: typer.Typer) -> None:
         poses: Poses = None,
         pose_topic: PoseTopic = None,
         map_frame: Annotated[str, map_frame_option("Frame of the prior map and poses.")] = MAP_FRAME,
-        max_range: float | None = typer.Option(
-            None,
-            "--max-range",
-            help=f"Judge scan points and crop the map to this range (m). Default: {_d('max_range'):g}.",
-            show_default=False,
+        max_range: float | None = _opt(
+            "--max-range", "Judge scan points and crop the map to this range (m). " + _dflt("max_range")
         ),
-        min_range: float | None = typer.Option(
-            None,
-            "--min-range",
-            help=f"Scan points nearer than this are not judged (m). Default: {_d('min_range'):g}.",
-            show_default=False,
+        min_range: float | None = _opt(
+            "--min-range", "Scan points nearer than this are not judged (m). " + _dflt("min_range")
         ),
-        tau_scan: float | None = typer.Option(
-            None,
+        tau_scan: float | None = _opt(
             "--tau-scan",
-            help="Scan point is a change iff p > tau-change and confidence < this. " + _rec("tau_scan"),
-            show_default=False,
+            "Scan point is a change iff p > tau-change and confidence < this. " + _rec("tau_scan"),
         ),
-        tau_change: float | None = typer.Option(
-            None,
+        tau_change: float | None = _opt(
             "--tau-change",
-            help="Scan point is a change iff p > this and confidence < tau-scan. " + _rec("tau_change"),
-            show_default=False,
+            "Scan point is a change iff p > this and confidence < tau-scan. " + _rec("tau_change"),
         ),
-        tau_map: float | None = typer.Option(
-            None,
-            "--tau-map",
-            help="Map update uses observations with confidence > this. " + _rec("tau_map"),
-            show_default=False,
+        tau_map: float | None = _opt(
+            "--tau-map", "Map update uses observations with confidence > this. " + _rec("tau_map")
         ),
         model: Path | None = typer.Option(
             None, "--model", help="Weights for --method chamelion (default: the shipped model)."
         ),
-        prior: float | None = typer.Option(
-            None,
-            "--prior",
-            help=f"Prior P(gone) of a map point, in (0, 0.5]. Default: {_d('prior'):g}.",
-            show_default=False,
-        ),
-        clamp_min: float | None = typer.Option(
-            None,
-            "--clamp-min",
-            help=f"Lower log-odds bound. Default: {_d('clamp_min'):g}.",
-            show_default=False,
-        ),
-        clamp_max: float | None = typer.Option(
-            None,
-            "--clamp-max",
-            help=f"Upper log-odds bound. Default: {_d('clamp_max'):g}.",
-            show_default=False,
-        ),
+        prior: float | None = _opt("--prior", "Prior P(gone) of a map point, in (0, 0.5]. " + _dflt("prior")),
+        clamp_min: float | None = _opt("--clamp-min", "Lower log-odds bound. " + _dflt("clamp_min")),
+        clamp_max: float | None = _opt("--clamp-max", "Upper log-odds bound. " + _dflt("clamp_max")),
         no_clamp: bool = typer.Option(False, "--no-clamp", help="Do not bound the log-odds."),
-        obs_min: float | None = typer.Option(
-            None,
+        obs_min: float | None = _opt(
             "--obs-min",
-            help="Clip each frame's P(gone) to at least this before the log-odds step. " + _rec("obs_min"),
-            show_default=False,
+            "Clip each frame's P(gone) to at least this before the log-odds step. " + _rec("obs_min"),
         ),
-        obs_max: float | None = typer.Option(
-            None,
-            "--obs-max",
-            help="Clip each frame's P(gone) to at most this. " + _rec("obs_max"),
-            show_default=False,
+        obs_max: float | None = _opt(
+            "--obs-max", "Clip each frame's P(gone) to at most this. " + _rec("obs_max")
         ),
-        fuse_scan: float | None = typer.Option(
-            None,
+        fuse_scan: float | None = _opt(
             "--fuse-scan",
-            help="Evidence fusion: weight in [0, 1] of the visibility detector's P(change) in each "
+            "Evidence fusion: weight in [0, 1] of the visibility detector's P(change) in each "
             "scan point's P(change). " + _rec("fuse_scan"),
-            show_default=False,
         ),
-        fuse_map: float | None = typer.Option(
-            None,
+        fuse_map: float | None = _opt(
             "--fuse-map",
-            help="Evidence fusion: weight in [0, 10] of the visibility detector's map observations in "
+            "Evidence fusion: weight in [0, 10] of the visibility detector's map observations in "
             "the log-odds update. " + _rec("fuse_map"),
-            show_default=False,
         ),
-        fuse_map_range: float | None = typer.Option(
-            None,
+        fuse_map_range: float | None = _opt(
             "--fuse-map-range",
-            help="Evidence fusion: the visibility detector's map observations count only within this "
-            f"many metres of the sensor (0: no limit). Default: {_d('fuse_map_range'):g}.",
-            show_default=False,
+            "Evidence fusion: the visibility detector's map observations count only within this "
+            "many metres of the sensor (0: no limit). " + _dflt("fuse_map_range"),
         ),
-        free_space: Path | None = typer.Option(
-            None,
+        free_space: Path | None = _opt(
             "--free-space",
-            help="The mapping session's free space (from build-map); a point is called new only where "
+            "The mapping session's free space (from build-map); a point is called new only where "
             "that session's rays passed. Default: the .free.npz beside the map when there is one.",
-            show_default=False,
         ),
         no_free_space: bool = typer.Option(
             False, "--no-free-space", help="No free-space gate, even with a .free.npz beside the map."
         ),
-        publish_every: int | None = typer.Option(
-            None,
+        publish_every: int | None = _opt(
             "--publish-every",
-            help="Also publish the updated map every K scans (0: only at the end). "
+            "Also publish the updated map every K scans (0: only at the end). "
             f"Default: {_d('publish_every')}.",
-            show_default=False,
         ),
         no_insert: bool = typer.Option(
             False,
@@ -189,8 +156,9 @@ def register(app: typer.Typer) -> None:
         align: bool | None = typer.Option(
             None,
             "--align/--no-align",
-            help="Align the session to the prior map first (see `chamelion align`). Default: only when "
-            "the poses are missing or clearly not in the map frame, with a notice.",
+            help="Align the session to the prior map first (see `chamelion align`), or use its poses as "
+            "they are. Default (auto): align, with a notice, when the poses are missing or the first "
+            "scans do not fit the map at them (off by more than a few cm or tenths of a degree).",
             show_default=False,
         ),
         initial_pose: str | None = typer.Option(
@@ -208,7 +176,7 @@ def register(app: typer.Typer) -> None:
         from chamelion_cli.errors import InputError
 
         def notice(text: str) -> None:
-            Console(stderr=True, quiet=quiet).print(f"[yellow]notice:[/yellow] {text}")
+            Console(stderr=True, quiet=quiet, soft_wrap=True).print(f"[yellow]notice:[/yellow] {text}")
 
         if free_space is not None and no_free_space:
             raise InputError("--free-space and --no-free-space exclude each other")

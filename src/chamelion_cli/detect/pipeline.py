@@ -96,14 +96,16 @@ def detect(
     pose_source = str(getattr(session, "pose_source", "none") or "none")
     # Multi-session alignment (see chamelion_cli.align.hook): poses aligned to the prior map when
     # asked for (align=True / initial_pose) or, with align=None, when the session's poses are
-    # missing or clearly not in the map frame; never with align=False.
+    # missing or its first scans do not fit the map at them; never with align=False.
     from chamelion_cli.align.hook import plan_alignment
 
+    session.for_alignment = True  # the check reads the first scans as they are, far poses included
     try:
-        aligner = plan_alignment(session, map_in.local, align=align, initial_pose=seed, notice=notice)
+        plan = plan_alignment(session, map_in.local, align=align, initial_pose=seed, notice=notice)
     except BaseException:
         session.close()
         raise
+    aligner = plan.aligner
     session.for_alignment = aligner is not None
     if pose_source == "none" and aligner is None:
         session.close()
@@ -122,7 +124,7 @@ def detect(
             inputs=[*read, free_path],
             origin=map_in.origin,
         )
-        source = _Source(session, aligner, pose_source)
+        source = _Source(session, aligner, pose_source, plan)
         return _stream(source, processor, map_in, inputs, writer, clock, progress)
     finally:
         session.close()
@@ -191,12 +193,13 @@ class LocalPoses:
 
 @dataclasses.dataclass(frozen=True)
 class _Source:
-    """The scans of a run: the session, the aligner that corrects its poses (or None), and where
-    the session's own poses come from."""
+    """The scans of a run: the session, the aligner that corrects its poses (or None), where the
+    session's own poses come from, and the alignment plan (run.json's ``alignment``)."""
 
     session: Any
     aligner: Any
     pose_source: str
+    alignment: Any
 
 
 @dataclasses.dataclass(frozen=True)
@@ -337,8 +340,7 @@ def _stream(
             "versions": versions(),
             "summary": summary.to_dict(),
         }
-        if aligner is not None:
-            run_info["alignment"] = aligner.summary()
+        run_info["alignment"] = source.alignment.record()
         writer.set_config(run_info["config"] | {"inputs": run_info["inputs"], "pose_source": pose_source})
         inserted, grown_free = processor.map_growth(map_in.origin)
         run_info["map_insert"] = processor.insertion.record(inserted, grown_free)
