@@ -9,6 +9,7 @@ redo what was cut short, leave no temporaries, and end with the outputs of an un
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -106,3 +107,24 @@ def test_an_added_session_killed_halfway_resumes_with_the_site_command(
     add = ["track", str(site), "--add", str(tiny_scenario / three[2]), "-q"]
     _kill_at(add, "track:3:detected", tmp_path)
     _resume_and_compare(["track", str(site), "-q"], site, reference_site, site_outputs, hidden)
+
+
+@pytest.mark.slow
+def test_a_run_stopped_by_sigterm_cleans_up_and_resumes(
+    tiny_scenario, reference_site, tmp_path, track_args, three, site_outputs, hidden
+):
+    site = tmp_path / "site"
+    args = track_args(tiny_scenario, site, *three)
+    proc = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (site.is_dir() and any(p.startswith(f".session_2.{proc.pid}.") for p in os.listdir(site))):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "detect never started"
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and err.strip().splitlines()[-1] == "chamelion: terminated", err
+    assert hidden(tmp_path) == []  # its temporaries went with it
+    statuses = [s["status"] for s in json.loads((site / "site.json").read_text())["sessions"]]
+    assert statuses == ["done", "pending", "pending"]  # session 1 kept, session 2 not half done
+    _resume_and_compare(args, site, reference_site, site_outputs, hidden)
