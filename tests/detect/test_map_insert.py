@@ -80,20 +80,20 @@ def test_ten_sightings_insert_one_does_not_and_moving_points_never_enter():
 
 
 def test_what_later_rays_pass_through_is_not_inserted():
-    """An object that stood for five scans and then left: the rays of the later scans pass through
-    where it was, to the wall behind, and take its evidence away."""
+    """An object that stood for twelve scans and then left: the rays of the later scans pass
+    through where it was, to the wall behind, and take its evidence away."""
     imap = InsertionMap(_config().insert_config())
     sensor = np.array([0.0, 0.0, 1.0])
     thing = _blob((4.0, 0.0, 1.0))
     g = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 21), np.linspace(0.5, 1.5, 21)), -1).reshape(-1, 2)
     behind = np.c_[np.full(len(g), 8.0), g]  # the wall behind it, twice as far as the object
     for i in range(25):
-        parts = [(thing, Label.POSITIVE)] if i < 5 else [(behind, Label.STATIC)]
+        parts = [(thing, Label.POSITIVE)] if i < 12 else [(behind, Label.STATIC)]
         imap.fold(sensor, *_frame(parts))
     assert len(imap.inserted()) == 0
     # without the later scans it would have been
     early = InsertionMap(_config().insert_config())
-    for _ in range(5):
+    for _ in range(12):
         early.fold(sensor, *_frame([(thing, Label.POSITIVE)]))
     assert len(early.inserted()) > 0
 

@@ -187,9 +187,9 @@ class DetectConfig:
     # The evidence scale: one scan's sighting. The others are in its units (docs/benchmarks.md,
     # "Growing the map": chosen on the tuning seeds).
     insert_hit: float = 1.0
-    insert_miss: float = 0.5
-    insert_threshold: float = 4.0
-    insert_clamp: float = 8.0
+    insert_miss: float = 1.0
+    insert_threshold: float = 6.0
+    insert_clamp: float = 12.0
     # build-map's default voxel: inserted points are as dense as the prior map's own.
     insert_voxel: float = 0.1
     options: dict[str, Any] = field(default_factory=dict)
