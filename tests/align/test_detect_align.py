@@ -130,6 +130,7 @@ def test_detect_of_a_session_elsewhere_fails_in_one_line(
 def test_plan_alignment_decides_from_the_fit(toy_world, toy_map):
     from chamelion_cli.align.hook import DetectAlignment, plan_alignment
     from chamelion_cli.geometry.transforms import matrix_from_xyz_rpy
+    from chamelion_cli.types import Scan
 
     truth = toy_world.trajectory(5)
     # 6 cm / 0.6 degrees: just over the change-detection target, far inside ICP's reach
@@ -160,6 +161,15 @@ def test_plan_alignment_decides_from_the_fit(toy_world, toy_map):
     elsewhere, _ = plan([far @ t for t in truth])
     assert isinstance(elsewhere.aligner, DetectAlignment) and "not in the map frame" in elsewhere.reason
     assert elsewhere.fit_before.icp_fitness < 0.4
+
+    # A handful of points a scan cannot be checked (nor aligned): the poses are used, and said so.
+    sparse = Session(
+        Scan(s.index, s.stamp_ns, s.frame_id, s.points[:6], pose=s.pose)
+        for s in toy_world.scans(truth, published=truth)
+    )
+    sparse_plan = plan_alignment(sparse, toy_map)
+    assert sparse_plan.aligner is None and "too few points" in sparse_plan.reason
+    assert sparse_plan.record()["fit_before"]["correction_m"] is None  # not NaN: run.json stays JSON
 
     trusted, notes = plan([far @ t for t in truth], align=False)
     assert trusted.aligner is None and trusted.mode == "off" and trusted.fit_before is None and notes == []

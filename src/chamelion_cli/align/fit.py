@@ -15,6 +15,7 @@ and its correction is within :attr:`~chamelion_cli.align.pipeline.AlignConfig.fi
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,7 +29,11 @@ from chamelion_cli.align.pipeline import AlignConfig
 from chamelion_cli.geometry.transforms import invert, rotation_angle_deg
 from chamelion_cli.types import Scan
 
-__all__ = ["PoseFit", "fit_points", "judge_fit", "pose_fit"]
+__all__ = ["MIN_FIT_POINTS", "PoseFit", "fit_points", "judge_fit", "pose_fit"]
+
+# Fewer submap points than this and ICP has too few correspondences to pin six degrees of freedom
+# (the initial alignment refuses such a submap as well): the fit is not measured.
+MIN_FIT_POINTS = 50
 
 
 @dataclass(frozen=True)
@@ -38,8 +43,8 @@ class PoseFit:
     ``on_map``: share of the submap's structure points (walls, objects; all points when there are
     few) within ``AlignConfig.fitness_distance`` of the map at the given poses. ``icp_fitness``:
     the same share after ICP from the given pose. ``correction_m`` / ``correction_deg``: the ICP
-    correction of the first given pose (its estimated error). ``scans``, ``points``: what was
-    measured; ``seconds``: the cost.
+    correction of the first given pose (its estimated error; NaN, null in run.json, when ``points``
+    is below :data:`MIN_FIT_POINTS`). ``scans``, ``points``: what was measured; ``seconds``: the cost.
     """
 
     scans: int
@@ -57,10 +62,14 @@ class PoseFit:
             "points": self.points,
             "on_map": round(self.on_map, 4),
             "icp_fitness": round(self.icp_fitness, 4),
-            "correction_m": round(self.correction_m, 4),
-            "correction_deg": round(self.correction_deg, 4),
+            "correction_m": _rounded(self.correction_m),
+            "correction_deg": _rounded(self.correction_deg),
             "seconds": round(self.seconds, 3),
         }
+
+
+def _rounded(value: float) -> float | None:
+    return round(value, 4) if math.isfinite(value) else None
 
 
 def fit_points(scan: Scan, config: AlignConfig) -> np.ndarray:
@@ -86,10 +95,9 @@ def pose_fit(
         rel = to_first @ np.asarray(pose, dtype=np.float64)
         parts.append(pts @ rel[:3, :3].T + rel[:3, 3])
     submap = cap_points(subsample(np.concatenate(parts), cfg.submap_voxel), cfg.max_submap_points)
-    if len(submap) < 50:  # too little to register: nothing is known about the fit
-        return PoseFit(
-            len(clouds), len(submap), 0.0, 0.0, float("inf"), float("inf"), time.perf_counter() - t0
-        )
+    if len(submap) < MIN_FIT_POINTS:  # too little to register: nothing is known about the fit
+        nan = float("nan")
+        return PoseFit(len(clouds), len(submap), 0.0, 0.0, nan, nan, time.perf_counter() - t0)
     structure = np.abs(estimate_normals(submap, k=12)[:, 2]) < 0.7
     use = structure if int(structure.sum()) >= 50 else np.ones(len(submap), dtype=bool)
     on_map = index.overlap(submap[use] @ first[:3, :3].T + first[:3, 3], cfg.fitness_distance)
@@ -108,8 +116,11 @@ def pose_fit(
 
 
 def judge_fit(fit: PoseFit, config: AlignConfig | None = None) -> str | None:
-    """Why the poses do not fit the map (a phrase for the notice), or None when they do."""
+    """Why the poses do not fit the map (a phrase for the notice), or None when they do (or when the
+    first scans hold too few points to tell: fewer than :data:`MIN_FIT_POINTS`)."""
     cfg = config or AlignConfig()
+    if fit.points < MIN_FIT_POINTS:
+        return None  # not measurable; the aligner could not place so few points either
     if fit.icp_fitness < cfg.min_initial_fitness:
         # ICP did not find the submap on the map near the given poses: they are far off (another
         # frame), or the session is elsewhere; either way only the aligner can tell.

@@ -24,7 +24,7 @@ from typing import Any, Literal
 import numpy as np
 
 from chamelion_cli.align.cloud import MapIndex
-from chamelion_cli.align.fit import PoseFit, fit_points, judge_fit, pose_fit
+from chamelion_cli.align.fit import MIN_FIT_POINTS, PoseFit, fit_points, judge_fit, pose_fit
 from chamelion_cli.align.pipeline import AlignConfig, ScanAlignment, SessionAligner
 from chamelion_cli.types import PriorMap, Scan
 
@@ -199,10 +199,13 @@ def plan_alignment(
     else:
         why = judge_fit(fit, cfg)
         if why is None:
-            reason = (
-                f"the session's poses fit the map ({fit.correction_m:.3f} m / {fit.correction_deg:.2f}° "
-                f"at the first {fit.scans} scans, tolerated: {cfg.fit_max_m:g} m / {cfg.fit_max_deg:g}°)"
-            )
+            if fit.points < MIN_FIT_POINTS:
+                reason = f"the first {fit.scans} scans hold too few points ({fit.points}) to check the fit"
+            else:
+                reason = (
+                    f"the session's poses fit the map ({fit.correction_m:.3f} m / {fit.correction_deg:.2f}° "
+                    f"at the first {fit.scans} scans, tolerated: {cfg.fit_max_m:g} m / {cfg.fit_max_deg:g}°)"
+                )
             return AlignmentPlan("auto", reason, fit, None)
         reason = why
     if notice is not None:
