@@ -177,9 +177,10 @@ class DetectConfig:
     fuse_map_range: float = 20.0
     publish_every: int = 0
     dynamic: bool = True
-    # Map points this close to a moving scan point get no evidence from the scan: the detectors
-    # call a map point present when scan points lie within their support voxel (0.2 m) of it.
-    dynamic_reach: float = 0.3
+    # Map points this close to a moving scan point get no evidence from the scan: the distance
+    # within which a scan point explains a map point (the visibility detector's static_dist).
+    # Not more: the floor a walker stands on is there, and its feet are within a hand of it.
+    dynamic_reach: float = 0.15
     # Scans held back for the flagger: a walker (about 1 m/s, 0.6 m wide) is seen moving about
     # 0.7 s after its track starts, so a second at 10 Hz gives its first scans their flag too.
     lookahead: int = 10
