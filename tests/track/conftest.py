@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-FRAMES = 4  # scans a session: enough for detect to confirm what it inserts, still a second a session
+FRAMES = 10  # scans a session: detect confirms an insertion after 6 net sightings (insert_threshold)
 
 
 @pytest.fixture(scope="session")
