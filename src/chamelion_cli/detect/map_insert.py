@@ -20,9 +20,10 @@ Only points labelled positive change (1) enter: high-dynamic (251), static and u
 never do, whatever the detector's other outputs. Memory is per voxel and per cell, never per point
 or per scan: a long session over the same place keeps the same arrays.
 
-The same rays also record what the session saw empty (:class:`~chamelion_cli.mapping.free_space.
-FreeSpaceBuilder` at the prior's free-space voxel and margin), so that the run can write the updated
-map's free space (:func:`~chamelion_cli.mapping.free_space.update_free_space`).
+A second walk of the same rays, at the free space's own margin, records what the session saw
+empty (a :class:`~chamelion_cli.mapping.free_space.FreeSpaceBuilder` of the prior's free-space voxel
+and margin, as ``build-map`` walks them), so that the run can write the updated map's free space
+(:func:`~chamelion_cli.mapping.free_space.update_free_space`).
 """
 
 from __future__ import annotations
