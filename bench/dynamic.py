@@ -100,7 +100,7 @@ def flag_counts(sc: Path, lookahead: int) -> dict[str, float]:
 def detect_scores(sc: Path, lookahead: int) -> dict[str, float]:
     out = {}
     exe = str(Path(sys.executable).parent / "chamelion")
-    for mode, extra in (("on", ["--lookahead", str(lookahead)]), ("off", ["--no-dynamic"])):
+    for mode, extra in (("on", ["--dynamic", "--lookahead", str(lookahead)]), ("off", ["--no-dynamic"])):
         rd = sc.parent / f"{sc.name}.run_{mode}"
         args = ["detect", str(sc / "session_b"), "--map", str(sc / "prior_map.pcd"), "-o", str(rd)]
         subprocess.run([exe, *args, "--force", "-q", *extra], check=True)

@@ -94,7 +94,7 @@ def _detect(root, name, *extra):
 @pytest.mark.slow  # two detect runs (about 30 s on two loaded cores)
 def test_a_person_walking_through_b_is_251_and_absent_from_the_updated_map(tmp_path, scans, prior_points):
     _write(tmp_path, scans, prior_points)
-    rd = _detect(tmp_path, "run")
+    rd = _detect(tmp_path, "run", "--dynamic")
     change = np.concatenate([c for _, _, c in read_run_scans(rd)])
     truth = np.concatenate([s.fields["label"] for s in scans])
     walker = truth == 251

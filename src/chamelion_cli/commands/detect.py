@@ -140,10 +140,12 @@ def register(app: typer.Typer) -> None:
             "--no-insert",
             help="Do not grow the updated map: map_updated.pcd holds only the kept prior points.",
         ),
-        no_dynamic: bool = typer.Option(
-            False,
-            "--no-dynamic",
-            help="Do not flag moving things (walkers, vehicles) as 251: judge their points like any other.",
+        dynamic: bool | None = typer.Option(
+            None,
+            "--dynamic/--no-dynamic",
+            help="Flag moving things (walkers, vehicles) as 251, never as changes, and keep them out "
+            f"of the map; or judge their points like any other. Default: {'on' if _d('dynamic') else 'off'}.",
+            show_default=False,
         ),
         lookahead: int | None = typer.Option(
             None,
@@ -205,8 +207,8 @@ def register(app: typer.Typer) -> None:
         values = {k: v for k, v in given.items() if v is not None}
         if no_clamp:
             values["clamp_min"] = values["clamp_max"] = None
-        if no_dynamic:
-            values["dynamic"] = False
+        if dynamic is not None:
+            values["dynamic"] = dynamic
         if no_insert:
             values["insert"] = False
         config = DetectConfig(method=method, options=options, **values)

@@ -146,7 +146,10 @@ class DetectConfig:
     ``dynamic``: flag the points of moving things (walkers, vehicles) as 251, never judged as
     changes (:mod:`chamelion_cli.detect.dynamic`, rules in
     :class:`DynamicConfig`); map points within ``dynamic_reach`` of their points get no
-    evidence from that scan; a scan's labels come out ``lookahead`` scans after it was read.
+    evidence from that scan; a scan's labels come out ``lookahead`` scans after it was read. Off
+    by default: in cluttered rooms the tracker hops between neighbouring detections and flags
+    new objects as moving (docs/benchmarks.md, "High-dynamic flagging"), and it costs time every
+    scan; ``--dynamic`` turns it on.
     ``insert``: grow the updated map with positive changes confirmed over several scans
     (:mod:`chamelion_cli.detect.map_insert`): per free-space voxel a log-odds of existence rises by
     ``insert_hit`` for each scan that sees a positive-change point in it, falls by ``insert_miss``
@@ -176,7 +179,7 @@ class DetectConfig:
     fuse_map: float | None = None
     fuse_map_range: float = 20.0
     publish_every: int = 0
-    dynamic: bool = True
+    dynamic: bool = False
     # Map points this close to a moving scan point get no evidence from the scan: the distance
     # within which a scan point explains a map point (the visibility detector's static_dist).
     # Not more: the floor a walker stands on is there, and its feet are within a hand of it.
