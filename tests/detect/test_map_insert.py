@@ -32,7 +32,8 @@ ONE_SCAN = 4
 
 
 def _config(**kw: object) -> DetectConfig:
-    return DetectConfig(**kw)  # type: ignore[arg-type]
+    """A config with insertion on (detect's default is off), and ``kw`` on top."""
+    return DetectConfig(**{"insert": True, **kw})  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -192,7 +193,7 @@ def chain(tmp_path_factory):
         return json.loads((root / name / "run.json").read_text())
 
     runs = {
-        "b": detect("b", prior, "run_b"),
+        "b": detect("b", prior, "run_b", "--insert"),
         "b_off": detect("b", prior, "run_b_off", "--no-insert"),
     }
     runs["c"] = detect("c", root / "run_b" / "map_updated.pcd", "run_c")

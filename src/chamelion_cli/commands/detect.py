@@ -135,10 +135,13 @@ def register(app: typer.Typer) -> None:
             "Also publish the updated map every K scans (0: only at the end). "
             f"Default: {_d('publish_every')}.",
         ),
-        no_insert: bool = typer.Option(
-            False,
-            "--no-insert",
-            help="Do not grow the updated map: map_updated.pcd holds only the kept prior points.",
+        insert: bool | None = typer.Option(
+            None,
+            "--insert/--no-insert",
+            help="Grow the updated map with positive changes confirmed over several scans (best with "
+            "--dynamic, so walkers stay out), or keep only the prior's points in map_updated.pcd. "
+            f"Default: {'on' if _d('insert') else 'off'} (on in `chamelion track`).",
+            show_default=False,
         ),
         dynamic: bool | None = typer.Option(
             None,
@@ -209,8 +212,8 @@ def register(app: typer.Typer) -> None:
             values["clamp_min"] = values["clamp_max"] = None
         if dynamic is not None:
             values["dynamic"] = dynamic
-        if no_insert:
-            values["insert"] = False
+        if insert is not None:
+            values["insert"] = insert
         config = DetectConfig(method=method, options=options, **values)
         summary = detect(
             session,

@@ -150,7 +150,9 @@ class DetectConfig:
     by default: in cluttered rooms the tracker hops between neighbouring detections and flags
     new objects as moving (docs/benchmarks.md, "High-dynamic flagging"), and it costs time every
     scan; ``--dynamic`` turns it on.
-    ``insert``: grow the updated map with positive changes confirmed over several scans
+    ``insert``: grow the updated map with positive changes confirmed over several scans (off by
+    default: without ``dynamic`` the walkers a scan calls new would enter the map; ``chamelion
+    track`` turns both on)
     (:mod:`chamelion_cli.detect.map_insert`): per free-space voxel a log-odds of existence rises by
     ``insert_hit`` for each scan that sees a positive-change point in it, falls by ``insert_miss``
     for each scan whose ray passes through it, stays within ``[0, insert_clamp]``, and the voxel's
@@ -187,7 +189,7 @@ class DetectConfig:
     # Scans held back for the flagger: a walker (about 1 m/s, 0.6 m wide) is seen moving about
     # 0.7 s after its track starts, so a second at 10 Hz gives its first scans their flag too.
     lookahead: int = 10
-    insert: bool = True
+    insert: bool = False
     # The evidence scale: one scan's sighting. The others are in its units (docs/benchmarks.md,
     # "Growing the map": chosen on the tuning seeds).
     insert_hit: float = 1.0

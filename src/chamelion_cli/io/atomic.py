@@ -220,12 +220,19 @@ class AtomicDir:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             if not inside_live_temp(self.path.parent):
                 clean_stale(self.path)
-            self.tmp = self._made = _make_sibling(self.path, ".partial")
+            # A signal between making the folder and recording it would leave it behind: hold
+            # SIGINT/SIGTERM until it is recorded, and remove it if one arrives then.
+            with signals_held():
+                self.tmp = self._made = _make_sibling(self.path, ".partial")
         except OSError as exc:
+            self.discard()
             typed = output_error(exc, self.path, parents=True)
             if typed is None:
                 raise
             raise typed from exc
+        except BaseException:
+            self.discard()
+            raise
         return self.tmp
 
     def commit(self) -> Path:

@@ -226,7 +226,10 @@ def _run_session(
         prev = manifest.sessions[k - 2]
         if not entry.reached("detected"):
             say(f"session {k}/{n}: detect {entry.input} against {prev.map_name}")
-            config = DetectConfig(method=opts.method, options=dict(opts.detect_options))
+            # A site's map must grow, and walkers must stay out of it: both are opt-in for detect.
+            config = DetectConfig(
+                method=opts.method, options=dict(opts.detect_options), dynamic=True, insert=True
+            )
             result = detect(
                 entry.input,
                 site / prev.map_name,
