@@ -26,6 +26,7 @@ from chamelion_cli.sim.scenes import SCENES, Scene, build_scene
 from chamelion_cli.sim.sensors import SensorModel, get_sensor
 from chamelion_cli.sim.trajectory import (
     PLATFORMS,
+    Platform,
     Route,
     path_from_nodes,
     platform_poses,
@@ -112,6 +113,47 @@ class Frame:
     def points_in_map(self) -> np.ndarray:
         """The points in the map frame (float64) under the true pose."""
         return self.points.astype(np.float64) @ self.pose[:3, :3].T + self.pose[:3, 3]
+
+
+def check_setting(
+    scene: str,
+    sensor: str,
+    seed: int,
+    frames: int,
+    changes: int,
+    mix: tuple[float, float, float],
+    pedestrians: int | None,
+    vehicles: int | None,
+    platform: str | None,
+    size: str,
+    voxel: float,
+) -> tuple[SensorModel, Scene, Platform, tuple[int, int, int], int, int]:
+    """Check the options every simulated scenario shares and build its scene.
+
+    Returns ``(sensor model, scene, platform, change counts (added, removed, moved), pedestrians,
+    vehicles)``; raises :class:`~chamelion_cli.errors.InputError` on a bad option.
+    """
+    if scene not in SCENES:
+        raise InputError(f"unknown scene {scene!r}; choose one of: {', '.join(SCENES)}")
+    model = get_sensor(sensor)
+    if frames < 1 or frames > 100_000:
+        raise InputError(f"--frames must be between 1 and 100000, got {frames}")
+    if changes < 0:
+        raise InputError(f"--changes must be >= 0, got {changes}")
+    if not (0.01 <= voxel <= 2.0):
+        raise InputError(f"--voxel must be between 0.01 and 2 m, got {voxel}")
+    if size not in ("small", "large"):
+        raise InputError(f"--size must be small or large, got {size!r}")
+    counts = _split_counts(changes, mix)
+    sc = build_scene(scene, _rng(seed, _S_SCENE), size)
+    plat_name = platform or sc.platform
+    if plat_name not in PLATFORMS:
+        raise InputError(f"unknown platform {plat_name!r}; choose one of: {', '.join(PLATFORMS)}")
+    pedestrians = (4 if scene == "site" else 3) if pedestrians is None else pedestrians
+    vehicles = (1 if scene == "site" else 0) if vehicles is None else vehicles
+    if pedestrians < 0 or vehicles < 0:
+        raise InputError("--pedestrians and --vehicles must be >= 0")
+    return model, sc, PLATFORMS[plat_name], counts, pedestrians, vehicles
 
 
 def _split_counts(total: int, mix: tuple[float, float, float]) -> tuple[int, int, int]:
@@ -328,35 +370,13 @@ def build_scenario(
 
     Raises :class:`~chamelion_cli.errors.InputError` on a bad option.
     """
-    if scene not in SCENES:
-        raise InputError(f"unknown scene {scene!r}; choose one of: {', '.join(SCENES)}")
-    model = get_sensor(sensor)
-    if frames < 1 or frames > 100_000:
-        raise InputError(f"--frames must be between 1 and 100000, got {frames}")
     frames_b = frames if frames_b is None else frames_b
     if frames_b < 1:
         raise InputError(f"frames of session B must be at least 1, got {frames_b}")
     if not (0.0 <= pose_noise <= 20.0) or not math.isfinite(pose_noise):
         raise InputError(f"--pose-noise must be between 0 and 20, got {pose_noise}")
-    if changes < 0:
-        raise InputError(f"--changes must be >= 0, got {changes}")
-    if not (0.01 <= voxel <= 2.0):
-        raise InputError(f"--voxel must be between 0.01 and 2 m, got {voxel}")
-    if size not in ("small", "large"):
-        raise InputError(f"--size must be small or large, got {size!r}")
-    counts = _split_counts(changes, mix)
-
-    sc = build_scene(scene, _rng(seed, _S_SCENE), size)
-    plat_name = platform or sc.platform
-    if plat_name not in PLATFORMS:
-        raise InputError(f"unknown platform {plat_name!r}; choose one of: {', '.join(PLATFORMS)}")
-    plat = PLATFORMS[plat_name]
-    if pedestrians is None:
-        pedestrians = 4 if scene == "site" else 3
-    if vehicles is None:
-        vehicles = 1 if scene == "site" else 0
-    if pedestrians < 0 or vehicles < 0:
-        raise InputError("--pedestrians and --vehicles must be >= 0")
+    s = check_setting(scene, sensor, seed, frames, changes, mix, pedestrians, vehicles, platform, size, voxel)
+    model, sc, plat, counts, pedestrians, vehicles = s
 
     rate = model.rate_hz
     rr = _rng(seed, _S_ROUTE)

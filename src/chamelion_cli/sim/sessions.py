@@ -24,18 +24,16 @@ from chamelion_cli.sim.scenario import (
     _S_AGENTS,
     _S_CHANGE,
     _S_ROUTE,
-    _S_SCENE,
     T0_A,
     SessionPlan,
     _make_changes,
     _rng,
-    _split_counts,
     _views,
+    check_setting,
 )
-from chamelion_cli.sim.scenes import SCENES, Scene, build_scene
-from chamelion_cli.sim.sensors import SensorModel, get_sensor
+from chamelion_cli.sim.scenes import Scene
+from chamelion_cli.sim.sensors import SensorModel
 from chamelion_cli.sim.trajectory import (
-    PLATFORMS,
     path_from_nodes,
     platform_poses,
     route_a,
@@ -125,27 +123,8 @@ def build_chain(
     if not (3 <= sessions <= MAX_SESSIONS):
         # two sessions are the two-session layout (build_scenario), which --sessions 2 writes
         raise InputError(f"a chain of sessions needs 3 to {MAX_SESSIONS} sessions, got {sessions}")
-    if scene not in SCENES:
-        raise InputError(f"unknown scene {scene!r}; choose one of: {', '.join(SCENES)}")
-    model = get_sensor(sensor)
-    if frames < 1 or frames > 100_000:
-        raise InputError(f"--frames must be between 1 and 100000, got {frames}")
-    if changes < 0:
-        raise InputError(f"--changes must be >= 0, got {changes}")
-    if not (0.01 <= voxel <= 2.0):
-        raise InputError(f"--voxel must be between 0.01 and 2 m, got {voxel}")
-    if size not in ("small", "large"):
-        raise InputError(f"--size must be small or large, got {size!r}")
-    counts = _split_counts(changes, mix)
-    sc = build_scene(scene, _rng(seed, _S_SCENE), size)
-    plat_name = platform or sc.platform
-    if plat_name not in PLATFORMS:
-        raise InputError(f"unknown platform {plat_name!r}; choose one of: {', '.join(PLATFORMS)}")
-    plat = PLATFORMS[plat_name]
-    pedestrians = (4 if scene == "site" else 3) if pedestrians is None else pedestrians
-    vehicles = (1 if scene == "site" else 0) if vehicles is None else vehicles
-    if pedestrians < 0 or vehicles < 0:
-        raise InputError("--pedestrians and --vehicles must be >= 0")
+    s = check_setting(scene, sensor, seed, frames, changes, mix, pedestrians, vehicles, platform, size, voxel)
+    model, sc, plat, counts, pedestrians, vehicles = s
     world = sc.world
     for inst in world.instances:
         inst.life = (1, sessions)
