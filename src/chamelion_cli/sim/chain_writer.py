@@ -12,13 +12,14 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from chamelion_cli.io.atomic import atomic_dir, check_output
 from chamelion_cli.sim import object_library as lib
 from chamelion_cli.sim.scenario import Frame, Scenario, simulate_session
-from chamelion_cli.sim.sessions import Chain, build_chain
+from chamelion_cli.sim.sessions import Chain, ChainOptions, build_chain
 from chamelion_cli.sim.world import RayCaster
 from chamelion_cli.sim.writer import (
     FORMAT_VERSION,
@@ -33,6 +34,9 @@ from chamelion_cli.sim.writer import (
     _write_tum,
 )
 from chamelion_cli.types import Label
+
+if TYPE_CHECKING:  # Python 3.10's typing has no Unpack; annotations are not evaluated
+    from typing_extensions import Unpack
 
 __all__ = ["simulate_chain"]
 
@@ -114,22 +118,14 @@ def _world_labels(
 def simulate_chain(
     out_dir: str | os.PathLike[str],
     sessions: int,
-    scene: str = "site",
-    sensor: str = "os1-32",
-    seed: int = 0,
-    frames: int = 60,
-    changes: int = 8,
-    mix: tuple[float, float, float] = (0.4, 0.4, 0.2),
-    pedestrians: int | None = None,
-    vehicles: int | None = None,
-    platform: str | None = None,
-    size: str = "small",
-    voxel: float = 0.1,
-    own_frames: bool = False,
+    *,
     force: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
+    **options: Unpack[ChainOptions],
 ) -> dict:
     """Generate a scenario of ``sessions`` (>= 3) sessions into ``out_dir``; returns ``scenario.json``.
+
+    ``options`` are :func:`~chamelion_cli.sim.sessions.build_chain`'s, with its defaults.
 
     Written atomically and refused over anything but an earlier scenario, as
     :func:`~chamelion_cli.sim.writer.simulate_scenario`.
@@ -137,11 +133,7 @@ def simulate_chain(
     out = Path(out_dir)
     check_output(out, force=force, marker=SCENARIO_MARKER, empty_ok=True)
     t_start = time.perf_counter()
-    chain = build_chain(
-        sessions, scene=scene, sensor=sensor, seed=seed, frames=frames, changes=changes, mix=mix,
-        pedestrians=pedestrians, vehicles=vehicles, platform=platform, size=size, voxel=voxel,
-        own_frames=own_frames,
-    )  # fmt: skip
+    chain = build_chain(sessions, **options)
     t_plan = time.perf_counter() - t_start
     with atomic_dir(out, marker=SCENARIO_MARKER, force=force, empty_ok=True) as tmp:
         summary = _run(chain, tmp, progress)

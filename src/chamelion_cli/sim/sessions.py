@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
+from typing import TypedDict
 
 import numpy as np
 
@@ -98,6 +99,24 @@ def _frame_offset(seed: int, k: int) -> np.ndarray:
     dist = float(rng.uniform(*_FRAME_SHIFT_M))
     ang = float(rng.uniform(0.0, 2 * math.pi))
     return matrix_from_xyz_rpy(dist * math.cos(ang), dist * math.sin(ang), 0.0, 0.0, 0.0, yaw)
+
+
+class ChainOptions(TypedDict, total=False):
+    """The options of :func:`build_chain` after ``sessions``, by name, for a caller that passes them
+    on (:func:`~chamelion_cli.sim.chain_writer.simulate_chain`): their defaults stay in build_chain."""
+
+    scene: str
+    sensor: str
+    seed: int
+    frames: int
+    changes: int
+    mix: tuple[float, float, float]
+    pedestrians: int | None
+    vehicles: int | None
+    platform: str | None
+    size: str
+    voxel: float
+    own_frames: bool
 
 
 def build_chain(
