@@ -18,7 +18,7 @@ system-deps:
 $(STAMP): pyproject.toml | system-deps
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e ".[test]"
+	$(BIN)/pip install -q -e ".[test,cluster]"
 	touch $(STAMP)
 
 example: $(STAMP)

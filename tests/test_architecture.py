@@ -24,11 +24,12 @@ DOC = ROOT / "docs" / "architecture.md"
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("errors", "types", "testhooks"),
     ("geometry",),
-    ("io",),
+    ("io", "distributed"),
     ("mapping", "sim", "augment", "align"),
     ("model",),
     ("detect",),
     ("track",),
+    ("batch",),
     ("score",),
     ("commands",),
     ("cli", "__init__"),

@@ -7,6 +7,7 @@ __all__ = [
     "ChamelionError",
     "ChamelionWarning",
     "CheckpointError",
+    "ClusterError",
     "InputError",
     "NoOverlapError",
     "OutputError",
@@ -68,6 +69,11 @@ class CheckpointError(ChamelionError):
 
 class AlignmentError(ChamelionError):
     """Registration of a session against the prior map failed."""
+
+
+class ClusterError(ChamelionError):
+    """Work across processes or machines cannot start or go on: the optional extra that provides
+    Ray is not installed, the cluster named cannot be joined, or a scan failed on every worker."""
 
 
 class ChamelionWarning(UserWarning):

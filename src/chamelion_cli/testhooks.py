@@ -9,6 +9,7 @@ tests set these variables; no user-facing behaviour depends on them.
 Points: ``build-map:before-writes`` (the map and its free space computed, neither written yet),
 ``build-map:between-writes`` (the map is written, its free space not yet),
 ``build-map:after-writes`` (both written, the command not yet finished).
+``detect:scan:K`` (scan K, counted from 0, decided and about to be written),
 ``track:K:STEP`` (session K's step STEP, ``mapped``, ``detected`` or ``done``, recorded in
 ``site.json``), ``track:K:map-written`` (``map_K.pcd`` in place, its free space not yet).
 """

@@ -18,7 +18,9 @@ __all__ = [
     "MapFrame",
     "PoseTopic",
     "Poses",
+    "RayAddress",
     "Topic",
+    "Workers",
     "map_frame_option",
     "pose_topic_option",
     "poses_option",
@@ -57,3 +59,14 @@ Topic = Annotated[str | None, topic_option()]
 Poses = Annotated[Path | None, poses_option()]
 PoseTopic = Annotated[str | None, pose_topic_option()]
 MapFrame = Annotated[str, map_frame_option()]
+
+
+WORKERS_HELP = (
+    "Ray workers that infer the scans (1: in this process, no Ray). Output identical either way. "
+    "Needs the extra: pip install 'chamelion-cli[cluster]'."
+)
+RAY_ADDRESS_HELP = "Ray cluster to run the workers on (`ray start --head` prints it). Default: a local one."
+
+# --workers N and --ray-address ADDRESS (detect, track, batch)
+Workers = Annotated[int, typer.Option("--workers", min=1, help=WORKERS_HELP)]
+RayAddress = Annotated[str | None, typer.Option("--ray-address", help=RAY_ADDRESS_HELP, show_default=False)]

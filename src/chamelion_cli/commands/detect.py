@@ -8,7 +8,15 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from chamelion_cli.commands._common import PANEL_DETECT
-from chamelion_cli.commands._options import MAP_FRAME, Poses, PoseTopic, Topic, map_frame_option
+from chamelion_cli.commands._options import (
+    MAP_FRAME,
+    Poses,
+    PoseTopic,
+    RayAddress,
+    Topic,
+    Workers,
+    map_frame_option,
+)
 from chamelion_cli.detect.config import DetectConfig
 from chamelion_cli.detect.detectors import DEFAULT_METHOD
 
@@ -172,6 +180,8 @@ def register(app: typer.Typer) -> None:
         force: bool = typer.Option(
             False, "--force", "-f", help="Replace an earlier run directory (only that: one with run.json)."
         ),
+        workers: Workers = 1,
+        ray_address: RayAddress = None,
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary."),
     ) -> None:
         from rich.console import Console
@@ -230,6 +240,8 @@ def register(app: typer.Typer) -> None:
             initial_pose=initial_pose,
             notice=notice,
             free_space=False if no_free_space else free_space,
+            workers=workers,
+            ray_address=ray_address,
         )
         if not quiet:
             print_summary(Console(), summary)

@@ -44,6 +44,7 @@ from chamelion_cli.errors import InputError, NoOverlapError, PoseError
 from chamelion_cli.geometry.local_frame import MAX_EXTENT, choose_origin, is_zero, within_extent
 from chamelion_cli.io.atomic import check_output
 from chamelion_cli.mapping.free_space import FreeSpace
+from chamelion_cli.testhooks import pause_point
 from chamelion_cli.types import Label, PriorMap, Scan
 
 __all__ = ["LocalPoses", "RunSummary", "detect", "load_local_map"]
@@ -68,6 +69,8 @@ def detect(
     initial_pose: str | None = None,
     notice: Callable[[str], None] | None = None,
     free_space: str | os.PathLike[str] | Literal[False] | None = None,
+    workers: int = 1,
+    ray_address: str | None = None,
 ) -> RunSummary:
     """Run change detection over a session against a prior map and write the run directory.
 
@@ -77,12 +80,23 @@ def detect(
     values (the learned model's checkpoint), else the fallbacks. ``free_space``: the mapping
     session's free space (:func:`~chamelion_cli.detect.evidence.resolve_free_space`; default: the
     file beside the map when there is one). ``align``, ``initial_pose``: multi-session alignment
-    (:func:`chamelion_cli.align.hook.plan_alignment`); ``notice`` is told why it aligns. Raises
-    typed errors (:mod:`chamelion_cli.errors`) for bad input.
+    (:func:`chamelion_cli.align.hook.plan_alignment`); ``notice`` is told why it aligns.
+    ``workers``: infer the scans on that many Ray workers (:mod:`~chamelion_cli.detect.parallel`;
+    1: in this process, without Ray); ``ray_address``: the Ray cluster to run them on (None: a
+    local instance started for this call, unless Ray is already initialised). The run directory
+    is the same either way, apart from timings and run.json's ``workers``. Raises typed errors
+    (:mod:`chamelion_cli.errors`) for bad input.
     """
     from chamelion_cli.io.session import open_session
 
     out = Path(out_dir)
+    if int(workers) != workers or workers < 1:
+        raise InputError(f"--workers must be a whole number >= 1, got {workers}")
+    parallel = workers > 1 or ray_address is not None
+    if parallel:
+        from chamelion_cli.distributed import require_ray
+
+        require_ray("--workers > 1" if workers > 1 else "--ray-address")  # before any work
     config = config if config is not None else DetectConfig()
     detector = get_detector(config.method, **config.options)  # unknown method / options fail before any work
     # record every option, defaults included
@@ -114,8 +128,8 @@ def detect(
     inputs = RunInputs(Path(session_path), Path(map_path), free_path, topic, poses, pose_topic, map_frame)
     try:
         t_start = time.perf_counter()
-        processor = FrameProcessor(map_in.local, detector, config, free_space=free)
-        clock = _Clock(t_start, prepare=time.perf_counter() - t_start)
+        # with workers, the model is loaded by each of them, not here
+        processor = FrameProcessor(map_in.local, detector, config, free_space=free, prepare=not parallel)
         writer = RunDirWriter(
             out,
             force=force,
@@ -125,9 +139,42 @@ def detect(
             origin=map_in.origin,
         )
         source = _Source(session, aligner, pose_source, plan)
-        return _stream(source, processor, map_in, inputs, writer, clock, progress)
+        if not parallel:
+            clock = _Clock(t_start, prepare=time.perf_counter() - t_start)
+            return _stream(source, processor, map_in, inputs, writer, clock, progress, None)
+        from chamelion_cli.distributed import ray_session
+
+        with ray_session(ray_address, num_cpus=max(os.cpu_count() or 1, workers)) as ray_env:
+            from chamelion_cli.detect.parallel import RayInference
+
+            pool = RayInference(processor, workers, _worker_threads(workers, ray_env), ray_address)
+            try:
+                clock = _Clock(t_start, prepare=time.perf_counter() - t_start)
+                return _stream(source, processor, map_in, inputs, writer, clock, progress, pool)
+            finally:
+                pool.close()
     finally:
         session.close()
+
+
+def _worker_threads(workers: int, ray_env: Any) -> int:
+    """Threads per worker: the cores shared out (workers x threads = cores), at most what one
+    machine of the cluster has; raises ClusterError when the workers cannot all be placed."""
+    from chamelion_cli.distributed import threads_per_worker
+    from chamelion_cli.errors import ClusterError
+
+    if ray_env.started_here and ray_env.address is None:
+        return threads_per_worker(workers, os.cpu_count() or 1)
+    import ray
+
+    alive = ray.nodes()  # type: ignore[no-untyped-call]
+    nodes = [n.get("Resources", {}).get("CPU", 0) for n in alive if n.get("Alive")]
+    threads = min(threads_per_worker(workers, ray_env.num_cpus), int(max(nodes, default=1)) or 1)
+    if workers * threads > ray_env.num_cpus:
+        raise ClusterError(
+            f"{workers} workers need {workers * threads} CPUs; the Ray cluster has {ray_env.num_cpus}"
+        )
+    return threads
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,9 +274,10 @@ def _stream(
     writer: RunDirWriter,
     clock: _Clock,
     progress: bool,
+    pool: Any,
 ) -> RunSummary:
-    """Every scan of ``source`` through ``processor``, written by ``writer``; returns the summary
-    run.json holds."""
+    """Every scan of ``source`` through ``processor`` (inferred by ``pool``'s workers when given),
+    written by ``writer``; returns the summary run.json holds."""
     session, aligner = source.session, source.aligner
     cfg, prior = processor.config, map_in.prior
     stage_total = dict.fromkeys(STAGES, 0.0)
@@ -241,8 +289,9 @@ def _stream(
         last_stamp = 0
         it = iter(session) if aligner is None else aligner.wrap(session)
         # with high-dynamic flagging, each scan comes out cfg.lookahead scans after it was read
-        for scan, moving, t_read, t_dynamic in flagged_scans(it, cfg, processor.work_map.points):
-            res = processor.process(scan, moving)
+        flagged = flagged_scans(it, cfg, processor.work_map.points)
+        for scan, inferred, t_read, t_dynamic in _inferred(flagged, processor, pool):
+            res = processor.conclude(inferred)
             n_done = totals["scans"]
             if res.map_indices.size:
                 totals["overlap"] += 1
@@ -251,6 +300,7 @@ def _stream(
                     _no_overlap_message(processor, map_in, scan, n_done + 1, inputs.map_frame)
                 )
             t1 = time.perf_counter()
+            pause_point(f"detect:scan:{n_done}")  # the kill tests stop the run here
             writer.write_scan(scan, res.change, res.confidence, res.p_change)
             last_stamp = scan.stamp_ns
             if cfg.publish_every and (n_done + 1) % cfg.publish_every == 0:
@@ -341,6 +391,7 @@ def _stream(
             "summary": summary.to_dict(),
         }
         run_info["alignment"] = source.alignment.record()
+        run_info["workers"] = {"workers": 1} if pool is None else pool.stats.record()
         writer.set_config(run_info["config"] | {"inputs": run_info["inputs"], "pose_source": pose_source})
         inserted, grown_free = processor.map_growth(map_in.origin)
         run_info["map_insert"] = processor.insertion.record(inserted, grown_free)
@@ -351,6 +402,21 @@ def _stream(
         run_info["summary"] = summary.to_dict()
         writer.write_run_json(run_info)
     return summary
+
+
+def _inferred(flagged: Any, processor: FrameProcessor, pool: Any) -> Any:
+    """(scan, inferred, read seconds, dynamic seconds) per flagged scan, in input order: inferred
+    here, or by ``pool``'s workers at the anchors this processor advances to."""
+    if pool is None:
+        for scan, moving, t_read, t_dynamic in flagged:
+            yield scan, processor.infer_scan(scan, moving), t_read, t_dynamic
+        return
+
+    def anchored() -> Any:
+        for scan, moving, t_read, t_dynamic in flagged:
+            yield scan, moving, t_read, t_dynamic, processor.anchors_for(scan)
+
+    yield from pool.run(anchored())
 
 
 def load_local_map(

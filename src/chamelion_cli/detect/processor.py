@@ -5,6 +5,15 @@ scans use (tests, notebooks, a ROS node). One frame is two calls: :meth:`FramePr
 runs the detector (and the fused visibility detector) on the cropped frame, and
 :func:`~chamelion_cli.detect.decision.decide` turns those outputs into labels and map evidence;
 :meth:`FrameProcessor.process` is both.
+
+State across scans: where the map crop was taken and where the learned detector's map-side cache
+is centred depend on the sensor positions seen so far, and the outputs depend (in the last bits)
+on them. :meth:`FrameProcessor.advance` is that sequential rule alone, per scan in input order,
+and returns the scan's :class:`Anchors`; a frame made with given anchors
+(:meth:`FrameProcessor.infer_scan`) comes out the same on any processor of the same map and
+config, in any order. That is what lets ``detect --workers`` infer scans on other processes
+(:mod:`~chamelion_cli.detect.parallel`) and fold them in order here (:meth:`FrameProcessor.conclude`)
+with labels identical to the single-process run.
 """
 
 from __future__ import annotations
@@ -30,8 +39,10 @@ from chamelion_cli.mapping.free_space import FreeSpace
 from chamelion_cli.types import Label, PriorMap, Scan
 
 __all__ = [
+    "Anchors",
     "FrameProcessor",
     "FrameResult",
+    "Inferred",
     "detector_options",
     "map_change",
     "recommended_values",
@@ -69,6 +80,35 @@ def map_change(
     full_change[full_index] = change
     full_post[full_index] = post
     return full_change, full_post
+
+
+@dataclass(frozen=True)
+class Anchors:
+    """Where one scan's frame is taken from (see the module docstring): the centre of the map
+    crop, and the main detector's anchor (its map-side cache centre; None for a detector without
+    one)."""
+
+    crop: np.ndarray
+    detector: np.ndarray | None = None
+
+
+@dataclass
+class Inferred:
+    """One scan after inference, before the decision: what :meth:`FrameProcessor.conclude` needs.
+
+    ``map_indices`` index the work map (the prior without non-finite points); ``points_map``: the
+    scan's points in the map frame (float64), which the free-space gate and the map's growth read;
+    ``outputs`` carry no free-space lookup yet (``conclude`` adds it where the free space is).
+    ``timings``: seconds of the ``crop`` and ``detect`` stages.
+    """
+
+    index: int
+    pose: np.ndarray
+    points_map: np.ndarray
+    map_indices: np.ndarray
+    num_valid: int
+    outputs: FrameOutputs
+    timings: dict[str, float]
 
 
 @dataclass
@@ -115,6 +155,7 @@ class FrameProcessor:
         crop_slack: float = 1.5,
         free_space: FreeSpace | None = None,
         fused: bool | None = None,
+        prepare: bool = True,
     ) -> None:
         config = config.resolved(recommended_values(detector))
         self.prior_map = prior_map
@@ -139,8 +180,9 @@ class FrameProcessor:
         # with radius and height window widened by the slack, so it always covers what is in range);
         # the detectors' own range tests decide what is observed, so a superset is harmless.
         self.crop_slack = float(crop_slack)
-        self._crop_center: np.ndarray | None = None
+        self._crop_center: np.ndarray | None = None  # where the crop held in _crop was taken
         self._crop: tuple[np.ndarray, np.ndarray] | None = None
+        self._anchors: Anchors | None = None  # the latest scan's, for advance()
         self.map_state = LogOddsMap(work.num_points, config.map_update())
         # The map's growth: confirmed positive changes, and what this session saw empty.
         self.insertion = InsertionMap(config.insert_config(), free_space)
@@ -151,30 +193,49 @@ class FrameProcessor:
         if fused and detector.name != FUSE_METHOD:
             self.fusion = get_detector(FUSE_METHOD)
         for det in (detector, self.fusion):
-            if det is None:
+            if det is None or not prepare:
                 continue
             try:
                 det.prepare(work, config)
             except KeyRangeError:
                 raise InputError(_too_wide(det, "the prior map's points", work.points)) from None
 
+    def advance(self, pose: np.ndarray) -> Anchors:
+        """The anchors of the next scan, whose sensor pose is ``pose``; call once per scan, in input
+        order (see the module docstring).
+
+        The crop is re-centred once the sensor has moved more than ``crop_slack`` from where it was
+        taken (taken with radius and height window widened by the slack, so it always covers what
+        is in range); the detector moves its anchor by its own rule (``next_anchor``).
+        """
+        position = np.asarray(pose, dtype=np.float64)[:3, 3]
+        last = self._anchors
+        crop = None if last is None else last.crop
+        if crop is None or np.linalg.norm(position - crop) > self.crop_slack:
+            crop = position.copy()
+        step = getattr(self.detector, "next_anchor", None)
+        anchor = step(None if last is None else last.detector, position) if callable(step) else None
+        self._anchors = Anchors(crop, anchor)
+        return self._anchors
+
+    def anchors_for(self, scan: Scan) -> Anchors:
+        """:meth:`advance` for ``scan``, whose pose is checked first (PoseError as make_frame's)."""
+        return self.advance(_checked_pose(scan))
+
     def _local_crop(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The map crop taken at ``center`` (the last one is kept while the centre stays)."""
         cfg, slack = self.config, self.crop_slack
-        if (
-            self._crop is None
-            or self._crop_center is None
-            or np.linalg.norm(center - self._crop_center) > slack
-        ):
+        if self._crop is None or self._crop_center is None or not np.array_equal(center, self._crop_center):
             self._crop = self.index.crop_points(
                 center, cfg.max_range + slack, cfg.crop_z_min - slack, cfg.crop_z_max + slack
             )
             self._crop_center = np.array(center, dtype=np.float64)
         return self._crop
 
-    def make_frame(self, scan: Scan) -> FrameInput:
-        """The detector's view of one scan: judged points and the local map crop."""
-        if scan.pose is None:
-            raise PoseError(f"scan {scan.index} has no pose")
+    def make_frame(self, scan: Scan, anchors: Anchors | None = None) -> FrameInput:
+        """The detector's view of one scan: judged points and the local map crop taken at
+        ``anchors`` (None: this processor's next, :meth:`advance`)."""
+        pose = _checked_pose(scan)
         cfg = self.config
         pts = np.asarray(scan.points, dtype=np.float32)
         valid = np.asarray(scan.valid, dtype=bool).copy()
@@ -182,9 +243,6 @@ class FrameProcessor:
             far = np.nan_to_num(pts.astype(np.float64), nan=np.inf, posinf=np.inf, neginf=np.inf)
             rng = np.linalg.norm(far, axis=1)  # inf for NaN and inf points: out of range, no overflow
             valid &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
-        pose = np.asarray(scan.pose, dtype=np.float64)
-        if not np.isfinite(pose).all():
-            raise PoseError(f"scan {scan.index} (stamp {scan.stamp_ns}) has a pose that is not finite")
         p64 = np.nan_to_num(pts.astype(np.float64), posinf=0.0, neginf=0.0)  # not judged; no overflow below
         points_map = np.empty_like(p64)
         # Explicit columns, not geometry.transforms.transform_points: BLAS threads on tiny matmuls
@@ -194,7 +252,9 @@ class FrameProcessor:
             points_map[:, i] = (
                 p64[:, 0] * pose[i, 0] + p64[:, 1] * pose[i, 1] + p64[:, 2] * pose[i, 2] + pose[i, 3]
             )
-        idx, map_points = self._local_crop(pose[:3, 3])
+        if anchors is None:
+            anchors = self.advance(pose)
+        idx, map_points = self._local_crop(anchors.crop)
         fields = {k: v for k, v in scan.fields.items() if k != "label"}  # inference never sees ground truth
         return FrameInput(
             index=scan.index,
@@ -207,9 +267,12 @@ class FrameProcessor:
             map_indices=idx,
             map_points=map_points,
             fields=fields,
+            anchor=anchors.detector,
         )
 
-    def infer(self, frame: FrameInput, dynamic: np.ndarray | None = None) -> FrameOutputs:
+    def infer(
+        self, frame: FrameInput, dynamic: np.ndarray | None = None, *, free_space_lookup: bool = True
+    ) -> FrameOutputs:
         """The detector's outputs on ``frame``, with the fused detector's evidence (its map
         confidence limited to ``fuse_map_range``) and the frame's free-space lookup. ``dynamic``:
         the scan points on moving things (:mod:`~chamelion_cli.detect.dynamic`), which the
@@ -239,7 +302,7 @@ class FrameProcessor:
             fused=fused,
             fused_reach=self.config.fuse_map_range,
             free_space=None
-            if self.free_space is None
+            if self.free_space is None or not free_space_lookup
             else FreeSpaceLookup(self.free_space, frame.points_map),
             dynamic=dynamic,
         )
@@ -262,26 +325,53 @@ class FrameProcessor:
     def process(self, scan: Scan, dynamic: np.ndarray | None = None) -> FrameResult:
         """Crop, infer, decide and update for one scan; ``dynamic``: its points on moving things
         (251, not judged, no map evidence)."""
+        return self.conclude(self.infer_scan(scan, dynamic))
+
+    def infer_scan(
+        self, scan: Scan, dynamic: np.ndarray | None = None, anchors: Anchors | None = None
+    ) -> Inferred:
+        """The inference half of :meth:`process`: crop and detect one scan at ``anchors`` (None:
+        this processor's next, :meth:`advance`). Changes nothing the decision reads, so it may run
+        on another processor of the same map and config (see the module docstring)."""
         t0 = time.perf_counter()
-        frame = self.make_frame(scan)
+        frame = self.make_frame(scan, anchors)
         t1 = time.perf_counter()
-        outputs = self.infer(frame, dynamic)
+        outputs = self.infer(frame, dynamic, free_space_lookup=False)
         t2 = time.perf_counter()
+        return Inferred(
+            index=frame.index,
+            pose=frame.pose,
+            points_map=frame.points_map,
+            map_indices=frame.map_indices,
+            num_valid=int(np.count_nonzero(frame.valid)),
+            outputs=outputs,
+            timings={"crop": t1 - t0, "detect": t2 - t1},
+        )
+
+    def conclude(self, inferred: Inferred) -> FrameResult:
+        """The decision half of :meth:`process`: decide one inferred scan and fold it into the map
+        (the log-odds filter and the map's growth). Scans must come in input order."""
+        outputs = inferred.outputs
+        if outputs.free_space is None and self.free_space is not None:
+            outputs = dataclasses.replace(
+                outputs, free_space=FreeSpaceLookup(self.free_space, inferred.points_map)
+            )
         decision = self.decide(outputs)
-        t3 = time.perf_counter()
+        t4 = time.perf_counter()
         # the final labels (251 included) go in: only the positive-change ones can grow the map
-        self.insertion.fold(frame.pose[:3, 3], frame.points_map, decision.change)
-        decision.seconds["update"] += time.perf_counter() - t3
+        self.insertion.fold(inferred.pose[:3, 3], inferred.points_map, decision.change)
+        decision.seconds["update"] += time.perf_counter() - t4
+        idx = inferred.map_indices
         return FrameResult(
             change=decision.change,
             p_change=decision.p_change,
             confidence=decision.confidence,
-            map_indices=frame.map_indices if self.full_index is None else self.full_index[frame.map_indices],
+            map_indices=idx if self.full_index is None else self.full_index[idx],
             output=outputs.output,
-            num_valid=int(np.count_nonzero(frame.valid)),
+            num_valid=inferred.num_valid,
             num_observed=decision.num_observed,
             num_unseen=decision.num_unseen,
-            timings={"crop": t1 - t0, "detect": t2 - t1, **decision.seconds},
+            timings={**inferred.timings, **decision.seconds},
         )
 
     def map_growth(self, origin: np.ndarray) -> tuple[Inserted, FreeSpace | None]:
@@ -300,6 +390,16 @@ class FrameProcessor:
     def map_change(self) -> tuple[np.ndarray, np.ndarray]:
         """Per prior point: change code (0 kept, 2 removed) and P(removed)."""
         return map_change(self.map_state, self.full_index, self.prior_map.num_points)
+
+
+def _checked_pose(scan: Scan) -> np.ndarray:
+    """The scan's pose as float64; raises PoseError when it has none or one that is not finite."""
+    if scan.pose is None:
+        raise PoseError(f"scan {scan.index} has no pose")
+    pose = np.asarray(scan.pose, dtype=np.float64)
+    if not np.isfinite(pose).all():
+        raise PoseError(f"scan {scan.index} (stamp {scan.stamp_ns}) has a pose that is not finite")
+    return pose
 
 
 def _too_wide(detector: Detector, what: str, points: np.ndarray) -> str:

@@ -126,6 +126,8 @@ class FrameInput:
     map_indices: np.ndarray
     map_points: np.ndarray
     fields: dict[str, np.ndarray] = field(default_factory=dict)
+    # The detector's anchor for this frame (FrameProcessor.advance; None: the detector keeps its own).
+    anchor: np.ndarray | None = None
 
     @property
     def num_points(self) -> int:

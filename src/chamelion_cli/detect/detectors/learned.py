@@ -31,6 +31,9 @@ Map-side caching: everything of the network that depends only on the map (voxels
 stride, map-to-map kernel maps, the map half of the stem) is built once for a crop of radius
 ``max_range + cache_margin`` around the sensor (:class:`chamelion_cli.model.inference.MapCache`)
 and reused until the sensor has moved ``cache_margin`` away; the frame's crop always lies inside.
+Where the cache is centred (its anchor, :meth:`LearnedDetector.next_anchor`) depends on the sensor
+positions before; the pipeline advances it per scan in order and hands each frame its anchor
+(``FrameInput.anchor``), so a frame gives the same outputs on any detector of the same map.
 
 Weights: ``model=PATH`` (``chamelion detect --model``), else the shipped default
 ``chamelion_cli/model/weights/chamelion_default.pt`` with its metadata, which also records the
@@ -150,7 +153,9 @@ class LearnedDetector:
         self._range = float(config.max_range)
         self._z = (float(config.crop_z_min), float(config.crop_z_max))
         self._cache: Any = None
+        self._built = False  # whether _cache is the cache centred at _centre (None when that crop is empty)
         self._centre = np.full(3, np.inf)
+        self._anchor: np.ndarray | None = None  # advanced here for callers that give frames no anchor
         self._lookup = np.full(len(self._prior), -1, dtype=np.int64)
         self._cached_idx = np.zeros(0, dtype=np.int64)
         self.cache_builds = 0
@@ -211,19 +216,30 @@ class LearnedDetector:
             ok &= self._known[pos] == keys
         return ok
 
-    def _ensure_cache(self, origin: np.ndarray) -> None:
+    def next_anchor(self, anchor: np.ndarray | None, position: np.ndarray) -> np.ndarray | None:
+        """The cache centre for a frame at sensor ``position`` after one centred at ``anchor``: kept
+        while the sensor is within ``cache_margin`` of it on every axis, else moved to the sensor
+        (None: no cache)."""
+        if self.options.cache_margin <= 0:
+            return None
+        if anchor is not None and np.all(np.abs(position - anchor) <= self.options.cache_margin):
+            return anchor
+        return np.asarray(position, dtype=np.float64).copy()
+
+    def _ensure_cache(self, centre: np.ndarray) -> None:
+        """The map-side cache centred at ``centre`` (kept when it is the one built last)."""
         from chamelion_cli.model.frames import map_to_local
         from chamelion_cli.model.inference import MapCache
 
-        m = self.options.cache_margin
-        if np.all(np.abs(origin - self._centre) <= m) and self._cache is not None:
+        if self._built and np.array_equal(centre, self._centre):
             return
+        m = self.options.cache_margin
         self._lookup[self._cached_idx] = -1
-        idx = self._index.crop(origin, self._range + m * np.sqrt(2.0), self._z[0] - m, self._z[1] + m)
+        idx = self._index.crop(centre, self._range + m * np.sqrt(2.0), self._z[0] - m, self._z[1] + m)
         idx = np.sort(idx)
         self._cached_idx = idx
         self._lookup[idx] = np.arange(len(idx))
-        self._centre = np.asarray(origin, dtype=np.float64).copy()
+        self._centre = np.asarray(centre, dtype=np.float64).copy()
         local = map_to_local(self._prior[idx], self._centre)
         import torch
 
@@ -231,6 +247,7 @@ class LearnedDetector:
         # are inference tensors after the first frame, and may not be written outside that mode.
         with torch.inference_mode():
             self._cache = MapCache(self.net, local, device=self.device) if len(idx) else None
+        self._built = True
         self.cache_builds += 1
 
     def detect(self, frame: FrameInput) -> DetectionOutput:
@@ -253,9 +270,12 @@ class LearnedDetector:
             return DetectionOutput(p_change, np.ones(n, np.float32) if k == 0 else conf, p_removed, map_conf)
         t0 = time.perf_counter()
         origin = frame.pose[:3, 3]
-        if self.options.cache_margin > 0:
-            self._ensure_cache(origin)
-        if self._cache is not None:
+        anchor = frame.anchor
+        if anchor is None and self.options.cache_margin > 0:
+            anchor = self._anchor = self.next_anchor(self._anchor, origin)
+        if anchor is not None:
+            self._ensure_cache(anchor)
+        if anchor is not None and self._cache is not None:
             # The cache's frame: map axes, origin at the cache centre (a sensor position).
             scan_local = sensor_to_local(frame.points[valid], frame.pose, self._centre)
             inp = self._cache.input(scan_local)
