@@ -3,6 +3,7 @@
 from chamelion_cli.commands import (
     align,
     augment,
+    batch,
     build_map,
     detect,
     info,
@@ -15,4 +16,4 @@ from chamelion_cli.commands import (
 )
 
 # Order here is the order in `chamelion --help` within each panel.
-ALL = [info, simulate, build_map, score_map, augment, train, tune, detect, track, score, align]
+ALL = [info, simulate, build_map, score_map, augment, train, tune, detect, track, batch, score, align]

@@ -132,6 +132,7 @@ def track(
     force: bool = False,
     notice: Callable[[str], None] | None = None,
     progress: bool = False,
+    workers: int = 1,
     **given: Any,
 ) -> SiteManifest:
     """Make the site ``site`` of ``sessions`` (or, with ``add``, append them to an existing site) and
@@ -141,8 +142,10 @@ def track(
     must match the ones it was made with. Without ``add``, a ``site`` that is already a site of
     the same sessions is resumed; one of other sessions is refused unless ``force`` (which starts
     it over); any other non-empty folder is refused (:func:`~chamelion_cli.io.atomic.check_output`).
-    ``notice`` is told what each step does; ``progress`` shows detect's progress bar.
+    ``notice`` is told what each step does; ``progress`` shows detect's progress bar. ``workers``:
+    detect's, the scans of each later session across that many workers (1: in this process).
     """
+    _check_workers(workers)
     site = Path(site)
     say = notice or (lambda _msg: None)
     clean_stale(site)  # what a killed --force left while removing an old site
@@ -184,7 +187,7 @@ def track(
     if done:
         say(f"sessions {done[0]}..{done[-1]} already done")
     for entry in manifest.pending():
-        _run_session(site, manifest, entry, say, progress)
+        _run_session(site, manifest, entry, say, progress, workers)
     write_report(site, manifest)
     return manifest
 
@@ -196,8 +199,20 @@ def _record(site: Path, manifest: SiteManifest, entry: SessionEntry, status: str
     pause_point(f"track:{entry.index}:{status}")
 
 
+def _check_workers(workers: int) -> None:
+    """InputError unless ``workers`` is a count of workers (checked before session 1's build-map,
+    which does not take it, rather than at session 2's detect)."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InputError(f"workers must be a whole number of at least 1, got {workers!r}")
+
+
 def _run_session(
-    site: Path, manifest: SiteManifest, entry: SessionEntry, say: Callable[[str], None], progress: bool
+    site: Path,
+    manifest: SiteManifest,
+    entry: SessionEntry,
+    say: Callable[[str], None],
+    progress: bool,
+    workers: int = 1,
 ) -> None:
     opts = manifest.options
     k = entry.index
@@ -230,6 +245,8 @@ def _run_session(
             config = DetectConfig(
                 method=opts.method, options=dict(opts.detect_options), dynamic=True, insert=True
             )
+            # only when asked for: with one worker, detect is called exactly as without workers
+            scan_workers: dict[str, Any] = {"workers": workers} if workers > 1 else {}
             result = detect(
                 entry.input,
                 site / prev.map_name,
@@ -242,6 +259,7 @@ def _run_session(
                 force=True,  # a session_K here is the site's own run, from a run cut short
                 progress=progress,
                 notice=say,
+                **scan_workers,
             )
             entry.outputs = {"run": entry.run_name}
             entry.stats.update(
