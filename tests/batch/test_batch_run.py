@@ -64,6 +64,17 @@ def test_sites_side_by_side_on_a_local_ray_are_the_sites_track_makes_alone(
     assert all(f"pid {os.getpid()} " not in e["worker"] for e in record.values())
 
 
+@pytest.mark.slow
+def test_a_session_s_scans_across_workers_give_the_same_site(scenario, reference_sites, kit, tmp_path):
+    manifest = tmp_path / "fleet.toml"
+    manifest.write_text(kit.manifest_text(scenario, "out", {"north": kit.SITES["north"]}))
+    result = run_batch(manifest, session_workers=2)
+    assert not result.failed
+    site = tmp_path / "out" / "north"
+    assert kit.site_outputs(site) == kit.site_outputs(reference_sites["north"])
+    assert json.loads((site / "session_2" / "run.json").read_text())["workers"]["workers"] == 2
+
+
 def test_a_failed_site_is_reported_the_others_finish_and_a_rerun_redoes_only_it(
     scenario, reference_sites, kit, tmp_path, monkeypatch
 ):
