@@ -75,6 +75,51 @@ def test_a_session_s_scans_across_workers_give_the_same_site(scenario, reference
     assert json.loads((site / "session_2" / "run.json").read_text())["workers"]["workers"] == 2
 
 
+@pytest.mark.slow
+def test_a_site_whose_ray_worker_is_killed_runs_again_and_ends_as_made_alone(
+    scenario, reference_sites, kit, tmp_path, monkeypatch
+):
+    import os
+    import signal
+    import threading
+    import time
+
+    from chamelion_cli.testhooks import PAUSE_AT, PAUSE_FILE
+
+    manifest = tmp_path / "fleet.toml"
+    manifest.write_text(kit.manifest_text(scenario, "out", {"north": kit.SITES["north"]}))
+    marker = tmp_path / "paused.pid"
+    # the worker stops once session 1 is recorded as mapped, and is killed there (SIGKILL: no clean-up)
+    monkeypatch.setenv(PAUSE_AT, "track:1:mapped")
+    monkeypatch.setenv(PAUSE_FILE, str(marker))
+    killed: list[int] = []
+    map_1 = tmp_path / "out" / "north" / "map_1.pcd"
+    at_kill: list[int] = []
+
+    def kill_the_worker() -> None:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not marker.is_file():
+            time.sleep(0.05)
+        if marker.is_file():
+            pid = int(marker.read_text())
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+            at_kill.append(map_1.stat().st_mtime_ns)
+
+    killer = threading.Thread(target=kill_the_worker)
+    killer.start()
+    result = run_batch(manifest, workers=2)
+    killer.join()
+    assert killed, "the site's worker never reached the pause point"
+    (site,) = result.sites
+    assert site.status == "done" and site.worker is not None and f"pid {killed[0]} " not in site.worker
+    output = tmp_path / "out" / "north"
+    # the retried task resumed the site (session 1's map kept) and it ends as made in one go
+    assert map_1.stat().st_mtime_ns == at_kill[0]
+    assert kit.site_outputs(output) == kit.site_outputs(reference_sites["north"])
+    assert sorted(p.name for p in output.rglob(".*")) == []  # no temporaries left behind
+
+
 def test_a_failed_site_is_reported_the_others_finish_and_a_rerun_redoes_only_it(
     scenario, reference_sites, kit, tmp_path, monkeypatch
 ):
