@@ -14,14 +14,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from chamelion_cli.geometry._jit import njit_cached
 
 __all__ = ["crossed_voxels"]
 
 
 # Serial on purpose (as the detector kernels): on the shared 2-core machines a parallel loop was
 # slower end to end, and one scan's rays are a few milliseconds of work.
-@njit(cache=True)
+@njit_cached()
 def _walk(origin, ends, voxel, step, margin, max_reach, out):
     n = ends.shape[0]
     w = 0

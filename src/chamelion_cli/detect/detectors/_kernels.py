@@ -14,7 +14,8 @@ import math
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-from numba import njit
+
+from chamelion_cli.geometry._jit import njit_cached
 
 if TYPE_CHECKING:
     from chamelion_cli.geometry.range_image import RangeImage, RangeImageSpec
@@ -28,7 +29,7 @@ _DEG = 180.0 / math.pi
 # No fastmath: its no-inf/no-NaN assumption would turn the "empty pixel" (inf) tests into always-true.
 # Serial on purpose: on a small machine that other jobs load, a parallel loop is slower end to end
 # (its threads wait on each other whenever one is descheduled), and it compiles several times slower.
-@njit(cache=True)
+@njit_cached()
 def _map_ray_pass(pts, rot_t, origin, h_res, v_res, v_max, height, width, min_range, max_range,
                   own, wmin, tol_abs, tol_rel, require_own, scan_pts, index, lat_abs, lat_rel,
                   flat, rng, state, margin):  # fmt: skip
@@ -89,7 +90,7 @@ def _map_ray_pass(pts, rot_t, origin, h_res, v_res, v_max, height, width, min_ra
             state[i] = OCCLUDED
 
 
-@njit(cache=True)
+@njit_cached()
 def _observation(state, margin, supported, p_hit, p_seen, p_seen_max):
     n = state.shape[0]
     p = np.empty(n, dtype=np.float32)
@@ -123,7 +124,7 @@ def observation(
                         float(p_seen), float(p_seen_max))  # fmt: skip
 
 
-@njit(cache=True)
+@njit_cached()
 def _zbuffer(flat, rng, size):
     img = np.full(size, np.inf, dtype=np.float32)
     for i in range(flat.shape[0]):

@@ -30,12 +30,14 @@ def _build():
 
     import numba
 
+    from chamelion_cli.geometry._jit import njit_cached
+
     if "NUMBA_THREADING_LAYER" not in os.environ:
         # Numba's "omp" layer brings a second OpenMP runtime next to torch's; the two pools
         # spinning against each other were measured several times slower here.
         numba.config.THREADING_LAYER = "workqueue"  # type: ignore[attr-defined]  # set at import time
 
-    @numba.njit(parallel=True, cache=True, nogil=True, boundscheck=False)
+    @njit_cached(parallel=True, nogil=True, boundscheck=False)
     def conv_rows(x, w, crow, src, koff, out):  # pragma: no cover - compiled
         n_out = crow.shape[0] - 1
         cin = x.shape[1]

@@ -23,9 +23,10 @@ __all__ = ["available", "search_columns"]
 
 
 def _build():
-    import numba
+    # ImportError (no Numba) comes from the decorator; LazyKernel then reports None
+    from chamelion_cli.geometry._jit import njit_cached
 
-    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    @njit_cached(nogil=True, boundscheck=False)
     def search(sk, q, col_lo, col_span, col_tab, tab, n_slots):  # pragma: no cover - compiled
         n_ref = sk.shape[0]
         n_q = q.shape[0]
