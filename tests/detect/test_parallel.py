@@ -111,6 +111,19 @@ def test_two_workers_give_the_single_process_run(small_scenario, single, tmp_pat
     assert workers["chunks"] == 5 and workers["deaths"] == 0  # 20 scans in chunks of 4
 
 
+def test_two_workers_with_keyframes_give_the_single_process_run(small_scenario, tmp_path, local_ray):
+    """Between keyframes the driver carries the keyframe's results: the same with workers as without."""
+    config = DetectConfig(keyframe_distance=1.0)
+    runs = {}
+    for workers in (1, 2):
+        runs[workers] = tmp_path / f"w{workers}"
+        session, prior = small_scenario / "session_b", small_scenario / "prior_map.pcd"
+        detect(session, prior, runs[workers], config, workers=workers)
+    assert_same_run(runs[1], runs[2])
+    keyframes = json.loads((runs[2] / "run.json").read_text())["keyframes"]
+    assert 0 < keyframes["keyframes"] < 20  # some scans were carried
+
+
 def test_a_killed_worker_is_replaced_and_the_output_is_identical(
     small_scenario, single, tmp_path, local_ray, monkeypatch
 ):
@@ -122,7 +135,9 @@ def test_a_killed_worker_is_replaced_and_the_output_is_identical(
     assert workers["deaths"] == 1 and workers["reruns"] >= 1
 
 
-def test_an_input_error_in_a_worker_is_raised_as_it_is(small_scenario, tmp_path, local_ray, registered_detector):
+def test_an_input_error_in_a_worker_is_raised_as_it_is(
+    small_scenario, tmp_path, local_ray, registered_detector
+):
     from chamelion_cli.detect.detectors.base import DetectionOutput
 
     class FailsOnScan5:  # defined here: Ray ships it to the workers by value
@@ -175,7 +190,7 @@ def test_a_killed_driver_leaves_no_output_and_the_rerun_finishes(small_scenario,
     proc.wait()
     assert not out.exists()  # nothing under the final name
     done = _cli(*args)
-    stdout, stderr = done.communicate(timeout=300)
+    _, stderr = done.communicate(timeout=300)
     assert done.returncode == 0, stderr
     assert_same_run(single, out)
     assert [p.name for p in tmp_path.iterdir() if p.name not in ("run", "paused")] == []

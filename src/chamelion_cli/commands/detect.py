@@ -165,6 +165,12 @@ def register(app: typer.Typer) -> None:
             f"out this many scans late. Default: {_d('lookahead')}.",
             show_default=False,
         ),
+        keyframe: float | None = _opt(
+            "--keyframe",
+            "Run the detector only once the sensor has moved this far (m) since it last ran, or turned "
+            f"{_d('keyframe_angle'):g} deg, or {_d('keyframe_interval'):g} s passed; the scans between take "
+            "its results through the map frame (0: every scan). " + _dflt("keyframe_distance"),
+        ),
         opt: list[str] = typer.Option([], "--opt", help="Detector option KEY=VALUE (repeatable)."),
         align: bool | None = typer.Option(
             None,
@@ -216,6 +222,7 @@ def register(app: typer.Typer) -> None:
             "fuse_map_range": fuse_map_range,
             "publish_every": publish_every,
             "lookahead": lookahead,
+            "keyframe_distance": keyframe,
         }
         values = {k: v for k, v in given.items() if v is not None}
         if no_clamp:

@@ -157,6 +157,12 @@ class DetectConfig:
     ``insert_hit`` for each scan that sees a positive-change point in it, falls by ``insert_miss``
     for each scan whose ray passes through it, stays within ``[0, insert_clamp]``, and the voxel's
     points (one per ``insert_voxel`` cell) are inserted where it ends at ``insert_threshold`` or more.
+    ``keyframe_distance`` (0: off): the detector runs on keyframes only, a scan where the sensor
+    has moved ``keyframe_distance`` or turned ``keyframe_angle`` degrees since the last keyframe,
+    or ``keyframe_interval`` seconds have passed; the scans between take the keyframe's results
+    carried through the map frame (scan points: its nearest point's within ``keyframe_reach``;
+    map points: the keyframe's own evidence on them), and the fused visibility detector still
+    runs on every scan (:meth:`~chamelion_cli.detect.processor.FrameProcessor.conclude`).
 
     The :data:`RECOMMENDABLE` fields may be None: the detector's recommended value, else
     :data:`FALLBACK` (:meth:`resolved` fills them in; the loop always runs on a resolved config).
@@ -198,6 +204,19 @@ class DetectConfig:
     insert_clamp: float = 12.0
     # build-map's default voxel: inserted points are as dense as the prior map's own.
     insert_voxel: float = 0.1
+    # Keyframes (0: the detector runs on every scan): it runs once the sensor has moved this far
+    # since the last scan it ran on. Chosen by measurement (docs/benchmarks.md, "Keyframes").
+    keyframe_distance: float = 0.0
+    # ... or turned this far (deg): a solid-state sensor's ~70 deg cone sweeps new ground into view
+    # as it turns; 10 deg is a seventh of it. A spinning sensor's view does not change with yaw.
+    keyframe_angle: float = 10.0
+    # ... or this long has passed (s): labels carried over are at most this old (a sensor standing
+    # still sees the same place, but what parks or leaves in front of it shows within a second).
+    keyframe_interval: float = 1.0
+    # A scan point takes the result of the keyframe's nearest point within this reach (m): one
+    # voxel of the shipped network (0.2 m), whose outputs are per voxel; farther points (places the
+    # keyframe did not see) are not called new until the next keyframe.
+    keyframe_reach: float = 0.2
     options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -230,6 +249,10 @@ class DetectConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be positive, got {value}")
+        for name in ("keyframe_distance", "keyframe_angle", "keyframe_interval", "keyframe_reach"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(f"{name} must be >= 0, got {value}")
         if self.insert_threshold > self.insert_clamp:
             raise InputError(
                 f"insert_threshold {self.insert_threshold:g} lies above insert_clamp {self.insert_clamp:g}: "

@@ -54,11 +54,12 @@ class FrameOutputs:
 
     valid: np.ndarray
     map_indices: np.ndarray
-    output: DetectionOutput
+    output: DetectionOutput | None
     fused: DetectionOutput | None = None
     fused_reach: float = 0.0
     free_space: FreeSpaceLookup | None = None
     dynamic: np.ndarray | None = None
+    near_dynamic: np.ndarray | None = None
 
 
 @dataclass
@@ -91,6 +92,10 @@ def decide(outputs: FrameOutputs, config: DetectConfig, map_state: LogOddsMap) -
     tau_scan, tau_change = config.resolved_value("tau_scan"), config.resolved_value("tau_change")
     fuse_scan, fuse_map = config.resolved_value("fuse_scan"), config.resolved_value("fuse_map")
     out, aux = outputs.output, outputs.fused
+    if out is None:
+        raise ValueError(
+            "a scan between keyframes has no detector output: FrameProcessor.conclude carries it"
+        )
     if aux is not None and fuse_map and outputs.fused_reach != config.fuse_map_range:
         raise ValueError(
             f"the fused map evidence was limited to {outputs.fused_reach} m, the config asks for "

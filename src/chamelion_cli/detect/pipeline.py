@@ -392,6 +392,8 @@ def _stream(
         }
         run_info["alignment"] = source.alignment.record()
         run_info["workers"] = {"workers": 1} if pool is None else pool.stats.record()
+        # scans the detector ran on, and scan points between keyframes that no keyframe point explained
+        run_info["keyframes"] = {"keyframes": processor.keyframes, "uncovered_points": processor.uncovered}
         writer.set_config(run_info["config"] | {"inputs": run_info["inputs"], "pose_source": pose_source})
         inserted, grown_free = processor.map_growth(map_in.origin)
         run_info["map_insert"] = processor.insertion.record(inserted, grown_free)

@@ -19,6 +19,7 @@ with labels identical to the single-process run.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -85,11 +86,12 @@ def map_change(
 @dataclass(frozen=True)
 class Anchors:
     """Where one scan's frame is taken from (see the module docstring): the centre of the map
-    crop, and the main detector's anchor (its map-side cache centre; None for a detector without
-    one)."""
+    crop, the main detector's anchor (its map-side cache centre; None for a detector without
+    one), and whether the scan is a keyframe (``DetectConfig.keyframe_distance``)."""
 
     crop: np.ndarray
     detector: np.ndarray | None = None
+    keyframe: bool = True  # the detector runs on this scan (else it takes the last keyframe's results)
 
 
 @dataclass
@@ -183,6 +185,10 @@ class FrameProcessor:
         self._crop_center: np.ndarray | None = None  # where the crop held in _crop was taken
         self._crop: tuple[np.ndarray, np.ndarray] | None = None
         self._anchors: Anchors | None = None  # the latest scan's, for advance()
+        self._key_pose: tuple[np.ndarray, int] | None = None  # the last keyframe's pose and stamp
+        self._keyframe: _Keyframe | None = None  # the last keyframe's results, to carry (conclude)
+        self.keyframes = 0  # scans the detector ran on, and scan points that had no keyframe point
+        self.uncovered = 0
         self.map_state = LogOddsMap(work.num_points, config.map_update())
         # The map's growth: confirmed positive changes, and what this session saw empty.
         self.insertion = InsertionMap(config.insert_config(), free_space)
@@ -200,13 +206,14 @@ class FrameProcessor:
             except KeyRangeError:
                 raise InputError(_too_wide(det, "the prior map's points", work.points)) from None
 
-    def advance(self, pose: np.ndarray) -> Anchors:
+    def advance(self, pose: np.ndarray, stamp_ns: int = 0) -> Anchors:
         """The anchors of the next scan, whose sensor pose is ``pose``; call once per scan, in input
         order (see the module docstring).
 
         The crop is re-centred once the sensor has moved more than ``crop_slack`` from where it was
         taken (taken with radius and height window widened by the slack, so it always covers what
-        is in range); the detector moves its anchor by its own rule (``next_anchor``).
+        is in range); the detector moves its anchor by its own rule (``next_anchor``); a scan is a
+        keyframe by :meth:`_is_keyframe` (``stamp_ns``: its time).
         """
         position = np.asarray(pose, dtype=np.float64)[:3, 3]
         last = self._anchors
@@ -215,12 +222,35 @@ class FrameProcessor:
             crop = position.copy()
         step = getattr(self.detector, "next_anchor", None)
         anchor = step(None if last is None else last.detector, position) if callable(step) else None
-        self._anchors = Anchors(crop, anchor)
+        keyframe = self._is_keyframe(np.asarray(pose, dtype=np.float64), int(stamp_ns))
+        self._anchors = Anchors(crop, anchor, keyframe)
         return self._anchors
+
+    def _is_keyframe(self, pose: np.ndarray, stamp_ns: int) -> bool:
+        """Whether the detector runs on the scan at ``pose``: always without keyframes, else once
+        the sensor has moved ``keyframe_distance``, turned ``keyframe_angle`` or
+        ``keyframe_interval`` has passed since the last keyframe (the first scan is one)."""
+        cfg = self.config
+        if cfg.keyframe_distance <= 0:
+            return True
+        key = self._key_pose
+        if key is not None:
+            moved = float(np.linalg.norm(pose[:3, 3] - key[0][:3, 3]))
+            cos = (float(np.trace(key[0][:3, :3].T @ pose[:3, :3])) - 1.0) / 2.0
+            turned = math.degrees(math.acos(min(1.0, max(-1.0, cos))))
+            waited = (stamp_ns - key[1]) * 1e-9
+            if (
+                moved < cfg.keyframe_distance
+                and (cfg.keyframe_angle <= 0 or turned < cfg.keyframe_angle)
+                and (cfg.keyframe_interval <= 0 or abs(waited) < cfg.keyframe_interval)
+            ):
+                return False
+        self._key_pose = (pose.copy(), stamp_ns)
+        return True
 
     def anchors_for(self, scan: Scan) -> Anchors:
         """:meth:`advance` for ``scan``, whose pose is checked first (PoseError as make_frame's)."""
-        return self.advance(_checked_pose(scan))
+        return self.advance(_checked_pose(scan), scan.stamp_ns)
 
     def _local_crop(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The map crop taken at ``center`` (the last one is kept while the centre stays)."""
@@ -253,7 +283,7 @@ class FrameProcessor:
                 p64[:, 0] * pose[i, 0] + p64[:, 1] * pose[i, 1] + p64[:, 2] * pose[i, 2] + pose[i, 3]
             )
         if anchors is None:
-            anchors = self.advance(pose)
+            anchors = self.advance(pose, scan.stamp_ns)
         idx, map_points = self._local_crop(anchors.crop)
         fields = {k: v for k, v in scan.fields.items() if k != "label"}  # inference never sees ground truth
         return FrameInput(
@@ -271,19 +301,29 @@ class FrameProcessor:
         )
 
     def infer(
-        self, frame: FrameInput, dynamic: np.ndarray | None = None, *, free_space_lookup: bool = True
+        self,
+        frame: FrameInput,
+        dynamic: np.ndarray | None = None,
+        *,
+        free_space_lookup: bool = True,
+        main: bool = True,
     ) -> FrameOutputs:
         """The detector's outputs on ``frame``, with the fused detector's evidence (its map
         confidence limited to ``fuse_map_range``) and the frame's free-space lookup. ``dynamic``:
         the scan points on moving things (:mod:`~chamelion_cli.detect.dynamic`), which the
         decision labels 251; the map points near them get no evidence (a walker in front of a
-        map point, or at its place, says nothing about whether the map point is still there)."""
+        map point, or at its place, says nothing about whether the map point is still there).
+        ``free_space_lookup=False``: the outputs get no free-space lookup (:meth:`conclude` adds
+        it; a lookup holds the whole free space). ``main=False``: only the fused detector runs (a
+        scan between keyframes; ``output`` is None until :meth:`conclude` carries the keyframe's
+        over)."""
         try:
-            out = self.detector.detect(frame).check(frame)
+            out = self.detector.detect(frame).check(frame) if main else None
             fused = None if self.fusion is None else self.fusion.detect(frame).check(frame)
         except KeyRangeError:
             what = f"scan {frame.index}'s points"
             raise InputError(_too_wide(self.detector, what, frame.points_map[frame.valid])) from None
+        near = None
         if dynamic is not None and dynamic.any():
             near = self._near_dynamic(frame, dynamic)
             for o in (out, fused):
@@ -305,6 +345,7 @@ class FrameProcessor:
             if self.free_space is None or not free_space_lookup
             else FreeSpaceLookup(self.free_space, frame.points_map),
             dynamic=dynamic,
+            near_dynamic=near,
         )
 
     def _near_dynamic(self, frame: FrameInput, dynamic: np.ndarray) -> np.ndarray:
@@ -334,9 +375,11 @@ class FrameProcessor:
         this processor's next, :meth:`advance`). Changes nothing the decision reads, so it may run
         on another processor of the same map and config (see the module docstring)."""
         t0 = time.perf_counter()
+        if anchors is None:
+            anchors = self.anchors_for(scan)
         frame = self.make_frame(scan, anchors)
         t1 = time.perf_counter()
-        outputs = self.infer(frame, dynamic, free_space_lookup=False)
+        outputs = self.infer(frame, dynamic, free_space_lookup=False, main=anchors.keyframe)
         t2 = time.perf_counter()
         return Inferred(
             index=frame.index,
@@ -352,6 +395,14 @@ class FrameProcessor:
         """The decision half of :meth:`process`: decide one inferred scan and fold it into the map
         (the log-odds filter and the map's growth). Scans must come in input order."""
         outputs = inferred.outputs
+        t0 = time.perf_counter()
+        if outputs.output is None:  # between keyframes: the last keyframe's results, carried over
+            outputs = dataclasses.replace(outputs, output=self._carry(inferred))
+        else:
+            self.keyframes += 1
+            if self.config.keyframe_distance > 0:
+                self._keyframe = _Keyframe.of(inferred, outputs.output, len(self.work_map.points))
+        inferred.timings["detect"] += time.perf_counter() - t0
         if outputs.free_space is None and self.free_space is not None:
             outputs = dataclasses.replace(
                 outputs, free_space=FreeSpaceLookup(self.free_space, inferred.points_map)
@@ -367,12 +418,44 @@ class FrameProcessor:
             p_change=decision.p_change,
             confidence=decision.confidence,
             map_indices=idx if self.full_index is None else self.full_index[idx],
-            output=outputs.output,
+            output=_given(outputs.output),
             num_valid=inferred.num_valid,
             num_observed=decision.num_observed,
             num_unseen=decision.num_unseen,
             timings={**inferred.timings, **decision.seconds},
         )
+
+    def _carry(self, inferred: Inferred) -> DetectionOutput:
+        """The last keyframe's results on a scan between keyframes: per valid scan point its
+        nearest keyframe point's (within ``keyframe_reach``; none: not new), per map point of the
+        crop the keyframe's evidence on it (none where the keyframe did not judge it, or a moving
+        thing is near it now)."""
+        outputs = inferred.outputs
+        n, k = len(outputs.valid), len(inferred.map_indices)
+        key = self._keyframe
+        p_change = np.zeros(n, np.float32)
+        confidence = np.ones(n, np.float32)
+        p_removed = np.zeros(k, np.float32)
+        map_conf = np.zeros(k, np.float32)
+        if key is None:  # cannot happen: the first scan is a keyframe
+            return DetectionOutput(p_change, confidence, p_removed, map_conf)
+        valid = np.flatnonzero(outputs.valid)
+        if len(valid) and key.tree is not None:
+            reach = self.config.keyframe_reach
+            query = inferred.points_map[valid].astype(np.float32)
+            dist, idx = key.tree.query(query, k=1, distance_upper_bound=reach)
+            hit = np.isfinite(dist) & (dist <= reach)
+            p_change[valid[hit]] = key.p_change[idx[hit]]
+            confidence[valid[hit]] = key.confidence[idx[hit]]
+            # What the keyframe did not see stays "not new" until the next keyframe. Handing those
+            # points to this scan's own ray evidence instead (the fused visibility detector) was
+            # measured worse: quickstart scan IoU_PC 0.641 against 0.730 at 1 m keyframes.
+            self.uncovered += int(np.count_nonzero(~hit))
+        p_removed[:] = key.p_removed[inferred.map_indices]
+        map_conf[:] = key.map_confidence[inferred.map_indices]
+        if outputs.near_dynamic is not None:
+            map_conf[outputs.near_dynamic] = 0.0
+        return DetectionOutput(p_change, confidence, p_removed, map_conf)
 
     def map_growth(self, origin: np.ndarray) -> tuple[Inserted, FreeSpace | None]:
         """The inserted points and the updated map's free space (None where the run had no free
@@ -390,6 +473,42 @@ class FrameProcessor:
     def map_change(self) -> tuple[np.ndarray, np.ndarray]:
         """Per prior point: change code (0 kept, 2 removed) and P(removed)."""
         return map_change(self.map_state, self.full_index, self.prior_map.num_points)
+
+
+@dataclass
+class _Keyframe:
+    """What a keyframe leaves for the scans after it: its valid points in the map frame (a k-d
+    tree) with their results, and its evidence per work-map point (confidence 0 where it had none)."""
+
+    tree: Any
+    p_change: np.ndarray
+    confidence: np.ndarray
+    p_removed: np.ndarray
+    map_confidence: np.ndarray
+
+    @classmethod
+    def of(cls, inferred: Inferred, output: DetectionOutput, num_map_points: int) -> _Keyframe:
+        from pykdtree.kdtree import KDTree
+
+        valid = np.flatnonzero(inferred.outputs.valid)
+        pts = np.ascontiguousarray(inferred.points_map[valid], dtype=np.float32)
+        p_removed = np.zeros(num_map_points, np.float32)
+        map_conf = np.zeros(num_map_points, np.float32)
+        p_removed[inferred.map_indices] = output.p_removed
+        map_conf[inferred.map_indices] = output.map_confidence
+        return cls(
+            KDTree(pts) if len(pts) else None,
+            np.asarray(output.p_change, np.float32)[valid],
+            np.asarray(output.confidence, np.float32)[valid],
+            p_removed,
+            map_conf,
+        )
+
+
+def _given(output: DetectionOutput | None) -> DetectionOutput:
+    if output is None:
+        raise AssertionError("conclude carries every scan's output")
+    return output
 
 
 def _checked_pose(scan: Scan) -> np.ndarray:
