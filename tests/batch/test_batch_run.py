@@ -120,6 +120,39 @@ def test_a_site_whose_ray_worker_is_killed_runs_again_and_ends_as_made_alone(
     assert sorted(p.name for p in output.rglob(".*")) == []  # no temporaries left behind
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_driver_stopped_mid_site_leaves_no_temporaries_and_the_rerun_finishes(
+    scenario, reference_sites, kit, tmp_path, workers
+):
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from chamelion_cli.testhooks import PAUSE_AT, PAUSE_FILE
+
+    manifest = tmp_path / "fleet.toml"
+    manifest.write_text(kit.manifest_text(scenario, "out", {"north": kit.SITES["north"]}))
+    marker = tmp_path / "paused.pid"
+    env = {**os.environ, PAUSE_AT: "track:1:mapped", PAUSE_FILE: str(marker)}
+    command = [sys.executable, "-m", "chamelion_cli.cli", "batch", str(manifest), "--no-progress"]
+    driver = subprocess.Popen([*command, "--workers", str(workers)], env=env, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not marker.is_file() and driver.poll() is None:
+        time.sleep(0.05)
+    assert marker.is_file(), "the site never reached the pause point"
+    driver.send_signal(signal.SIGTERM)  # as `kill` or systemd stop it
+    assert driver.wait(timeout=60) == 143, driver.stderr.read() if driver.stderr else ""
+    output = tmp_path / "out"
+    assert [s.status for s in read_manifest(output / "north").sessions] == ["mapped", "pending"]
+    assert json.loads((output / "batch.json").read_text())["finished"] is False
+    result = run_batch(manifest, workers=workers)
+    assert not result.failed
+    assert kit.site_outputs(output / "north") == kit.site_outputs(reference_sites["north"])
+    assert sorted(p.relative_to(output).as_posix() for p in output.rglob(".*")) == []
+
+
 def test_a_failed_site_is_reported_the_others_finish_and_a_rerun_redoes_only_it(
     scenario, reference_sites, kit, tmp_path, monkeypatch
 ):

@@ -17,11 +17,14 @@ rewritten atomically when the run starts and after every site.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
 import socket
+import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -328,33 +331,70 @@ def _run_on_ray(
 
     ray = require_ray()
     t_ray = time.perf_counter()
+    handlers = _python_handlers()
     with ray_session(address, num_cpus=None if address else workers) as session:
         record.result.ray_start_seconds = round(time.perf_counter() - t_ray, 3)
         where = f"the Ray cluster at {address}" if address else "a local Ray instance"
         say(f"running {len(plans)} sites on {where} ({session.num_cpus} CPUs)")
-        actor = ray.remote(num_cpus=0)(BoardActor).remote()
-        # one CPU a site; a worker that dies is retried once (track resumes the site), a Python
-        # error is not: it is the site's error, returned by the task
-        task = ray.remote(num_cpus=1, max_retries=1)(_ray_site)
-        refs = {task.remote(plan, actor, began): plan for plan in plans}
-        pending = list(refs)
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1, timeout=_POLL_S)
-            for name, (state, done) in ray.get(actor.snapshot.remote()).items():
-                if board.states[name][0] not in ("done", "failed"):
-                    board.set(name, state, done)
-            for ref in ready:
-                plan = refs[ref]
-                try:
-                    outcome = ray.get(ref)
-                except Exception as exc:  # the worker died twice, or Ray could not run the task
-                    seconds = round(time.perf_counter() - t0, 3)
-                    error = f"its Ray task failed: {type(exc).__name__}: {_first_line(exc)}"
-                    outcome = SiteResult(
-                        plan.name, "failed", plan.total, _sessions_done(Path(plan.site)), seconds, error
-                    )
-                _finish(outcome, board, record, say)
-                record.write(t0)
+        with _signals_between_waits(handlers) as check:
+            actor = ray.remote(num_cpus=0)(BoardActor).remote()
+            # one CPU a site; a worker that dies is retried once (track resumes the site), a Python
+            # error is not: it is the site's error, returned by the task
+            task = ray.remote(num_cpus=1, max_retries=1)(_ray_site)
+            refs = {task.remote(plan, actor, began): plan for plan in plans}
+            pending = list(refs)
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1, timeout=_POLL_S)
+                check()
+                for name, (state, done) in ray.get(actor.snapshot.remote()).items():
+                    if board.states[name][0] not in ("done", "failed"):
+                        board.set(name, state, done)
+                for ref in ready:
+                    plan = refs[ref]
+                    try:
+                        outcome = ray.get(ref)
+                    except Exception as exc:  # the worker died twice, or Ray could not run the task
+                        seconds = round(time.perf_counter() - t0, 3)
+                        error = f"its Ray task failed: {type(exc).__name__}: {_first_line(exc)}"
+                        done = _sessions_done(Path(plan.site))
+                        outcome = SiteResult(plan.name, "failed", plan.total, done, seconds, error)
+                    _finish(outcome, board, record, say)
+                    record.write(t0)
+            check()  # a signal during the last site's results
+
+
+_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _python_handlers() -> dict[int, Any]:
+    """The SIGINT and SIGTERM handlers Python code installed (the command line's: stop cleanly, exit
+    130 / 143), before ``ray.init`` puts its own in; none off the main thread, which cannot set them."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {sig: h for sig in _SIGNALS if callable(h := signal.getsignal(sig))}
+
+
+@contextlib.contextmanager
+def _signals_between_waits(handlers: dict[int, Any]) -> Iterator[Callable[[], None]]:
+    """While the driver waits on Ray, a signal of ``handlers`` is only noted, and ``check()`` (called
+    between the waits) then runs its handler, which raises (KeyboardInterrupt, the command's
+    Terminated): raised inside Ray's wait, the exception came out as a SystemError, and Ray's own
+    SIGTERM handler exits 1 without the clean-up. The handlers are back in place on the way out."""
+    caught: list[int] = []
+    for sig in handlers:
+        signal.signal(sig, lambda signum, _frame: caught.append(signum))
+
+    def check() -> None:
+        if caught:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
+            handlers[caught[0]](caught[0], None)
+
+    try:
+        yield check
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
 
 
 def _finish(outcome: SiteResult, board: SiteBoard, record: _Record, say: Callable[[str], None]) -> None:
