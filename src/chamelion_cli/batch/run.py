@@ -272,7 +272,8 @@ def _sessions_done(site: Path) -> int:
 
 def _run_site(plan: SitePlan, post: Post, began: float) -> SiteResult:
     """One site's chain: ``track`` of its sessions; any exception becomes the site's error.
-    ``began``: the batch's start (``time.time()``; the clock that is the same across processes)."""
+    ``began``: the batch's start (``time.time()``: comparable across processes, and across machines
+    as far as their clocks agree)."""
     site = Path(plan.site)
     t0 = time.perf_counter()
     started = round(time.time() - began, 3)
