@@ -10,6 +10,22 @@
 4. Odometry choice: KISS-ICP vs open3d scan-to-scan GICP on session B (per-step error, drift,
    speed), against the true poses.
 5. detect's map F1 with the true poses, the noisy published poses and ``--align``.
+
+The cost of ``detect --align`` (issue #21), this tree against an earlier one, alternated:
+
+    .venv/bin/python bench/align.py --speed SCENARIO... --base-src OLD/src [--reps 2]
+
+SCENARIO: a ``chamelion simulate --pose-noise 1`` folder with ``prior.pcd`` from ``build-map
+SCENARIO/session_a``. Per scenario and tree: the alignment alone as detect runs it
+(``plan_alignment`` + ``wrap``: wall and CPU ms a scan after the initial burst, the decision's
+seconds, pose errors against ``poses_b.tum``, scans refined); ``chamelion detect --align`` as a
+process on ``prior.pcd`` (scans/s, wall clock, start-up included; ``t_read``, which holds the
+alignment); and on the simulator's labelled ``prior_map.pcd``, scored by ``chamelion score``
+(IoU_PC, map F1). OLD/src: e.g. ``git archive COMMIT src | tar -x -C OLD``.
+
+The refine schedule's k (``AlignConfig.refine_every``), on scenarios of the same kind:
+
+    .venv/bin/python bench/align.py --schedule SCENARIO...
 """
 
 from __future__ import annotations
@@ -199,6 +215,209 @@ def bench_detect_f1(workdir: Path, levels: list[float], frames: int) -> list[str
     return lines
 
 
+def align_json(scenario: Path) -> dict:
+    """Session B aligned as detect aligns it (decision + streamed aligner) against ``prior.pcd``:
+    per-scan wall / CPU ms after the initial burst, pose errors (cm, degrees), scans refined."""
+    import sys
+
+    from chamelion_cli.align.hook import plan_alignment
+    from chamelion_cli.io.pcd import read_pcd
+    from chamelion_cli.io.poses import load_pose_file
+    from chamelion_cli.io.session import open_session
+
+    scans = list(open_session(scenario / "session_b"))
+    truth = load_pose_file(scenario / "poses_b.tum")
+    prior = read_pcd(scenario / "prior.pcd")
+    t0, c0 = time.perf_counter(), time.process_time()
+    plan = plan_alignment(scans, prior, align=True)
+    plan_s = time.perf_counter() - t0
+    assert plan.aligner is not None
+    walls, cpus, poses = [], [], []
+    t0, c0 = time.perf_counter(), time.process_time()
+    for scan in plan.aligner.wrap(scans):
+        t1, c1 = time.perf_counter(), time.process_time()
+        walls.append(t1 - t0)
+        cpus.append(c1 - c0)
+        t0, c0 = t1, c1
+        poses.append(scan.pose)
+    burst = plan.aligner.aligner.config.submap_scans
+    et, er = _errors(poses, [truth.at(s.stamp_ns) for s in scans])
+    refined = getattr(plan.aligner, "refined", len(scans))
+    return {
+        "scans": len(scans),
+        "plan_s": plan_s,
+        "wall_ms": 1000 * float(np.mean(walls[burst:])),
+        "cpu_ms": 1000 * float(np.mean(cpus[burst:])),
+        "burst_s": float(np.sum(walls[:burst])),
+        "err_cm": [float(np.median(et)) * 100, float(np.percentile(et, 90)) * 100, float(et.max()) * 100],
+        "err_deg": [float(np.median(er)), float(np.percentile(er, 90)), float(er.max())],
+        "refined": int(refined),
+        "fallbacks": int(plan.aligner.fallbacks),
+        "open3d": "open3d" in sys.modules,  # imported on the way (0.7 s in a fresh process, idle)
+    }
+
+
+def _in_tree(src: Path | None, args: list[str]) -> tuple[float, str]:
+    """Run ``python ARGS`` with ``src`` first on the import path (None: this tree); wall seconds, stdout."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ)
+    if src is not None:
+        env["PYTHONPATH"] = str(src)
+    t0 = time.perf_counter()
+    done = subprocess.run([sys.executable, *args], env=env, capture_output=True, text=True, check=True)
+    return time.perf_counter() - t0, done.stdout
+
+
+_CLI = ["-c", "import sys; from chamelion_cli.cli import main; sys.argv[0] = 'chamelion'; main()"]
+
+
+def _detect(src: Path | None, scenario: Path, map_name: str, out: Path) -> dict:
+    import csv
+
+    wall, _ = _in_tree(
+        src,
+        [
+            *_CLI,
+            "detect",
+            str(scenario / "session_b"),
+            "--map",
+            str(scenario / map_name),
+            "-o",
+            str(out),
+            "--align",
+            "--force",
+            "-q",
+        ],
+    )
+    with open(out / "frames.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    t_read = [float(r["t_read"]) for r in rows]
+    return {"wall_s": wall, "scans_per_s": len(rows) / wall, "t_read_ms": 1000 * float(np.mean(t_read))}
+
+
+def _score(scenario: Path, run: Path) -> dict:
+    import json
+
+    _in_tree(
+        None,
+        [
+            *_CLI,
+            "score",
+            str(run),
+            "--session",
+            str(scenario / "session_b"),
+            "--map",
+            str(scenario / "prior_map.pcd"),
+            "--no-plots",
+        ],
+    )
+    data = json.loads((run / "score.json").read_text())
+    return {"iou_pc": data["scan"]["iou"], "map_f1": data["map"]["f1"]}
+
+
+def bench_speed(scenarios: list[Path], base_src: Path, reps: int, workdir: Path) -> list[str]:
+    """``detect --align`` and its alignment, the tree at ``base_src`` ("before") against this one
+    ("after"), alternated ``reps`` times (0: accuracy only); then accuracy, once per tree. Prints
+    each measurement as it comes (JSON), then the tables."""
+    import json
+
+    trees = {"before": base_src.resolve(), "after": None}
+    got: dict[tuple[str, str], list[dict]] = {}
+    code = [
+        "-c",
+        f"import json, sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import align; "
+        "print(json.dumps(align.align_json(__import__('pathlib').Path(sys.argv[1]))))",
+    ]
+    for rep in range(reps):
+        order = list(trees) if rep % 2 == 0 else list(reversed(trees))
+        for sc in scenarios:
+            for name in order:
+                _, out = _in_tree(trees[name], [*code, str(sc)])
+                row = json.loads(out.strip().splitlines()[-1])
+                row |= _detect(trees[name], sc, "prior.pcd", workdir / f"speed_{sc.name}_{name}")
+                row["load"] = os.getloadavg()[0]
+                got.setdefault((sc.name, name), []).append(row)
+                print(json.dumps({"session": sc.name, "code": name, **row}), flush=True)
+    lines = (
+        []
+        if not got
+        else [
+            "| session | code | align wall / CPU ms a scan (after the burst) | decision s | scans refined "
+            "| pose error median / p90 / max | detect --align scans/s | t_read ms | load | open3d |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+    )
+    for (scn, name), rows in got.items():
+        keys = ("wall_ms", "cpu_ms", "plan_s", "scans_per_s", "t_read_ms")
+        med = {k: float(np.median([r[k] for r in rows])) for k in keys}
+        r0, ec, ed = rows[0], rows[0]["err_cm"], rows[0]["err_deg"]
+        speeds = " ".join(f"{r['scans_per_s']:.2f}" for r in rows)
+        loads = " ".join(f"{r['load']:.1f}" for r in rows)
+        lines.append(
+            f"| {scn} | {name} | {med['wall_ms']:.1f} / {med['cpu_ms']:.1f} | {med['plan_s']:.2f} | "
+            f"{r0['refined']}/{r0['scans']} | {ec[0]:.2f} / {ec[1]:.2f} / {ec[2]:.2f} cm, "
+            f"{ed[0]:.3f} / {ed[1]:.3f} / {ed[2]:.3f}° | {speeds} | {med['t_read_ms']:.1f} | {loads} | "
+            f"{r0['open3d']} |"
+        )
+    print("\n".join(lines), flush=True)  # the speed table first: the accuracy runs take a while
+    lines = ["", "| session | code | IoU_PC | map F1 |", "|---|---|---|---|"]
+    print("\n".join(lines), flush=True)
+    for sc in scenarios:
+        for name in trees:
+            run = workdir / f"acc_{sc.name}_{name}"
+            _detect(trees[name], sc, "prior_map.pcd", run)
+            m = _score(sc, run)
+            lines.append(f"| {sc.name} | {name} | {m['iou_pc']:.4f} | {m['map_f1']:.4f} |")
+            print(lines[-1], flush=True)
+    return lines
+
+
+def bench_schedule(scenarios: list[Path]) -> list[str]:
+    """The refine schedule's choice: pose errors and CPU ms a scan of ``align_session`` on each
+    scenario's session B (published poses, ``prior.pcd``) at k = 1, 4 without and with the step, 8."""
+    from chamelion_cli.align import AlignConfig, MapIndex, align_session
+    from chamelion_cli.io.pcd import read_pcd
+    from chamelion_cli.io.poses import load_pose_file
+    from chamelion_cli.io.session import open_session
+
+    configs = [
+        ("k = 1", {"refine_every": 1}),
+        ("k = 4, no step", {"refine_every": 4, "carry_steps": 0}),
+        ("k = 4, one step", {"refine_every": 4, "carry_steps": 1}),
+        ("k = 8, one step", {"refine_every": 8, "carry_steps": 1}),
+    ]
+    lines = [
+        "| session | schedule | error median / p90 / max | refined | CPU ms a scan after the burst |",
+        "|---|---|---|---|---|",
+    ]
+    for sc in scenarios:
+        scans = list(open_session(sc / "session_b"))
+        track = load_pose_file(sc / "poses_b.tum")
+        truth = [track.at(s.stamp_ns) for s in scans]
+        index = MapIndex(read_pcd(sc / "prior.pcd").points, voxel=AlignConfig().map_voxel)
+        for name, kw in configs:
+            cfg = AlignConfig(**kw)
+            cpu: list[float] = []
+            state = {"c": time.process_time()}
+
+            def on_scan(_row, cpu=cpu, state=state) -> None:
+                now = time.process_time()
+                cpu.append(now - state["c"])
+                state["c"] = now
+
+            res = align_session(scans, index, config=cfg, on_scan=on_scan)
+            et, er = _errors(res.poses, truth)
+            lines.append(
+                f"| {sc.name} | {name} | {np.median(et) * 100:.2f} / {np.percentile(et, 90) * 100:.2f} / "
+                f"{et.max() * 100:.2f} cm, {np.median(er):.3f} / {np.percentile(er, 90):.3f} / "
+                f"{er.max():.3f}° | {res.refined} | {np.mean(cpu[cfg.submap_scans :]) * 1000:.1f} |"
+            )
+            print(lines[-1], flush=True)
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40)
@@ -206,8 +425,26 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/align_bench"))
     parser.add_argument("--no-detect", action="store_true", help="Skip the detect F1 comparison.")
     parser.add_argument("--scenes", nargs="+", default=["site", "office"], help="Scenes for the pose table.")
+    parser.add_argument("--speed", type=Path, nargs="+", help="Scenarios for the detect --align cost.")
+    parser.add_argument("--base-src", type=Path, help="The earlier tree's src/ (with --speed).")
+    parser.add_argument("--reps", type=int, default=2)
+    parser.add_argument("--schedule", type=Path, nargs="+", help="Scenarios for the refine schedule's k.")
     args = parser.parse_args()
     args.workdir.mkdir(parents=True, exist_ok=True)
+    if args.schedule:
+        print("| session | schedule | error median / p90 / max | refined | CPU ms a scan after the burst |")
+        print("|---|---|---|---|---|")
+        bench_schedule(args.schedule)
+        return
+    if args.speed:
+        if args.base_src is None:
+            parser.error("--speed needs --base-src")
+        print(
+            f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.processor() or platform.machine()}, "
+            f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start\n"
+        )
+        bench_speed(args.speed, args.base_src, args.reps, args.workdir)
+        return
 
     load = os.getloadavg()[0]
     print("## Alignment (`bench/align.py`)\n")

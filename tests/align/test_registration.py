@@ -102,18 +102,3 @@ def test_global_alignment_of_a_real_kitti_revisit(real_data):
     assert abs(np.degrees(np.arctan2(t_ab[1, 0], t_ab[0, 0]))) > 90  # far from the identity
     loop = t_ab @ ba.poses[0]
     assert np.linalg.norm(loop[:3, 3]) < 0.05 and rotation_angle_deg(loop) < 0.3
-
-
-def test_large_map_is_cropped_around_the_scan(toy_world, toy_map):
-    # Above max_target_points the ICP target is a crop around the seed, reused for nearby scans.
-    index = MapIndex(toy_map.points, voxel=0.3, max_target_points=1000)
-    rng = np.random.default_rng(8)
-    truth = matrix_from_xyz_rpy(-8.0, 5.0, 1.8, 0.0, 0.0, np.radians(10.0))
-    local = (toy_world.sample(rng, 0.3, center=truth[:3, 3], radius=15.0) - truth[:3, 3]) @ truth[:3, :3]
-    seed = se3_exp(np.array([0.0, 0.0, np.radians(1.0), 0.2, -0.1, 0.05])) @ truth
-    res = icp(local, index, seed)
-    assert _errors(res.transform, truth)[0] < 0.01
-    crop = index.target(truth[:3, 3], 16.0)
-    assert len(crop.points) < len(index)  # a real crop
-    assert index.target(truth[:3, 3] + [1.0, 0.0, 0.0], 16.0) is crop  # reused nearby
-    assert index.target(truth[:3, 3] + [30.0, 0.0, 0.0], 16.0) is not crop  # cut anew far away

@@ -2,15 +2,9 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-from chamelion_cli.geometry.neighbors import NearestNeighbors
 from chamelion_cli.geometry.voxels import pack_keys, voxel_coords, voxelize
-
-if TYPE_CHECKING:
-    import open3d as o3d
 
 __all__ = ["MapIndex", "cap_points", "estimate_normals", "range_filter", "subsample", "subsample_indices"]
 
@@ -51,18 +45,28 @@ def cap_points(points: np.ndarray, max_points: int, seed: int = 0) -> np.ndarray
     return points[np.sort(keep)]
 
 
-def estimate_normals(points: np.ndarray, k: int = 12, radius: float | None = None) -> np.ndarray:
-    """Unit surface normals (N, 3) from the k nearest neighbours (open3d), sign arbitrary."""
-    import open3d as o3d
+def estimate_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
+    """Unit surface normals (N, 3), sign arbitrary: the least-variance direction of each point's k
+    nearest neighbours (itself included).
 
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    param: o3d.geometry.KDTreeSearchParam
-    if radius is None:
-        param = o3d.geometry.KDTreeSearchParamKNN(knn=k)
-    else:
-        param = o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=k)
-    cloud.estimate_normals(param)
-    return np.asarray(cloud.normals, dtype=np.float64)
+    open3d's k-NN estimate (the same normals, |n . n'| > 1 - 1e-12 on a simulated site map) in
+    numpy and scipy, so that detect's alignment need not import open3d (0.7 s in a fresh process,
+    idle).
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 3:
+        return np.tile([0.0, 0.0, 1.0], (len(pts), 1))
+    _, idx = cKDTree(pts).query(pts, k=min(k, len(pts)))
+    out = np.empty_like(pts)
+    step = 100_000  # neighbourhoods per batch: bounds the (batch, k, 3) temporaries
+    for a in range(0, len(pts), step):
+        nb = pts[idx[a : a + step]]
+        centred = nb - nb.mean(axis=1, keepdims=True)
+        _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
+        out[a : a + step] = vectors[:, :, 0]  # eigenvalues ascending: the first is the normal
+    return out
 
 
 class MapIndex:
@@ -71,11 +75,18 @@ class MapIndex:
     ``points`` (M, 3) float64 are the centroids of the prior map at ``voxel``; ``normals`` their
     unit normals; ``structure`` marks points whose normal is far from vertical (walls, objects):
     these are what tells one place from another, while ground fits almost anywhere.
+
+    The k-d tree is built once per session over the whole map and every registration of every
+    scan queries it (:func:`chamelion_cli.align.icp.icp`): a query costs the logarithm of the map
+    size, so there is no local crop to cut or rebuild as the sensor moves. scipy's tree, on one
+    thread: pykdtree (``geometry.neighbors``) queries with an OpenMP team of its own, which made
+    these small queries (4,000 points) 6x slower on a loaded 2-core machine (9.5 against 1.5 ms
+    single-threaded, load 4).
     """
 
-    def __init__(
-        self, points: np.ndarray, voxel: float = 0.2, normal_k: int = 12, max_target_points: int = 200_000
-    ) -> None:
+    def __init__(self, points: np.ndarray, voxel: float = 0.2, normal_k: int = 12) -> None:
+        from scipy.spatial import cKDTree
+
         pts = np.asarray(points, dtype=np.float64)
         pts = pts[np.isfinite(pts).all(axis=1)]
         if len(pts) < 10:
@@ -86,46 +97,16 @@ class MapIndex:
         self.points = voxelize(pts, voxel)[0] if voxel > 0 else pts
         self.normals = estimate_normals(self.points, k=normal_k)
         self.structure = np.abs(self.normals[:, 2]) < 0.7
-        self.tree = NearestNeighbors(self.points)
+        self.tree = cKDTree(self.points)
         self.lower = self.points.min(axis=0)
         self.upper = self.points.max(axis=0)
-        self.max_target_points = max_target_points
-        self.crop_margin = 10.0
-        self._cloud: o3d.geometry.PointCloud | None = None
-        self._crop: tuple[np.ndarray, float, o3d.geometry.PointCloud] | None = None
-
-    def target(self, center: np.ndarray, radius: float):  # -> open3d.geometry.PointCloud
-        """The map (points + normals) as an open3d cloud; a square crop around ``center`` when large.
-
-        open3d builds a k-d tree over the ICP target on every call, so a large map is cut down to
-        the part the scan can reach. The crop is cut with a margin and reused while the needed
-        square stays inside it (consecutive scans are close to one another).
-        """
-        import open3d as o3d
-
-        if len(self) <= self.max_target_points:
-            if self._cloud is None:
-                self._cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points))
-                self._cloud.normals = o3d.utility.Vector3dVector(self.normals)
-            return self._cloud
-        c = np.asarray(center, dtype=np.float64)[:2]
-        if self._crop is not None:
-            cc, cr, cloud = self._crop
-            if np.all(np.abs(c - cc) + radius <= cr):
-                return cloud
-        half = radius + self.crop_margin
-        near = np.all(np.abs(self.points[:, :2] - c) <= half, axis=1)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points[near]))
-        cloud.normals = o3d.utility.Vector3dVector(self.normals[near])
-        self._crop = (c, half, cloud)
-        return cloud
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
 
     def query(self, points: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
         """Distance and index of the nearest map point within ``max_distance`` (inf / len where none)."""
-        return self.tree.query(points, k=1, max_distance=max_distance)
+        return self.tree.query(np.asarray(points, dtype=np.float64), k=1, distance_upper_bound=max_distance)
 
     def overlap(self, points: np.ndarray, distance: float = 0.3) -> float:
         """Fraction of ``points`` (map frame) that have a map point within ``distance``."""

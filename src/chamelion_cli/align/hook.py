@@ -36,6 +36,7 @@ ALIGN_COLUMNS = [
     "align_correction_m",
     "align_correction_deg",
     "align_fallback",
+    "align_refined",
 ]
 
 
@@ -56,6 +57,7 @@ class DetectAlignment:
         self.stamps_ns: list[int] = []
         self.poses: list[np.ndarray] = []
         self.fallbacks = 0
+        self.refined = 0
         self.fitness: list[float] = []
         self.corrections: list[tuple[float, float]] = []
 
@@ -69,6 +71,7 @@ class DetectAlignment:
             self.stamps_ns.append(int(scan.stamp_ns))
             self.poses.append(row.pose)
             self.fallbacks += int(row.fallback)
+            self.refined += int(row.refined)
             self.fitness.append(row.fitness)
             self.corrections.append((row.correction_m, row.correction_deg))
             yield scan
@@ -84,6 +87,7 @@ class DetectAlignment:
             f"{row.correction_m:.4f}",
             f"{row.correction_deg:.4f}",
             str(int(row.fallback)),
+            str(int(row.refined)),
         ]
 
     @property
@@ -105,6 +109,7 @@ class DetectAlignment:
             "initial_seconds": round(init.seconds, 3) if init else None,
             "scans": len(self.poses),
             "fallbacks": self.fallbacks,
+            "refined": self.refined,
             "median_fitness": round(float(np.median(self.fitness)), 4) if self.fitness else None,
             "max_correction_m": round(float(corr[:, 0].max()), 4) if len(corr) else None,
             "max_correction_deg": round(float(corr[:, 1].max()), 4) if len(corr) else None,

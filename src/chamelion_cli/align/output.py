@@ -23,6 +23,7 @@ REPORT_COLUMNS = [
     "fallback",
     "reason",
     "seconds",
+    "refined",
 ]
 
 
@@ -45,7 +46,8 @@ def write_tum(path: str | os.PathLike[str], stamps_ns: np.ndarray, poses: np.nda
 
 
 def write_report(path: str | os.PathLike[str], result) -> None:  # result: AlignmentResult
-    """Per-scan fitness, RMSE, correction and fallback of an alignment as CSV, atomically."""
+    """Per-scan fitness, RMSE, correction, fallback and whether ICP ran to convergence (``refined``;
+    0: carried along the odometry, one Gauss-Newton step) of an alignment as CSV, atomically."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(REPORT_COLUMNS)
@@ -61,6 +63,7 @@ def write_report(path: str | os.PathLike[str], result) -> None:  # result: Align
                 int(result.fallback_mask[k]),
                 result.reasons[k],
                 f"{result.seconds_per_scan[k]:.4f}",
+                int(result.refined_mask[k]) if len(result.refined_mask) else 1,
             ]
         )
     atomic_write_text(path, buf.getvalue())

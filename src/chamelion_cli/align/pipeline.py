@@ -11,7 +11,9 @@ The flow, streaming over the scans (only the first ``submap_scans`` are held at 
    (walls, objects) that land on the map, because ground fits almost anywhere.
 3. Per scan: seed = previous aligned pose x odometry increment; robust point-to-plane ICP against
    the map; the result is rejected (the seed kept, the fallback counted) when fitness is low, the
-   RMSE high, or the correction jumps.
+   RMSE high, or the correction jumps. While the fit holds, ICP runs to convergence on every
+   ``refine_every``-th scan only; the scans between carry the correction along the odometry and
+   take one Gauss-Newton step from there (``AlignConfig.refine_every``).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from chamelion_cli.align.cloud import MapIndex, cap_points, estimate_normals, range_filter, subsample
-from chamelion_cli.align.icp import COARSE_SCHEDULE, FINE_SCHEDULE, icp
+from chamelion_cli.align.icp import COARSE_SCHEDULE, FINE_SCHEDULE, IcpStage, evaluate, icp
 from chamelion_cli.errors import AlignmentError
 from chamelion_cli.geometry.transforms import invert, matrix_from_xyz_rpy, rotation_angle_deg
 from chamelion_cli.types import PriorMap, Scan
@@ -68,6 +70,18 @@ class AlignConfig:
     min_initial_fitness: float = 0.4  # submap: structure points within fitness_distance
     accept_initial_fitness: float = 0.75  # a global candidate this good ends the search
     odometry: str = "auto"  # auto | session | kiss-icp | open3d-gicp
+    # Refine schedule (after the first submap_scans): ICP to convergence every refine_every-th scan
+    # while the fit holds; the scans between start from the seed (the last correction carried along
+    # the odometry) and take carry_steps Gauss-Newton steps. The fit holds while a refinement moves
+    # its seed by at most the fit check's tolerance below (fit_max_m / fit_max_deg: the carried
+    # poses were that close), and a carried scan is refined after all when its RMSE exceeds
+    # carry_rmse_gain x the last refinement's (an odometry jump) or its step would jump; after a
+    # refinement that does not hold, every scan is refined until one holds again. Chosen on the
+    # tuning seeds 201-208 (docs/benchmarks.md, "Alignment"): k = 4 keeps the poses of every-scan
+    # ICP to 0.05 cm (median, p90) and saves 40 % of the alignment's CPU; 8 saves 5 % more.
+    refine_every: int = 4
+    carry_steps: int = 1  # Gauss-Newton steps of a carried scan's pose (0: carried as is)
+    carry_rmse_gain: float = 1.3
     # detect's fit check (align/fit.py): the first scans at the session's poses. Five scans at
     # 10 Hz cover half a second of travel, enough surfaces for ICP to pin all six degrees of
     # freedom. The tolerance is half the accuracy change detection needs (5 cm / 0.5 degrees, a
@@ -92,6 +106,7 @@ class ScanAlignment:
     fallback: bool  # True: the registration was rejected and the odometry seed kept
     reason: str = ""  # why it fell back
     seconds: float = 0.0
+    refined: bool = True  # False: carried (seed pose checked against the map, no ICP)
 
 
 @dataclass
@@ -121,6 +136,12 @@ class AlignmentResult:
     seconds: float
     reasons: list[str] = field(default_factory=list)
     seconds_per_scan: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    refined_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,) ICP ran
+
+    @property
+    def refined(self) -> int:
+        """Number of scans registered by ICP (the others carried the correction along the odometry)."""
+        return int(self.refined_mask.sum())
 
     @property
     def fallbacks(self) -> int:
@@ -213,6 +234,9 @@ class SessionAligner:
         self._prev_odom: np.ndarray | None = None
         self._prev_pose: np.ndarray | None = None
         self._read_odom: list[np.ndarray] = []  # odometry of the last two scans read
+        self._since_refined = 0  # scans carried since the last refinement
+        self._holds = False  # the last refinement held (see AlignConfig.refine_every)
+        self._refined_rmse = float("inf")  # RMSE of the last accepted refinement
 
     # -- odometry ---------------------------------------------------------------------------
     def _choose_odometry(self, first: Scan) -> None:
@@ -301,6 +325,56 @@ class SessionAligner:
         return pose
 
     # -- per scan -----------------------------------------------------------------------------
+    def _source(self, scan: Scan, points: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        return cap_points(subsample(points, cfg.scan_voxel), cfg.max_source_points, seed=scan.index)
+
+    def _step(self, scan: Scan, points: np.ndarray, odom: np.ndarray) -> ScanAlignment:
+        """A scan after the initial burst: carried while the fit holds and the schedule allows, else
+        refined (see ``AlignConfig.refine_every``)."""
+        cfg = self.config
+        if self._holds and self._since_refined + 1 < cfg.refine_every:
+            carried = self._carry(scan, points, odom)
+            if carried is not None:
+                return carried
+        return self._refine(scan, points, odom, None)
+
+    def _carry(self, scan: Scan, points: np.ndarray, odom: np.ndarray) -> ScanAlignment | None:
+        """The seed pose checked against the map; None when it no longer fits (refine instead)."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        assert self._prev_pose is not None and self._prev_odom is not None  # set by the scan before
+        seed = self._prev_pose @ (invert(self._prev_odom) @ odom)
+        src = self._source(scan, points)
+        pose = seed
+        if cfg.carry_steps > 0:
+            stage = FINE_SCHEDULE[0]
+            short = (IcpStage(stage.max_distance, stage.kernel, cfg.carry_steps),)
+            res = icp(src, self.index, seed, short, cfg.fitness_distance)
+            pose, fitness, rmse = res.transform, res.fitness, res.rmse
+        else:
+            fitness, rmse = evaluate(src, self.index, seed, cfg.fitness_distance)
+        if len(src) < 30 or fitness < cfg.min_fitness or rmse > cfg.carry_rmse_gain * self._refined_rmse:
+            return None
+        corr = invert(seed) @ pose
+        corr_m, corr_deg = float(np.linalg.norm(corr[:3, 3])), rotation_angle_deg(corr)
+        if corr_m > cfg.max_jump_m or corr_deg > cfg.max_jump_deg:
+            return None
+        self._since_refined += 1
+        self._prev_pose, self._prev_odom = pose, odom
+        return ScanAlignment(
+            index=scan.index,
+            stamp_ns=int(scan.stamp_ns),
+            pose=pose,
+            fitness=fitness,
+            rmse=rmse,
+            correction_m=corr_m,
+            correction_deg=corr_deg,
+            fallback=False,
+            seconds=time.perf_counter() - t0,
+            refined=False,
+        )
+
     def _refine(
         self, scan: Scan, points: np.ndarray, odom: np.ndarray, seed: np.ndarray | None
     ) -> ScanAlignment:
@@ -309,7 +383,7 @@ class SessionAligner:
         if seed is None:
             assert self._prev_pose is not None and self._prev_odom is not None  # set by the scan before
             seed = self._prev_pose @ (invert(self._prev_odom) @ odom)
-        src = cap_points(subsample(points, cfg.scan_voxel), cfg.max_source_points, seed=scan.index)
+        src = self._source(scan, points)
         res = icp(src, self.index, seed, FINE_SCHEDULE, cfg.fitness_distance)
         corr = invert(seed) @ res.transform
         corr_m = float(np.linalg.norm(corr[:3, 3]))
@@ -324,6 +398,10 @@ class SessionAligner:
         pose = seed if reason else res.transform
         self._prev_pose = pose
         self._prev_odom = odom
+        self._since_refined = 0
+        self._holds = not reason and corr_m <= cfg.fit_max_m and corr_deg <= cfg.fit_max_deg
+        if not reason:
+            self._refined_rmse = res.rmse
         return ScanAlignment(
             index=scan.index,
             stamp_ns=int(scan.stamp_ns),
@@ -362,7 +440,7 @@ class SessionAligner:
                 yield from self._flush(buffered, times)
                 buffered, started = [], True
                 continue
-            out = self._refine(scan, points, odom, None)
+            out = self._step(scan, points, odom)
             out.seconds = time.perf_counter() - t0
             yield scan, out
         if not started and buffered:
@@ -413,4 +491,5 @@ def align_session(
         seconds=time.perf_counter() - t0,
         reasons=[r.reason for r in rows],
         seconds_per_scan=np.array([r.seconds for r in rows]),
+        refined_mask=np.array([r.refined for r in rows], dtype=bool),
     )
