@@ -196,6 +196,24 @@ def test_a_killed_driver_leaves_no_output_and_the_rerun_finishes(small_scenario,
     assert [p.name for p in tmp_path.iterdir() if p.name not in ("run", "paused")] == []
 
 
+def test_sigterm_stops_a_run_with_workers_cleanly(small_scenario, tmp_path):
+    """ray.init installs its own SIGTERM handler (exit 1, no clean-up); the command's own is back."""
+    out = tmp_path / "run"
+    marker = tmp_path / "paused"
+    args = ["detect", str(small_scenario / "session_b"), "--map", str(small_scenario / "prior_map.pcd")]
+    args += ["-o", str(out), "--workers", "2", "--quiet"]
+    proc = _cli(*args, env={PAUSE_AT: "detect:scan:3", PAUSE_FILE: str(marker)})
+    deadline = time.monotonic() + 240
+    while not marker.exists():
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 143, stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["paused"]  # no output, no temporary
+
+
 def test_workers_without_ray_name_the_extra(small_scenario, tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
     with pytest.raises(ClusterError, match=r"chamelion-cli\[cluster\]"):

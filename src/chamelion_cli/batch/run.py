@@ -17,14 +17,11 @@ rewritten atomically when the run starts and after every site.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import signal
 import socket
-import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -328,16 +325,16 @@ def _run_on_ray(
     t0: float,
     began: float,
 ) -> None:
-    from chamelion_cli.distributed import ray_session, require_ray
+    from chamelion_cli.distributed import python_handlers, ray_session, require_ray, signals_between_waits
 
     ray = require_ray()
     t_ray = time.perf_counter()
-    handlers = _python_handlers()
+    handlers = python_handlers()
     with ray_session(address, num_cpus=None if address else workers) as session:
         record.result.ray_start_seconds = round(time.perf_counter() - t_ray, 3)
         where = f"the Ray cluster at {address}" if address else "a local Ray instance"
         say(f"running {len(plans)} sites on {where} ({session.num_cpus} CPUs)")
-        with _signals_between_waits(handlers) as check:
+        with signals_between_waits(handlers) as check:
             actor = ray.remote(num_cpus=0)(BoardActor).remote()
             # one CPU a site; a worker that dies is retried once (track resumes the site), a Python
             # error is not: it is the site's error, returned by the task
@@ -362,40 +359,6 @@ def _run_on_ray(
                     _finish(outcome, board, record, say)
                     record.write(t0)
             check()  # a signal during the last site's results
-
-
-_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-def _python_handlers() -> dict[int, Any]:
-    """The SIGINT and SIGTERM handlers Python code installed (the command line's: stop cleanly, exit
-    130 / 143), before ``ray.init`` puts its own in; none off the main thread, which cannot set them."""
-    if threading.current_thread() is not threading.main_thread():
-        return {}
-    return {sig: h for sig in _SIGNALS if callable(h := signal.getsignal(sig))}
-
-
-@contextlib.contextmanager
-def _signals_between_waits(handlers: dict[int, Any]) -> Iterator[Callable[[], None]]:
-    """While the driver waits on Ray, a signal of ``handlers`` is only noted, and ``check()`` (called
-    between the waits) then runs its handler, which raises (KeyboardInterrupt, the command's
-    Terminated): raised inside Ray's wait, the exception came out as a SystemError, and Ray's own
-    SIGTERM handler exits 1 without the clean-up. The handlers are back in place on the way out."""
-    caught: list[int] = []
-    for sig in handlers:
-        signal.signal(sig, lambda signum, _frame: caught.append(signum))
-
-    def check() -> None:
-        if caught:
-            for sig, handler in handlers.items():
-                signal.signal(sig, handler)
-            handlers[caught[0]](caught[0], None)
-
-    try:
-        yield check
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
 
 
 def _finish(outcome: SiteResult, board: SiteBoard, record: _Record, say: Callable[[str], None]) -> None:

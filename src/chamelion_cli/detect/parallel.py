@@ -47,6 +47,9 @@ MAX_ATTEMPTS = 3
 # Test hook: the number of the chunk (0-based) whose worker the driver kills with ray.kill right
 # after submitting it (unset: never). Only the fault tests set it.
 KILL_WORKER_AT = "CHAMELION_TEST_KILL_WORKER_AT"
+# How often a wait on a worker looks at the signals that came meanwhile (s): a stop within a
+# fraction of a second, at a cost of a few wake-ups a second.
+_POLL_S = 0.25
 
 
 @dataclass
@@ -114,10 +117,18 @@ class RayInference:
     the actors build from. Ray must be initialised (:func:`chamelion_cli.distributed.ray_session`).
     """
 
-    def __init__(self, processor: FrameProcessor, workers: int, threads: int, address: str | None) -> None:
+    def __init__(
+        self,
+        processor: FrameProcessor,
+        workers: int,
+        threads: int,
+        address: str | None,
+        handlers: dict[int, Any] | None = None,
+    ) -> None:
         from chamelion_cli.distributed import require_ray
 
         self._ray = require_ray()
+        self._handlers = dict(handlers or {})  # the command's SIGINT/SIGTERM handlers (see _wait)
         self._config = processor.config
         self._detector_cls = type(processor.detector)
         self._threads = int(threads)
@@ -207,6 +218,7 @@ class RayInference:
 
         while True:
             try:
+                self._wait(chunk.ref)
                 results: list[Inferred] = self._ray.get(chunk.ref)
             except RayTaskError as exc:
                 cause = getattr(exc, "cause", None)
@@ -224,6 +236,19 @@ class RayInference:
                 continue
             self._busy[chunk.actor] -= 1
             return results
+
+    def _wait(self, ref: Any) -> None:
+        """Until ``ref`` is ready; a SIGINT/SIGTERM meanwhile stops the run between two waits with
+        the command's own handler (raised inside Ray's blocking call it would come out as a
+        SystemError, see :func:`chamelion_cli.distributed.signals_between_waits`)."""
+        from chamelion_cli.distributed import signals_between_waits
+
+        with signals_between_waits(dict(self._handlers)) as check:
+            while True:
+                ready, _ = self._ray.wait([ref], num_returns=1, timeout=_POLL_S)
+                check()
+                if ready:
+                    return
 
     def _replace(self, dead: int, pending: list[_Chunk]) -> None:
         """Replace the dead worker ``dead`` and send its pending chunks to the others."""

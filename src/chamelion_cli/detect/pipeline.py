@@ -147,7 +147,8 @@ def detect(
         with ray_session(ray_address, num_cpus=max(os.cpu_count() or 1, workers)) as ray_env:
             from chamelion_cli.detect.parallel import RayInference
 
-            pool = RayInference(processor, workers, _worker_threads(workers, ray_env), ray_address)
+            threads = _worker_threads(workers, ray_env)
+            pool = RayInference(processor, workers, threads, ray_address, ray_env.handlers)
             try:
                 clock = _Clock(t_start, prepare=time.perf_counter() - t_start)
                 return _stream(source, processor, map_in, inputs, writer, clock, progress, pool)

@@ -4,6 +4,24 @@ Ray is an optional extra (``pip install 'chamelion-cli[cluster]'``); nothing her
 a command asks for workers, so the single-process path and ``chamelion --help`` never load it.
 """
 
-from chamelion_cli.distributed.ray_env import EXTRA, RaySession, ray_session, require_ray, threads_per_worker
+from chamelion_cli.distributed.ray_env import (
+    EXTRA,
+    SIGNALS,
+    RaySession,
+    python_handlers,
+    ray_session,
+    require_ray,
+    signals_between_waits,
+    threads_per_worker,
+)
 
-__all__ = ["EXTRA", "RaySession", "ray_session", "require_ray", "threads_per_worker"]
+__all__ = [
+    "EXTRA",
+    "SIGNALS",
+    "RaySession",
+    "python_handlers",
+    "ray_session",
+    "require_ray",
+    "signals_between_waits",
+    "threads_per_worker",
+]

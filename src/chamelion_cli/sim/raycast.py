@@ -28,8 +28,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
+from chamelion_cli.geometry._jit import njit_cached
 from chamelion_cli.sim.codes import BOX, GROUND, MISS
 
 SUPER = 8  # cells per side of the coarse blocks that rays skip when passing above them
@@ -37,7 +38,7 @@ SUPER = 8  # cells per side of the coarse blocks that rays skip when passing abo
 _EPS = 1e-9
 
 
-@njit(cache=True, inline="always")
+@njit_cached(inline="always")
 def _hit_box(ox, oy, oz, dx, dy, dz, p, tmax):
     """Nearest hit in (eps, tmax) of a ray with an oriented box: (t, |cos incidence|); t=inf on miss."""
     rx = ox - p[0]
@@ -88,7 +89,7 @@ def _hit_box(ox, oy, oz, dx, dy, dz, p, tmax):
     return math.inf, 0.0
 
 
-@njit(cache=True)
+@njit_cached()
 def _hit_rev(ox, oy, oz, dx, dy, dz, p, tmax):
     """Nearest hit in (eps, tmax) of a ray with a capped vertical cone frustum / cylinder."""
     px = ox - p[0]
@@ -151,14 +152,14 @@ def _hit_rev(ox, oy, oz, dx, dy, dz, p, tmax):
     return math.inf, 0.0
 
 
-@njit(cache=True, inline="always")
+@njit_cached(inline="always")
 def _hit_prim(kind, ox, oy, oz, dx, dy, dz, p, tmax):
     if kind == BOX:
         return _hit_box(ox, oy, oz, dx, dy, dz, p, tmax)
     return _hit_rev(ox, oy, oz, dx, dy, dz, p, tmax)
 
 
-@njit(cache=True)
+@njit_cached()
 def _hit_tri(ox, oy, oz, dx, dy, dz, ax, ay, az, bx, by, bz, cx, cy, cz, tmax):
     """Moeller-Trumbore ray/triangle: (t, |cos incidence|), t=inf on miss."""
     e1x = bx - ax
@@ -196,7 +197,7 @@ def _hit_tri(ox, oy, oz, dx, dy, dz, ax, ay, az, bx, by, bz, cx, cy, cz, tmax):
     return t, abs(nx * dx + ny * dy + nz * dz) / nn
 
 
-@njit(cache=True)
+@njit_cached()
 def _hit_ground_cell(ox, oy, oz, dx, dy, dz, ix, iy, gx0, gy0, cs, gh, tmax):
     x0 = gx0 + ix * cs
     y0 = gy0 + iy * cs
@@ -215,7 +216,7 @@ def _hit_ground_cell(ox, oy, oz, dx, dy, dz, ix, iy, gx0, gy0, cs, gh, tmax):
     return t, c
 
 
-@njit(cache=True)
+@njit_cached()
 def _meets_aabb(ox, oy, oz, dx, dy, dz, b, tmax):
     """Whether the ray meets the box ``b`` = (xmin, ymin, zmin, xmax, ymax, zmax) before ``tmax``."""
     t0 = 0.0
@@ -244,7 +245,7 @@ def _meets_aabb(ox, oy, oz, dx, dy, dz, b, tmax):
     return True
 
 
-@njit(cache=True, parallel=True)
+@njit_cached(parallel=True)
 def cast_rays(
     origins,
     dirs,
@@ -441,7 +442,7 @@ def cast_rays(
         out_cos[r] = bcos
 
 
-@njit(cache=True)
+@njit_cached()
 def _seg_dist(px, pz, ax, az, bx, bz):
     """Distance in 2D from (px, pz) to the segment (a, b)."""
     ux = bx - ax
@@ -456,7 +457,7 @@ def _seg_dist(px, pz, ax, az, bx, bz):
     return math.sqrt(ex * ex + ez * ez)
 
 
-@njit(cache=True)
+@njit_cached()
 def _dist_prim(kind, x, y, z, p):
     """Unsigned distance from a point to the surface of one primitive."""
     if kind == BOX:
@@ -489,7 +490,7 @@ def _dist_prim(kind, x, y, z, p):
     return d
 
 
-@njit(cache=True)
+@njit_cached()
 def ground_height(xs, ys, gx0, gy0, cs, nx, ny, gh):
     """Height of the ground triangles under each (x, y); clamped to the grid's border cells."""
     out = np.empty(xs.shape[0])
@@ -512,7 +513,7 @@ def ground_height(xs, ys, gx0, gy0, cs, nx, ny, gh):
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit_cached(parallel=True)
 def surface_distance(
     points, cutoff, gx0, gy0, cs, nx, ny, cell_start, cell_items, kinds, params, ground, has_ground, out
 ):
