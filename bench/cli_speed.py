@@ -71,6 +71,7 @@ class Case:
     name: str
     simulate: list[str]
     rows: list[tuple[str, list[str]]] = field(default_factory=lambda: list(ROWS))
+    inputs: str = ""  # the case whose generated inputs this one reuses (default: its own)
 
 
 CASES = {
@@ -82,6 +83,17 @@ CASES = {
         list(ALIGN_ROWS),
     ),
 }
+# detect --workers and --keyframe on the 100-scan session (issues #21, #23): the default (torch's
+# 2 threads), one thread, 2 Ray workers x 1 thread, keyframes, both.
+SCALE_ROWS: list[tuple[str, list[str]]] = [
+    ("default", []),
+    ("default, 1 thread", ["--opt", "threads=1"]),
+    ("--workers 2", ["--workers", "2"]),
+    ("--keyframe 1", ["--keyframe", "1"]),
+    ("--keyframe 1 --workers 2", ["--keyframe", "1", "--workers", "2"]),
+    ("occupancy", ["--method", "occupancy"]),
+]
+CASES["site100_scale"] = Case("site100_scale", CASES["site100"].simulate, SCALE_ROWS, inputs="site100")
 QUICK = Case("quick", ["--scene", "site", "--frames", "8", "--seed", "601"])
 
 
@@ -97,7 +109,7 @@ def _check(cmd: list[str]) -> None:
 
 def prepare_case(case: Case, work: Path) -> Path:
     """Simulate the scenario and build its prior map with the CLI, once (cached under ``work``)."""
-    root = work / case.name
+    root = work / (case.inputs or case.name)
     done = root / "inputs.json"
     want = {"simulate": case.simulate}
     if done.is_file() and json.loads(done.read_text()) == want:

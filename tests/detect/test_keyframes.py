@@ -53,7 +53,7 @@ def test_keyframes_follow_distance_angle_and_interval(scene):
 def test_detector_runs_on_keyframes_only_and_their_results_are_carried(scene):
     calls = []
     every = _processor(scene)
-    keyed = _processor(scene, keyframe_distance=1.0, keyframe_interval=0.0)
+    keyed = _processor(scene, keyframe_distance=1.0, keyframe_interval=0.0, keyframe_coverage=0.0)
     detect = keyed.detector.detect
 
     def counting(frame):
@@ -88,6 +88,17 @@ def test_detector_runs_on_keyframes_only_and_their_results_are_carried(scene):
     assert gone_keyed[~removed].mean() <= gone_every[~removed].mean() + 0.01
 
 
+def test_a_scan_the_keyframe_does_not_cover_is_a_keyframe(scene):
+    """A scan whose points mostly lie farther than keyframe_reach from the keyframe's (a solid-state
+    pattern that never repeats) gets the detector, whatever the distance rule says."""
+    first = scene.scans[0]
+    shifted = dataclasses.replace(first, index=1, stamp_ns=first.stamp_ns + 1, points=first.points + 0.5)
+    again = dataclasses.replace(first, index=2, stamp_ns=first.stamp_ns + 2)
+    for coverage, expected in ((0.8, [True, True, True]), (0.0, [True, False, False])):
+        proc = _processor(scene, keyframe_distance=1.0, keyframe_coverage=coverage)
+        assert [proc.anchors_for(s).keyframe for s in (first, shifted, again)] == expected
+
+
 def test_a_still_sensor_carries_every_label_exactly(scene):
     """At the keyframe's own pose every scan point has its keyframe point at distance 0, so a scan
     between keyframes gets the keyframe's labels and confidences bit for bit."""
@@ -102,6 +113,14 @@ def test_a_still_sensor_carries_every_label_exactly(scene):
 
 
 def test_negative_keyframe_settings_are_refused():
-    for name in ("keyframe_distance", "keyframe_angle", "keyframe_interval", "keyframe_reach"):
+    for name in (
+        "keyframe_distance",
+        "keyframe_angle",
+        "keyframe_interval",
+        "keyframe_reach",
+        "keyframe_coverage",
+    ):
         with pytest.raises(InputError, match=name):
             DetectConfig(**{name: -1.0})
+    with pytest.raises(InputError, match="keyframe_coverage"):
+        DetectConfig(keyframe_coverage=1.5)

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import typer
 
 from chamelion_cli.commands._common import PANEL_DETECT
-from chamelion_cli.commands._options import PoseTopic, Topic, map_frame_option
+from chamelion_cli.commands._options import PoseTopic, RayAddress, Topic, Workers, map_frame_option
 
 HELP = """Keep one map of one place true over many sessions: build it, then detect and update per session.
 
@@ -65,6 +65,8 @@ def register(app: typer.Typer) -> None:
         force: bool = typer.Option(
             False, "--force", "-f", help="Start the site over (replaces only a site: a folder with site.json)"
         ),
+        workers: Workers = 1,
+        ray_address: RayAddress = None,
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary."),
     ) -> None:
         run_track(**locals())
@@ -84,6 +86,8 @@ def run_track(
     pose_topic: str | None = None,
     map_frame: str | None = None,
     force: bool = False,
+    workers: int = 1,
+    ray_address: str | None = None,
     quiet: bool = False,
 ) -> None:
     """Body of ``chamelion track`` (heavy imports stay here so ``--help`` is instant)."""
@@ -127,6 +131,8 @@ def run_track(
         force=force,
         notice=lambda text: console.print(f"[bold]track:[/bold] {text}"),
         progress=not quiet,
+        workers=workers,
+        ray_address=ray_address,
         **given,
     )
     table = Table(title=f"chamelion track: {site}")

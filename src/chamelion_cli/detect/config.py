@@ -159,7 +159,8 @@ class DetectConfig:
     points (one per ``insert_voxel`` cell) are inserted where it ends at ``insert_threshold`` or more.
     ``keyframe_distance`` (0: off): the detector runs on keyframes only, a scan where the sensor
     has moved ``keyframe_distance`` or turned ``keyframe_angle`` degrees since the last keyframe,
-    or ``keyframe_interval`` seconds have passed; the scans between take the keyframe's results
+    or ``keyframe_interval`` seconds have passed, or fewer than ``keyframe_coverage`` of its points
+    lie within ``keyframe_reach`` of the keyframe's; the scans between take the keyframe's results
     carried through the map frame (scan points: its nearest point's within ``keyframe_reach``;
     map points: the keyframe's own evidence on them), and the fused visibility detector still
     runs on every scan (:meth:`~chamelion_cli.detect.processor.FrameProcessor.conclude`).
@@ -217,6 +218,10 @@ class DetectConfig:
     # voxel of the shipped network (0.2 m), whose outputs are per voxel; farther points (places the
     # keyframe did not see) are not called new until the next keyframe.
     keyframe_reach: float = 0.2
+    # ... or when fewer than this share of a scan's points lie within keyframe_reach of the
+    # keyframe's, i.e. could take its results: a solid-state sensor's pattern never repeats, so
+    # there carrying would leave most points unjudged (docs/benchmarks.md, "Keyframes").
+    keyframe_coverage: float = 0.8
     options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -249,6 +254,8 @@ class DetectConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be positive, got {value}")
+        if not 0.0 <= self.keyframe_coverage <= 1.0:
+            raise InputError(f"keyframe_coverage must be in [0, 1], got {self.keyframe_coverage}")
         for name in ("keyframe_distance", "keyframe_angle", "keyframe_interval", "keyframe_reach"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):

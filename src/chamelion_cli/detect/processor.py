@@ -186,6 +186,7 @@ class FrameProcessor:
         self._crop: tuple[np.ndarray, np.ndarray] | None = None
         self._anchors: Anchors | None = None  # the latest scan's, for advance()
         self._key_pose: tuple[np.ndarray, int] | None = None  # the last keyframe's pose and stamp
+        self._key_tree: Any = None  # its judged points in the map frame (k-d tree), for coverage
         self._keyframe: _Keyframe | None = None  # the last keyframe's results, to carry (conclude)
         self.keyframes = 0  # scans the detector ran on, and scan points that had no keyframe point
         self.uncovered = 0
@@ -206,14 +207,15 @@ class FrameProcessor:
             except KeyRangeError:
                 raise InputError(_too_wide(det, "the prior map's points", work.points)) from None
 
-    def advance(self, pose: np.ndarray, stamp_ns: int = 0) -> Anchors:
+    def advance(self, pose: np.ndarray, stamp_ns: int = 0, points: np.ndarray | None = None) -> Anchors:
         """The anchors of the next scan, whose sensor pose is ``pose``; call once per scan, in input
         order (see the module docstring).
 
         The crop is re-centred once the sensor has moved more than ``crop_slack`` from where it was
         taken (taken with radius and height window widened by the slack, so it always covers what
         is in range); the detector moves its anchor by its own rule (``next_anchor``); a scan is a
-        keyframe by :meth:`_is_keyframe` (``stamp_ns``: its time).
+        keyframe by :meth:`_is_keyframe` (``stamp_ns``: its time, ``points``: its judged points in
+        the sensor frame, for the coverage rule).
         """
         position = np.asarray(pose, dtype=np.float64)[:3, 3]
         last = self._anchors
@@ -222,18 +224,26 @@ class FrameProcessor:
             crop = position.copy()
         step = getattr(self.detector, "next_anchor", None)
         anchor = step(None if last is None else last.detector, position) if callable(step) else None
-        keyframe = self._is_keyframe(np.asarray(pose, dtype=np.float64), int(stamp_ns))
+        keyframe = self._is_keyframe(np.asarray(pose, dtype=np.float64), int(stamp_ns), points)
         self._anchors = Anchors(crop, anchor, keyframe)
         return self._anchors
 
-    def _is_keyframe(self, pose: np.ndarray, stamp_ns: int) -> bool:
+    def _is_keyframe(self, pose: np.ndarray, stamp_ns: int, points: np.ndarray | None) -> bool:
         """Whether the detector runs on the scan at ``pose``: always without keyframes, else once
         the sensor has moved ``keyframe_distance``, turned ``keyframe_angle`` or
-        ``keyframe_interval`` has passed since the last keyframe (the first scan is one)."""
+        ``keyframe_interval`` has passed since the last keyframe (the first scan is one), or
+        fewer than ``keyframe_coverage`` of the scan's ``points`` lie within ``keyframe_reach`` of
+        the keyframe's (what the keyframe's results could be carried to)."""
         cfg = self.config
         if cfg.keyframe_distance <= 0:
             return True
         key = self._key_pose
+        world = None if points is None else _to_map(points, pose)
+        if key is not None and world is not None and cfg.keyframe_coverage > 0 and self._key_tree is not None:
+            dist, _ = self._key_tree.query(world, k=1, distance_upper_bound=cfg.keyframe_reach)
+            covered = float(np.mean(np.isfinite(dist))) if len(world) else 1.0
+            if covered < cfg.keyframe_coverage:
+                key = None
         if key is not None:
             moved = float(np.linalg.norm(pose[:3, 3] - key[0][:3, 3]))
             cos = (float(np.trace(key[0][:3, :3].T @ pose[:3, :3])) - 1.0) / 2.0
@@ -246,11 +256,27 @@ class FrameProcessor:
             ):
                 return False
         self._key_pose = (pose.copy(), stamp_ns)
+        if world is not None and len(world):
+            from pykdtree.kdtree import KDTree
+
+            self._key_tree = KDTree(world)
         return True
 
     def anchors_for(self, scan: Scan) -> Anchors:
         """:meth:`advance` for ``scan``, whose pose is checked first (PoseError as make_frame's)."""
-        return self.advance(_checked_pose(scan), scan.stamp_ns)
+        pose = _checked_pose(scan)
+        points = None
+        if self.config.keyframe_distance > 0 and self.config.keyframe_coverage > 0:
+            points = self._judged_points(scan)
+        return self.advance(pose, scan.stamp_ns, points)
+
+    def _judged_points(self, scan: Scan) -> np.ndarray:
+        """The scan points :meth:`make_frame` judges (finite, within the range bounds), float32."""
+        pts = np.asarray(scan.points, dtype=np.float32)
+        valid = np.asarray(scan.valid, dtype=bool) & np.isfinite(pts).all(axis=1)
+        rng = np.linalg.norm(pts.astype(np.float64), axis=1)
+        valid &= (rng >= self.config.min_range) & (rng <= self.config.max_range)
+        return pts[valid]
 
     def _local_crop(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The map crop taken at ``center`` (the last one is kept while the centre stays)."""
@@ -503,6 +529,12 @@ class _Keyframe:
             p_removed,
             map_conf,
         )
+
+
+def _to_map(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Sensor-frame points in the map frame, float32 (for the coverage test: last bits do not matter)."""
+    out = np.asarray(points, dtype=np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    return np.ascontiguousarray(out, dtype=np.float32)
 
 
 def _given(output: DetectionOutput | None) -> DetectionOutput:

@@ -133,6 +133,7 @@ def track(
     notice: Callable[[str], None] | None = None,
     progress: bool = False,
     workers: int = 1,
+    ray_address: str | None = None,
     **given: Any,
 ) -> SiteManifest:
     """Make the site ``site`` of ``sessions`` (or, with ``add``, append them to an existing site) and
@@ -143,7 +144,8 @@ def track(
     the same sessions is resumed; one of other sessions is refused unless ``force`` (which starts
     it over); any other non-empty folder is refused (:func:`~chamelion_cli.io.atomic.check_output`).
     ``notice`` is told what each step does; ``progress`` shows detect's progress bar. ``workers``:
-    detect's, the scans of each later session across that many workers (1: in this process).
+    detect's, the scans of each later session across that many workers (1: in this process), on
+    the Ray cluster at ``ray_address`` (None: a local instance).
     """
     _check_workers(workers)
     site = Path(site)
@@ -187,7 +189,7 @@ def track(
     if done:
         say(f"sessions {done[0]}..{done[-1]} already done")
     for entry in manifest.pending():
-        _run_session(site, manifest, entry, say, progress, workers)
+        _run_session(site, manifest, entry, say, progress, workers, ray_address)
     write_report(site, manifest)
     return manifest
 
@@ -213,6 +215,7 @@ def _run_session(
     say: Callable[[str], None],
     progress: bool,
     workers: int = 1,
+    ray_address: str | None = None,
 ) -> None:
     opts = manifest.options
     k = entry.index
@@ -247,6 +250,8 @@ def _run_session(
             )
             # only when asked for: with one worker, detect is called exactly as without workers
             scan_workers: dict[str, Any] = {"workers": workers} if workers > 1 else {}
+            if ray_address is not None:
+                scan_workers["ray_address"] = ray_address
             result = detect(
                 entry.input,
                 site / prev.map_name,
