@@ -231,14 +231,18 @@ def test_sigterm_leaves_the_old_or_the_new_scenario_and_no_temporaries(scenarios
     proc = _start(_simulate(out), tmp_path)
     _signal_at(proc, tmp_path, "scenario", when, signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    if when == "start+0.3" and proc.returncode == -signal.SIGTERM:
-        pass  # still starting Python, before the handler: the default action, and nothing written yet
+    finished = proc.returncode == 0
+    if proc.returncode == -signal.SIGTERM:
+        # The default action: still starting Python, before the handler (nothing written yet), or
+        # already shutting down after the work, when Python has put the default handlers back (a
+        # run of a few frames can end within the second after its temporary appeared).
+        finished = when != "start+0.3" and _tree(out) == new
     elif proc.returncode == 0:
         assert when != "temp+0", "the signal came while writing"
     else:
         assert proc.returncode == 143, err
         assert err.strip().splitlines()[-1] == "chamelion: terminated"
-    assert _tree(out) == (new if proc.returncode == 0 else old)
+    assert _tree(out) == (new if finished else old)
     assert _hidden(tmp_path) == []  # nothing left behind, not even inside the old output
     assert _hidden(out) == []
 
