@@ -94,9 +94,13 @@ class _InferWorker:
     """The actor: a processor of the work map that only infers (see the module docstring)."""
 
     def __init__(self, work_map: PriorMap, config: DetectConfig, threads: int, detector_cls: type) -> None:
+        import numba
         import torch
 
+        # in the worker itself, not through a runtime environment: one with its own variables makes
+        # Ray start fresh worker processes instead of its prestarted ones
         torch.set_num_threads(threads)
+        numba.set_num_threads(min(threads, numba.get_num_threads()))
         # the driver's detector class itself, not its name: a detector registered at run time in the
         # driver (a plugin, a notebook's) is not in a worker's registry
         self.processor = FrameProcessor(work_map, detector_cls(**config.options), config)
@@ -143,11 +147,8 @@ class RayInference:
         self._get([a.ready.remote() for a in self._actors])
 
     def _spawn(self) -> Any:
-        threads = str(self._threads)
         actor_cls = self._ray.remote(_InferWorker)
-        env = {"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "NUMBA_NUM_THREADS": threads}
-        options: dict[str, Any] = {"num_cpus": self._threads, "runtime_env": {"env_vars": env}}
-        return actor_cls.options(**options).remote(
+        return actor_cls.options(num_cpus=self._threads).remote(
             self._map_ref, self._config, self._threads, self._detector_cls
         )
 
