@@ -164,6 +164,42 @@ def test_an_input_error_in_a_worker_is_raised_as_it_is(
     assert not [p for p in tmp_path.iterdir() if p.name != "fails"]  # no temporary left either
 
 
+def test_a_scan_that_kills_every_worker_stops_the_run(
+    small_scenario, tmp_path, local_ray, registered_detector
+):
+    from chamelion_cli.detect.detectors.base import DetectionOutput
+    from chamelion_cli.detect.parallel import MAX_ATTEMPTS
+
+    deaths = tmp_path / "deaths"
+    deaths.mkdir()
+
+    class DiesOnScan5:  # the worker's process ends: what an out-of-memory kill looks like to Ray
+        name = "dies-on-5"
+
+        def __init__(self, **options: object) -> None:
+            self.options = options
+
+        def prepare(self, prior_map, config) -> None:
+            pass
+
+        def detect(self, frame):
+            if frame.index == 5:
+                (deaths / str(os.getpid())).touch()
+                os._exit(1)
+            n, k = frame.num_points, frame.num_map_points
+            return DetectionOutput(np.zeros(n), np.ones(n), np.zeros(k), np.zeros(k))
+
+    registered_detector(DiesOnScan5)
+    out = tmp_path / "dies"
+    config = DetectConfig(method="dies-on-5", fuse_scan=0.0, fuse_map=0.0)
+    with pytest.raises(
+        ClusterError, match=rf"scans 4\.\.7: the worker died on each of {MAX_ATTEMPTS} attempts"
+    ):
+        detect(small_scenario / "session_b", small_scenario / "prior_map.pcd", out, config, workers=2)
+    assert not out.exists()
+    assert len(list(deaths.iterdir())) == MAX_ATTEMPTS  # three workers died on it, no fewer
+
+
 def _cli(*args: str, env: dict | None = None, **kw):
     return subprocess.Popen(
         [sys.executable, "-m", "chamelion_cli.cli", *args],

@@ -34,9 +34,9 @@ from chamelion_cli.types import PriorMap, Scan
 
 __all__ = ["CHUNK", "IN_FLIGHT", "KILL_WORKER_AT", "MAX_ATTEMPTS", "RayInference", "WorkerStats"]
 
-# Scans per task. A Ray call costs about a millisecond of driver time and a scan ~100 ms or more of
-# worker time, so 4 keeps the overhead under 1 %, while a chunk is still small against a session
-# (a chunk's scans reach the driver together, so bigger chunks mean burstier output).
+# Scans per task. A task's own cost in Ray is of the order of a millisecond, a scan's inference
+# 150-400 ms here, so 4 keeps the overhead far below 1 %, while a chunk is still small against a
+# session (a chunk's scans reach the driver together, so bigger chunks mean burstier output).
 CHUNK = 4
 # Chunks queued per worker: one running, one waiting, so a worker never idles while the driver
 # folds; more would only hold more scans in memory.
@@ -208,7 +208,8 @@ class RayInference:
         chunk.attempts += 1
         self._busy[worker] += 1
         self._last_anchor[worker] = chunk.items[-1].anchors.detector
-        self.stats.chunks += 1
+        if chunk.attempts == 1:
+            self.stats.chunks += 1
         if self._kill_at is not None and chunk.number == self._kill_at and chunk.attempts == 1:
             self._ray.kill(self._actors[worker], no_restart=True)
 
@@ -227,13 +228,13 @@ class RayInference:
                     raise cause from None
                 raise
             except RayActorError:
-                self._replace(chunk.actor, [chunk, *queued])
-                if chunk.attempts >= MAX_ATTEMPTS:
+                if chunk.attempts >= MAX_ATTEMPTS:  # checked before sending it to yet another worker
                     first = chunk.items[0].scan.index
                     raise ClusterError(
                         f"scans {first}..{chunk.items[-1].scan.index}: the worker died on each of "
                         f"{chunk.attempts} attempts (out of memory? see `ray logs` / dmesg)"
                     ) from None
+                self._replace(chunk.actor, [chunk, *queued])
                 continue
             self._busy[chunk.actor] -= 1
             return results
@@ -262,7 +263,6 @@ class RayInference:
                 continue
             chunk.tried.add(dead)
             self.stats.reruns += 1
-            self.stats.chunks -= 1  # counted again when resubmitted
             self._submit(chunk)
 
     def _get(self, refs: list[Any]) -> list[Any]:
