@@ -187,6 +187,7 @@ class FrameProcessor:
         self._anchors: Anchors | None = None  # the latest scan's, for advance()
         self._key_pose: tuple[np.ndarray, int] | None = None  # the last keyframe's pose and stamp
         self._key_tree: Any = None  # its judged points in the map frame (k-d tree), for coverage
+        self._judged_last: tuple[Scan, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
         self._keyframe: _Keyframe | None = None  # the last keyframe's results, to carry (conclude)
         self.keyframes = 0  # scans the detector ran on, and scan points that had no keyframe point
         self.uncovered = 0
@@ -207,15 +208,15 @@ class FrameProcessor:
             except KeyRangeError:
                 raise InputError(_too_wide(det, "the prior map's points", work.points)) from None
 
-    def advance(self, pose: np.ndarray, stamp_ns: int = 0, points: np.ndarray | None = None) -> Anchors:
+    def advance(self, pose: np.ndarray, stamp_ns: int = 0, points_map: np.ndarray | None = None) -> Anchors:
         """The anchors of the next scan, whose sensor pose is ``pose``; call once per scan, in input
         order (see the module docstring).
 
         The crop is re-centred once the sensor has moved more than ``crop_slack`` from where it was
         taken (taken with radius and height window widened by the slack, so it always covers what
         is in range); the detector moves its anchor by its own rule (``next_anchor``); a scan is a
-        keyframe by :meth:`_is_keyframe` (``stamp_ns``: its time, ``points``: its judged points in
-        the sensor frame, for the coverage rule).
+        keyframe by :meth:`_is_keyframe` (``stamp_ns``: its time, ``points_map``: its judged points
+        in the map frame, for the coverage rule).
         """
         position = np.asarray(pose, dtype=np.float64)[:3, 3]
         last = self._anchors
@@ -224,21 +225,21 @@ class FrameProcessor:
             crop = position.copy()
         step = getattr(self.detector, "next_anchor", None)
         anchor = step(None if last is None else last.detector, position) if callable(step) else None
-        keyframe = self._is_keyframe(np.asarray(pose, dtype=np.float64), int(stamp_ns), points)
+        keyframe = self._is_keyframe(np.asarray(pose, dtype=np.float64), int(stamp_ns), points_map)
         self._anchors = Anchors(crop, anchor, keyframe)
         return self._anchors
 
-    def _is_keyframe(self, pose: np.ndarray, stamp_ns: int, points: np.ndarray | None) -> bool:
+    def _is_keyframe(self, pose: np.ndarray, stamp_ns: int, points_map: np.ndarray | None) -> bool:
         """Whether the detector runs on the scan at ``pose``: always without keyframes, else once
         the sensor has moved ``keyframe_distance``, turned ``keyframe_angle`` or
         ``keyframe_interval`` has passed since the last keyframe (the first scan is one), or
-        fewer than ``keyframe_coverage`` of the scan's ``points`` lie within ``keyframe_reach`` of
+        fewer than ``keyframe_coverage`` of the scan's ``points_map`` lie within ``keyframe_reach`` of
         the keyframe's (what the keyframe's results could be carried to)."""
         cfg = self.config
         if cfg.keyframe_distance <= 0:
             return True
         key = self._key_pose
-        world = None if points is None else _to_map(points, pose)
+        world = None if points_map is None else np.ascontiguousarray(points_map, dtype=np.float32)
         if key is not None and world is not None and cfg.keyframe_coverage > 0 and self._key_tree is not None:
             dist, _ = self._key_tree.query(world, k=1, distance_upper_bound=cfg.keyframe_reach)
             covered = float(np.mean(np.isfinite(dist))) if len(world) else 1.0
@@ -267,31 +268,18 @@ class FrameProcessor:
         pose = _checked_pose(scan)
         points = None
         if self.config.keyframe_distance > 0 and self.config.keyframe_coverage > 0:
-            points = self._judged_points(scan)
+            judged = self._judged(scan, pose)
+            self._judged_last = (scan, judged)  # for make_frame
+            points = judged[2][judged[1]]
         return self.advance(pose, scan.stamp_ns, points)
 
-    def _judged_points(self, scan: Scan) -> np.ndarray:
-        """The scan points :meth:`make_frame` judges (finite, within the range bounds), float32."""
-        pts = np.asarray(scan.points, dtype=np.float32)
-        valid = np.asarray(scan.valid, dtype=bool) & np.isfinite(pts).all(axis=1)
-        rng = np.linalg.norm(pts.astype(np.float64), axis=1)
-        valid &= (rng >= self.config.min_range) & (rng <= self.config.max_range)
-        return pts[valid]
-
-    def _local_crop(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The map crop taken at ``center`` (the last one is kept while the centre stays)."""
-        cfg, slack = self.config, self.crop_slack
-        if self._crop is None or self._crop_center is None or not np.array_equal(center, self._crop_center):
-            self._crop = self.index.crop_points(
-                center, cfg.max_range + slack, cfg.crop_z_min - slack, cfg.crop_z_max + slack
-            )
-            self._crop_center = np.array(center, dtype=np.float64)
-        return self._crop
-
-    def make_frame(self, scan: Scan, anchors: Anchors | None = None) -> FrameInput:
-        """The detector's view of one scan: judged points and the local map crop taken at
-        ``anchors`` (None: this processor's next, :meth:`advance`)."""
-        pose = _checked_pose(scan)
+    def _judged(self, scan: Scan, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The scan's points (float32), which of them are judged (valid, within the range bounds),
+        and all of them in the map frame (float64). With keyframes :meth:`anchors_for` needs them
+        first: it leaves them for the :meth:`make_frame` of the same scan, which takes them."""
+        kept, self._judged_last = self._judged_last, None
+        if kept is not None and kept[0] is scan:
+            return kept[1]
         cfg = self.config
         pts = np.asarray(scan.points, dtype=np.float32)
         valid = np.asarray(scan.valid, dtype=bool).copy()
@@ -308,6 +296,23 @@ class FrameProcessor:
             points_map[:, i] = (
                 p64[:, 0] * pose[i, 0] + p64[:, 1] * pose[i, 1] + p64[:, 2] * pose[i, 2] + pose[i, 3]
             )
+        return pts, valid, points_map
+
+    def _local_crop(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The map crop taken at ``center`` (the last one is kept while the centre stays)."""
+        cfg, slack = self.config, self.crop_slack
+        if self._crop is None or self._crop_center is None or not np.array_equal(center, self._crop_center):
+            self._crop = self.index.crop_points(
+                center, cfg.max_range + slack, cfg.crop_z_min - slack, cfg.crop_z_max + slack
+            )
+            self._crop_center = np.array(center, dtype=np.float64)
+        return self._crop
+
+    def make_frame(self, scan: Scan, anchors: Anchors | None = None) -> FrameInput:
+        """The detector's view of one scan: judged points and the local map crop taken at
+        ``anchors`` (None: this processor's next, :meth:`advance`)."""
+        pose = _checked_pose(scan)
+        pts, valid, points_map = self._judged(scan, pose)
         if anchors is None:
             anchors = self.advance(pose, scan.stamp_ns)
         idx, map_points = self._local_crop(anchors.crop)
@@ -529,12 +534,6 @@ class _Keyframe:
             p_removed,
             map_conf,
         )
-
-
-def _to_map(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Sensor-frame points in the map frame, float32 (for the coverage test: last bits do not matter)."""
-    out = np.asarray(points, dtype=np.float64) @ pose[:3, :3].T + pose[:3, 3]
-    return np.ascontiguousarray(out, dtype=np.float32)
 
 
 def _given(output: DetectionOutput | None) -> DetectionOutput:
