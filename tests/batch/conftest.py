@@ -7,16 +7,14 @@ the scenario's session_a and session_b in different orders, so each site's chain
 
 from __future__ import annotations
 
-import hashlib
-import io
-import json
 import shutil
 from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 
-import numpy as np
 import pytest
+
+from sites import site_outputs
 
 FRAMES = 10  # scans a session, as tests/track uses: enough for detect to confirm an insertion
 OPTIONS = {"method": "visibility", "hd_removal": "none"}  # track's keywords
@@ -58,40 +56,6 @@ def reference_sites(scenario: Path, tmp_path_factory: pytest.TempPathFactory) ->
     for name, sessions in SITES.items():
         track(root / name, [SessionInput(scenario / s) for s in sessions], **OPTIONS)
         out[name] = root / name
-    return out
-
-
-def _npz_digest(path: Path) -> str:
-    digest = hashlib.sha256()
-    with np.load(path, allow_pickle=False) as z:
-        for name in sorted(z.files):
-            digest.update(name.encode())
-            buf = io.BytesIO()
-            np.save(buf, z[name], allow_pickle=False)
-            digest.update(buf.getvalue())
-    return digest.hexdigest()
-
-
-def site_outputs(site: Path) -> dict[str, str]:
-    """What a site holds, by name, with the content that must not depend on how it was run: the
-    maps' and runs' map bytes, free spaces and history by their arrays, the manifest without its
-    timings, the report; pictures by being there (matplotlib draws them)."""
-    out: dict[str, str] = {}
-    for path in sorted(site.rglob("*")):
-        name = path.relative_to(site).as_posix()
-        if not path.is_file() or ("/" in name and not name.endswith((".pcd", ".free.npz"))):
-            continue  # a run's bag, run.json and frames.csv hold timings
-        if path.suffix == ".npz":
-            out[name] = _npz_digest(path)
-        elif path.name == "site.json":
-            data = json.loads(path.read_text())
-            for s in data["sessions"]:
-                s["stats"] = {k: v for k, v in s["stats"].items() if not k.startswith("seconds")}
-            out[name] = json.dumps(data, sort_keys=True)
-        elif path.suffix == ".png":
-            out[name] = "png"
-        else:
-            out[name] = hashlib.sha256(path.read_bytes()).hexdigest()
     return out
 
 

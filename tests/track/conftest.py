@@ -6,14 +6,12 @@ and session_b again: a third visit that finds the world as session 2 left it.
 
 from __future__ import annotations
 
-import hashlib
-import io
-import json
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
 import pytest
+
+from sites import site_outputs as _site_outputs
 
 FRAMES = 10  # scans a session: detect confirms an insertion after 6 net sightings (insert_threshold)
 
@@ -57,41 +55,6 @@ def reference_site(tiny_scenario: Path, tmp_path_factory: pytest.TempPathFactory
     site = tmp_path_factory.mktemp("reference") / "site"
     assert run(_track_args(tiny_scenario, site, *THREE)) == 0
     return site
-
-
-def _npz_digest(path: Path) -> str:
-    digest = hashlib.sha256()
-    with np.load(path, allow_pickle=False) as z:
-        for name in sorted(z.files):
-            digest.update(name.encode())
-            buf = io.BytesIO()
-            np.save(buf, z[name], allow_pickle=False)
-            digest.update(buf.getvalue())
-    return digest.hexdigest()
-
-
-def _manifest(path: Path) -> str:
-    data = json.loads(path.read_text())
-    for s in data["sessions"]:  # how long each step took differs from run to run
-        s["stats"] = {k: v for k, v in s["stats"].items() if not k.startswith("seconds")}
-    return json.dumps(data, sort_keys=True)
-
-
-def _site_outputs(site: Path) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for path in sorted(site.rglob("*")):
-        name = path.relative_to(site).as_posix()
-        if not path.is_file() or ("/" in name and not name.endswith((".pcd", ".free.npz"))):
-            continue  # a run's bag, run.json and frames.csv hold timings
-        if path.suffix == ".npz":
-            out[name] = _npz_digest(path)
-        elif path.name == "site.json":
-            out[name] = _manifest(path)
-        elif path.suffix == ".png":
-            out[name] = "png"  # drawn by matplotlib: that it is there
-        else:
-            out[name] = hashlib.sha256(path.read_bytes()).hexdigest()
-    return out
 
 
 def _hidden(folder: Path) -> list[str]:
