@@ -220,7 +220,8 @@ class DetectConfig:
     keyframe_reach: float = 0.2
     # ... or when fewer than this share of a scan's points lie within keyframe_reach of the
     # keyframe's, i.e. could take its results: a solid-state sensor's pattern never repeats, so
-    # there carrying would leave most points unjudged (docs/benchmarks.md, "Keyframes").
+    # there carrying would leave most points unjudged (docs/benchmarks.md, "Keyframes"). Not swept:
+    # 0.8 is the one value measured (it made every solid-state scan a keyframe, as it must).
     keyframe_coverage: float = 0.8
     options: dict[str, Any] = field(default_factory=dict)
 
